@@ -1,0 +1,371 @@
+"""The IntersectionMap: everything the features, the closed loop and the metrics know of the road.
+
+Built from the compiled SUMO network with sumolib (DESIGN.md section 2): lane centre lines,
+approach-lane labels (EBL, EBT, ...), stop lines, the junction polygon, the exit boundaries of
+the study area, the signal link of every lane-to-exit connection and the centre line of every
+movement's route. Map matching is pure geometry on these shapes, vectorized, so it works the
+same for SUMO's positions and for positions a model invents.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import sumolib
+from matplotlib.path import Path as MplPath
+
+from .scenario import TLS_ID, compile_network
+
+#: Half-width (m) of the study area, the square around the junction centre in which vehicles are
+#: recorded and, in the closed loop, driven by a model (DESIGN.md section 3).
+STUDY_HALF_WIDTH = 60.0
+#: Map matching: a position farther than half a lane width from every lane centre line is off-lane.
+#: Headings only break ties between internal (junction) lanes, which overlap where movements cross;
+#: this is the cost in metres of one radian of heading difference there. On the legs lanes never
+#: overlap and the nearest centre line decides, so a reversing vehicle (whose heading flips) stays
+#: on its lane.
+INTERNAL_HEADING_WEIGHT = 2.0
+#: Rows per block in vectorized map matching (bounds the point x segment temporaries).
+_MATCH_CHUNK = 16384
+
+APPROACHES = ("EB", "WB", "NB", "SB")
+MANEUVERS = ("L", "T", "R")
+_MANEUVER_OF_DIR = {"l": "L", "s": "T", "r": "R"}
+
+
+def _direction_name(vector: np.ndarray) -> str:
+    """EB/NB/WB/SB for the compass direction nearest to ``vector`` (x east, y north)."""
+    angle = np.degrees(np.arctan2(vector[1], vector[0])) % 360.0
+    return ("EB", "NB", "WB", "SB")[int(((angle + 45.0) % 360.0) // 90.0)]
+
+
+@dataclass(frozen=True)
+class Projection:
+    """Projections of points onto a polyline: arc length, signed offset (left > 0), unit tangent."""
+
+    s: np.ndarray
+    offset: np.ndarray
+    tangent: np.ndarray
+
+
+class Polyline:
+    """A piecewise-linear centre line with arc-length parametrisation."""
+
+    def __init__(self, points: np.ndarray) -> None:
+        pts = np.asarray(points, dtype=np.float64)
+        keep = np.r_[True, np.any(np.diff(pts, axis=0) != 0.0, axis=1)]  # drop repeated points
+        self.points = pts[keep]
+        self._delta = np.diff(self.points, axis=0)
+        self._seg_len = np.hypot(self._delta[:, 0], self._delta[:, 1])
+        self.cumulative = np.r_[0.0, np.cumsum(self._seg_len)]
+
+    @property
+    def length(self) -> float:
+        return float(self.cumulative[-1])
+
+    def point_at(self, s: np.ndarray | float) -> np.ndarray:
+        """Points at arc lengths ``s`` (clamped to the ends)."""
+        s = np.asarray(s, dtype=np.float64)
+        return np.stack([np.interp(s, self.cumulative, self.points[:, 0]),
+                         np.interp(s, self.cumulative, self.points[:, 1])], axis=-1)
+
+    def project(self, xy: np.ndarray) -> Projection:
+        """Nearest point on the polyline of each row of ``xy`` (n, 2)."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        out_s = np.empty(len(xy))
+        out_off = np.empty(len(xy))
+        out_tan = np.empty((len(xy), 2))
+        a, d, seg = self.points[:-1], self._delta, self._seg_len
+        for lo in range(0, len(xy), _MATCH_CHUNK):
+            p = xy[lo:lo + _MATCH_CHUNK]
+            rel = p[:, None, :] - a[None]
+            t = np.clip((rel * d).sum(-1) / seg**2, 0.0, 1.0)
+            diff = rel - t[..., None] * d
+            j = np.argmin((diff**2).sum(-1), axis=1)
+            rows = np.arange(len(p))
+            tan = d[j] / seg[j, None]
+            dj = diff[rows, j]
+            out_s[lo:lo + len(p)] = self.cumulative[j] + t[rows, j] * seg[j]
+            out_off[lo:lo + len(p)] = tan[:, 0] * dj[:, 1] - tan[:, 1] * dj[:, 0]
+            out_tan[lo:lo + len(p)] = tan
+        return Projection(out_s, out_off, out_tan)
+
+
+@dataclass(frozen=True)
+class Lane:
+    """One SUMO lane. ``kind`` is approach (into the junction), exit (out of it) or internal."""
+
+    id: str
+    edge_id: str
+    index: int
+    kind: str
+    width: float
+    speed: float
+    centre_line: Polyline = field(repr=False)
+    label: str = ""  # approach lanes only: EBL, EBT, EBTR, WBL, WBT, WBTR, NBL, NBTR
+
+
+@dataclass(frozen=True)
+class Link:
+    """One signal link: a connection from an approach lane through the junction to an exit lane.
+
+    ``lanes`` is the lane sequence a vehicle drives (approach, internal lanes, exit) and
+    ``centre_line`` their concatenated centre lines.
+    """
+
+    index: int
+    approach: str
+    maneuver: str
+    from_lane: str
+    to_lane: str
+    via: tuple[str, ...]
+    centre_line: Polyline = field(repr=False)
+
+    @property
+    def lanes(self) -> tuple[str, ...]:
+        return (self.from_lane, *self.via, self.to_lane)
+
+
+@dataclass(frozen=True)
+class LaneMatch:
+    """Result of :meth:`IntersectionMap.match`, one entry per position."""
+
+    lane_index: np.ndarray  # index into IntersectionMap.lane_ids, -1 off-lane
+    lane_id: np.ndarray  # object array of str, "" off-lane
+    distance: np.ndarray  # distance (m) to the matched lane's centre line
+    in_junction: np.ndarray  # bool: inside the junction polygon
+
+
+class IntersectionMap:
+    """The digital map of the intersection, derived from the compiled network."""
+
+    def __init__(self, net_file: str | Path | None = None) -> None:
+        self.net_file = Path(net_file) if net_file else compile_network()
+        net = sumolib.net.readNet(str(self.net_file), withInternal=True)
+        node = net.getNode(TLS_ID)
+        self.junction_polygon = np.asarray(node.getShape(), dtype=np.float64)
+        self._junction_path = MplPath(np.vstack([self.junction_polygon,
+                                                 self.junction_polygon[:1]]), closed=True)
+
+        lanes: dict[str, Lane] = {}
+        links: list[Link] = []
+        for edge in net.getEdges(withInternal=True):
+            internal = edge.getFunction() == "internal"
+            kind = ("internal" if internal else
+                    "approach" if edge.getToNode().getID() == TLS_ID else "exit")
+            for lane in edge.getLanes():
+                lanes[lane.getID()] = Lane(
+                    id=lane.getID(), edge_id=edge.getID(), index=lane.getIndex(), kind=kind,
+                    width=lane.getWidth(), speed=lane.getSpeed(),
+                    centre_line=Polyline(np.asarray(lane.getShape())))
+                if kind != "approach":
+                    continue
+                for conn in lane.getOutgoing():
+                    via: list[str] = []
+                    via_id = conn.getViaLaneID()
+                    while via_id:  # left turns wait on a second internal lane
+                        via.append(via_id)
+                        nxt = [c for c in net.getLane(via_id).getOutgoing()
+                               if c.getToLane().getID() == conn.getToLane().getID()]
+                        via_id = nxt[0].getViaLaneID() if nxt else ""
+                    shape = [pt for lid in (lane.getID(), *via, conn.getToLane().getID())
+                             for pt in net.getLane(lid).getShape()]
+                    links.append(Link(
+                        index=conn.getTLLinkIndex(),
+                        approach=self._approach_of(lane),
+                        maneuver=_MANEUVER_OF_DIR[conn.getDirection()],
+                        from_lane=lane.getID(), to_lane=conn.getToLane().getID(),
+                        via=tuple(via), centre_line=Polyline(np.asarray(shape))))
+        links.sort(key=lambda link: link.index)
+        if [link.index for link in links] != list(range(len(links))):
+            raise ValueError(f"{self.net_file}: signal link indices are not 0..n-1")
+        self.links: tuple[Link, ...] = tuple(links)
+
+        # Approach-lane labels come from the maneuvers the lane's connections serve.
+        for lane_id, lane in list(lanes.items()):
+            if lane.kind == "approach":
+                served = {link.maneuver for link in links if link.from_lane == lane_id}
+                label = self._approach_of_id(lane_id, links) + "".join(
+                    m for m in MANEUVERS if m in served)
+                lanes[lane_id] = Lane(**{**lane.__dict__, "label": label})
+        self.lanes: dict[str, Lane] = lanes
+        self.lane_ids: tuple[str, ...] = tuple(lanes)
+        self.approach_lanes: dict[str, str] = {
+            lane.label: lane.id for lane in lanes.values() if lane.kind == "approach"}
+
+        self.movements: dict[tuple[str, str], tuple[int, ...]] = {}
+        self._movement_of_edges: dict[tuple[str, str], tuple[str, str]] = {}
+        for link in links:
+            key = (link.approach, link.maneuver)
+            self.movements[key] = self.movements.get(key, ()) + (link.index,)
+            edges = (lanes[link.from_lane].edge_id, lanes[link.to_lane].edge_id)
+            self._movement_of_edges[edges] = key
+        self.movement_keys: tuple[tuple[str, str], ...] = tuple(sorted(self.movements))
+
+        self.stop_lines: dict[str, np.ndarray] = {
+            lane_id: self._stop_line(lane) for lane_id, lane in lanes.items()
+            if lane.kind == "approach"}
+        self.exit_boundaries: dict[str, np.ndarray] = self._exit_boundaries()
+        self._build_matcher()
+
+    # ------------------------------------------------------------------ construction helpers
+
+    @staticmethod
+    def _approach_of(lane) -> str:
+        shape = np.asarray(lane.getShape())
+        return _direction_name(shape[-1] - shape[-2])
+
+    @staticmethod
+    def _approach_of_id(lane_id: str, links: list[Link]) -> str:
+        return next(link.approach for link in links if link.from_lane == lane_id)
+
+    @staticmethod
+    def _stop_line(lane: Lane) -> np.ndarray:
+        """Both ends of the stop line at the end of an approach lane: rows (left end, right end)."""
+        pts = lane.centre_line.points
+        end, u = pts[-1], (pts[-1] - pts[-2]) / np.linalg.norm(pts[-1] - pts[-2])
+        left = np.array([-u[1], u[0]])
+        return np.stack([end + left * lane.width / 2, end - left * lane.width / 2])
+
+    def _exit_boundaries(self) -> dict[str, np.ndarray]:
+        """Per exit edge, the segment where its lanes leave the study square (rows: two ends)."""
+        out: dict[str, np.ndarray] = {}
+        for edge_id in sorted({lane.edge_id for lane in self.lanes.values() if lane.kind == "exit"}):
+            ends = []
+            for lane in (l for l in self.lanes.values() if l.edge_id == edge_id):
+                line = lane.centre_line
+                outside = np.flatnonzero(~self.in_study_area(line.points))
+                if not len(outside) or outside[0] == 0:
+                    raise ValueError(f"exit lane {lane.id} does not start inside the study area")
+                lo, hi = line.cumulative[outside[0] - 1], line.cumulative[outside[0]]
+                for _ in range(60):  # bisection to the crossing of the study square
+                    mid = (lo + hi) / 2
+                    lo, hi = (mid, hi) if self.in_study_area(line.point_at(mid))[0] else (lo, mid)
+                k = outside[0]
+                u = line.points[k] - line.points[k - 1]
+                u /= np.linalg.norm(u)
+                left = np.array([-u[1], u[0]])
+                crossing = line.point_at(lo)
+                ends += [crossing + left * lane.width / 2, crossing - left * lane.width / 2]
+            ends_arr = np.asarray(ends)
+            # The boundary spans the outermost lane edges: the two ends farthest apart.
+            d = np.linalg.norm(ends_arr[:, None] - ends_arr[None], axis=-1)
+            i, j = np.unravel_index(np.argmax(d), d.shape)
+            out[edge_id] = ends_arr[[i, j]]
+        return out
+
+    def _build_matcher(self) -> None:
+        seg_a, seg_d, seg_lane = [], [], []
+        for k, lane_id in enumerate(self.lane_ids):
+            line = self.lanes[lane_id].centre_line
+            seg_a.append(line.points[:-1])
+            seg_d.append(np.diff(line.points, axis=0))
+            seg_lane.append(np.full(len(line.points) - 1, k))
+        self._seg_a = np.concatenate(seg_a)
+        self._seg_d = np.concatenate(seg_d)
+        self._seg_len2 = (self._seg_d**2).sum(-1)
+        self._seg_lane = np.concatenate(seg_lane)
+        self._seg_heading = np.arctan2(self._seg_d[:, 1], self._seg_d[:, 0])
+        internal = np.array([self.lanes[i].kind == "internal" for i in self.lane_ids])
+        self._seg_internal = internal[self._seg_lane]
+        self._lane_half_width = np.array([self.lanes[i].width / 2 for i in self.lane_ids])
+        # allowed[code, segment]: a vehicle of a known movement only matches its own internal
+        # lanes (they overlap those of other movements); the last row is "movement unknown".
+        allowed = np.ones((len(self.movement_keys) + 1, len(self._seg_lane)), dtype=bool)
+        for code, key in enumerate(self.movement_keys):
+            own = {lid for i in self.movements[key] for lid in self.links[i].via}
+            own_lane = np.array([lid in own for lid in self.lane_ids])
+            allowed[code] = ~self._seg_internal | own_lane[self._seg_lane]
+        self._allowed = allowed
+
+    # ------------------------------------------------------------------ queries
+
+    @property
+    def n_links(self) -> int:
+        return len(self.links)
+
+    def movement_of_route(self, edges: tuple[str, ...] | list[str]) -> tuple[str, str]:
+        """(approach, maneuver) of a route given as its SUMO edges, e.g. ``('EB', 'L')``."""
+        key = (edges[0], edges[-1])
+        try:
+            return self._movement_of_edges[key]
+        except KeyError:
+            raise ValueError(f"route {edges} is none of the map's nine movements") from None
+
+    def movement_code(self, approach: np.ndarray, maneuver: np.ndarray) -> np.ndarray:
+        """Index into :attr:`movement_keys` of each (approach, maneuver); -1 where unknown."""
+        table = {key: code for code, key in enumerate(self.movement_keys)}
+        return np.array([table.get((a, m), -1) for a, m in zip(approach, maneuver)],
+                        dtype=np.int64)
+
+    def in_study_area(self, xy: np.ndarray) -> np.ndarray:
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        return np.max(np.abs(xy), axis=1) <= STUDY_HALF_WIDTH
+
+    def in_junction(self, xy: np.ndarray) -> np.ndarray:
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        return self._junction_path.contains_points(xy)
+
+    def match(self, xy: np.ndarray, heading: np.ndarray | None = None,
+              movement: np.ndarray | None = None) -> LaneMatch:
+        """Map-match positions (n, 2) to lanes, vectorized.
+
+        ``heading`` (radians, math convention) breaks ties between overlapping junction lanes;
+        ``movement`` (codes from :meth:`movement_code`, -1 unknown) restricts junction lanes to
+        those of the vehicle's own movement. Approach and exit lanes are always candidates, so a
+        vehicle that drifts into the next lane is matched to that lane.
+        """
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        n = len(xy)
+        codes = (np.full(n, -1, dtype=np.int64) if movement is None
+                 else np.asarray(movement, dtype=np.int64))
+        best_seg = np.empty(n, dtype=np.int64)
+        best_dist = np.empty(n)
+        for lo in range(0, n, _MATCH_CHUNK):
+            p = xy[lo:lo + _MATCH_CHUNK]
+            rel = p[:, None, :] - self._seg_a[None]
+            t = np.clip((rel * self._seg_d).sum(-1) / self._seg_len2, 0.0, 1.0)
+            diff = rel - t[..., None] * self._seg_d
+            dist = np.sqrt((diff**2).sum(-1))
+            cost = dist.copy()
+            if heading is not None:
+                h = np.asarray(heading, dtype=np.float64)[lo:lo + _MATCH_CHUNK]
+                dh = np.abs(np.angle(np.exp(1j * (h[:, None] - self._seg_heading[None]))))
+                cost += np.where(self._seg_internal[None], INTERNAL_HEADING_WEIGHT * dh, 0.0)
+            cost[~self._allowed[codes[lo:lo + _MATCH_CHUNK]]] = np.inf
+            j = np.argmin(cost, axis=1)
+            best_seg[lo:lo + len(p)] = j
+            best_dist[lo:lo + len(p)] = dist[np.arange(len(p)), j]
+        lane_index = self._seg_lane[best_seg]
+        off = best_dist > self._lane_half_width[lane_index]
+        lane_index = np.where(off, -1, lane_index)
+        ids = np.array([*self.lane_ids, ""], dtype=object)
+        return LaneMatch(lane_index=lane_index, lane_id=ids[lane_index], distance=best_dist,
+                         in_junction=self.in_junction(xy))
+
+    @cached_property
+    def approach_link_table(self) -> np.ndarray:
+        """``table[lane_index, maneuver_index]``: the link a vehicle of that maneuver on that lane
+        is bound for; -1 for lanes that lead to no link (exit lanes, off-lane).
+
+        On an approach lane that does not serve the maneuver (a vehicle still to change lanes)
+        it is the link of the nearest lane of the approach that does. On an internal lane it is
+        the link the lane belongs to, whatever the maneuver.
+        """
+        table = np.full((len(self.lane_ids) + 1, len(MANEUVERS)), -1, dtype=np.int64)
+        for k, lane_id in enumerate(self.lane_ids):
+            lane = self.lanes[lane_id]
+            if lane.kind == "internal":
+                table[k, :] = next(link.index for link in self.links if lane_id in link.via)
+            elif lane.kind == "approach":
+                for m, maneuver in enumerate(MANEUVERS):
+                    candidates = [link for link in self.links if link.maneuver == maneuver
+                                  and self.lanes[link.from_lane].edge_id == lane.edge_id]
+                    if candidates:
+                        best = min(candidates, key=lambda link: (
+                            abs(self.lanes[link.from_lane].index - lane.index), link.index))
+                        table[k, m] = best.index
+        return table

@@ -1,0 +1,232 @@
+"""The one Recording schema (DESIGN.md section 4), for SUMO's ground truth and every rollout.
+
+A Recording is a folder with ``recording.parquet`` (one row per vehicle per 0.1 s step inside
+the study area) and ``recording.json`` (the sidecar: scenario, seed, network hash, signal plan
+and its timeline, driver, checkpoint hash, code version, vehicle accounting and the parquet's
+checksum). The metrics never know who drove: only ``controller`` and the sidecar say.
+
+Columns:
+
+========== ======= =================================================================
+step       int64   simulation step (time / 0.1 s)
+time       float64 simulation time (s)
+vehicle_id str     SUMO vehicle id
+x, y       float64 front-bumper centre (m), junction centre at (0, 0), x east, y north
+heading    float64 radians, math convention (0 = east, counter-clockwise)
+speed      float64 |displacement| / 0.1 s over the last step (causal, from positions)
+accel      float64 change of ``speed`` over the last step / 0.1 s (causal, from positions)
+lane_id    str     map-matched lane ("" off-lane)
+in_junction bool   inside the junction polygon
+approach   str     EB/WB/NB, from the route
+maneuver   str     L/T/R, from the route
+signal     str     state of the vehicle's link (r/y/g/G) at this step; "" once the vehicle
+                   is on its exit lane (no link ahead)
+controller str     "sumo" or the name of the driver that produced the position
+========== ======= =================================================================
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from . import __version__
+from .errors import InputError
+from .intersection_map import MANEUVERS, IntersectionMap
+
+#: Bumped whenever the meaning of a column or of the sidecar changes.
+RECORDING_VERSION = 1
+PARQUET_NAME = "recording.parquet"
+SIDECAR_NAME = "recording.json"
+
+SCHEMA = pa.schema([
+    ("step", pa.int64()), ("time", pa.float64()), ("vehicle_id", pa.string()),
+    ("x", pa.float64()), ("y", pa.float64()), ("heading", pa.float64()),
+    ("speed", pa.float64()), ("accel", pa.float64()), ("lane_id", pa.string()),
+    ("in_junction", pa.bool_()), ("approach", pa.string()), ("maneuver", pa.string()),
+    ("signal", pa.string()), ("controller", pa.string()),
+])
+COLUMNS = tuple(SCHEMA.names)
+_FLOAT_COLUMNS = tuple(f.name for f in SCHEMA if pa.types.is_floating(f.type))
+
+#: Link code of a row on an exit lane: no link ahead, signal "".
+_NO_LINK = -2
+
+
+def code_version() -> str:
+    """Package version, plus the git commit (and ``-dirty``) when run from a checkout."""
+    here = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(["git", "-C", str(here), "rev-parse", "--short", "HEAD"],
+                                capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--", "."],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return __version__
+    return f"{__version__}+g{commit}{'-dirty' if dirty else ''}"
+
+
+# --------------------------------------------------------------------------- signal timeline
+
+
+def compress_timeline(steps: np.ndarray, states: list[str]) -> list[list]:
+    """Run-length encode per-step signal states as ``[[first_step, state], ...]``."""
+    out: list[list] = []
+    for step, state in zip(steps, states):
+        if not out or out[-1][1] != state:
+            out.append([int(step), state])
+    return out
+
+
+def states_at(timeline: list[list], steps: np.ndarray) -> np.ndarray:
+    """Signal state strings in force at ``steps`` (2-d char array: rows = steps, cols = links)."""
+    starts = np.array([s for s, _ in timeline], dtype=np.int64)
+    chars = np.array([list(state) for _, state in timeline])
+    k = np.searchsorted(starts, np.asarray(steps, dtype=np.int64), side="right") - 1
+    return chars[np.clip(k, 0, None)]
+
+
+# --------------------------------------------------------------------------- annotation
+
+
+def annotate(frame: pd.DataFrame, imap: IntersectionMap, timeline: list[list]) -> pd.DataFrame:
+    """Add the map-derived columns ``lane_id``, ``in_junction`` and ``signal``.
+
+    ``frame`` holds ``step, vehicle_id, x, y, heading, approach, maneuver`` sorted by vehicle
+    then step; the same function serves SUMO's ground truth and a driver's own positions.
+    The vehicle's link is the one its lane leads to for its maneuver (the nearest lane that
+    serves it while it still has to change lanes), the link of the junction lane it is on, and
+    is carried forward where the position alone does not tell (inside the junction off the
+    junction lanes, off-lane): it is the link the vehicle actually crossed its stop line on.
+    """
+    xy = frame[["x", "y"]].to_numpy()
+    match = imap.match(xy, frame["heading"].to_numpy(),
+                       imap.movement_code(frame["approach"].to_numpy(),
+                                          frame["maneuver"].to_numpy()))
+    kind = np.array([*(imap.lanes[i].kind for i in imap.lane_ids), "off"])[match.lane_index]
+    maneuver_index = pd.Categorical(frame["maneuver"], categories=MANEUVERS).codes
+    table_link = imap.approach_link_table[match.lane_index, np.clip(maneuver_index, 0, None)]
+    known_link = (kind == "internal") | ((kind == "approach") & ~match.in_junction)
+    on_exit = (kind == "exit") & ~match.in_junction
+    raw = np.where(known_link & (maneuver_index >= 0), table_link, np.nan)
+    raw = np.where(on_exit, _NO_LINK, raw)
+    link = (pd.Series(raw, index=frame.index).groupby(frame["vehicle_id"].to_numpy(), sort=False)
+            .ffill().fillna(_NO_LINK).to_numpy().astype(np.int64))
+    states = states_at(timeline, frame["step"].to_numpy())
+    has_link = link >= 0
+    signal = np.full(len(frame), "", dtype=object)
+    signal[has_link] = states[np.flatnonzero(has_link), link[has_link]]
+    out = frame.copy()
+    out["lane_id"] = match.lane_id
+    out["in_junction"] = match.in_junction
+    out["signal"] = signal
+    return out
+
+
+# --------------------------------------------------------------------------- validation and I/O
+
+
+def validate(frame: pd.DataFrame) -> None:
+    """Raise ``ValueError`` unless ``frame`` is a well-formed Recording table."""
+    missing = [c for c in COLUMNS if c not in frame.columns]
+    if missing:
+        raise ValueError(f"recording lacks columns {missing}")
+    bad = [c for c in _FLOAT_COLUMNS if not np.isfinite(frame[c].to_numpy(np.float64)).all()]
+    if bad:
+        raise ValueError(f"recording has NaN or infinite values in {bad}")
+    steps = frame[["vehicle_id", "step"]].sort_values(["vehicle_id", "step"], kind="stable")
+    same = steps["vehicle_id"].to_numpy()[1:] == steps["vehicle_id"].to_numpy()[:-1]
+    if (np.diff(steps["step"].to_numpy())[same] <= 0).any():
+        raise ValueError("recording has repeated steps for a vehicle")
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _atomic_target(path: Path):
+    """A temporary path beside ``path`` (same folder, so the final rename is atomic)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
+def write_recording(frame: pd.DataFrame, metadata: dict, out_dir: str | Path) -> Path:
+    """Write ``frame`` and its sidecar into ``out_dir``; returns the parquet path.
+
+    Both files are written to temporary names and renamed into place, the sidecar last, so
+    a folder with a sidecar always holds a complete recording.
+    """
+    validate(frame)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    table = pa.Table.from_pandas(
+        frame.loc[:, list(COLUMNS)].sort_values(["step", "vehicle_id"], kind="stable"),
+        schema=SCHEMA, preserve_index=False)
+    parquet, sidecar = out / PARQUET_NAME, out / SIDECAR_NAME
+    sidecar.unlink(missing_ok=True)  # an old sidecar must never vouch for a new parquet
+    tmp = _atomic_target(parquet)
+    try:
+        pq.write_table(table, tmp, compression="zstd")
+        digest = _sha256(tmp)
+        os.replace(tmp, parquet)
+    finally:
+        tmp.unlink(missing_ok=True)
+    meta = {**metadata, "recording_version": RECORDING_VERSION, "rows": table.num_rows,
+            "parquet_sha256": digest}
+    tmp = _atomic_target(sidecar)
+    try:
+        tmp.write_text(json.dumps(meta, indent=1))
+        os.replace(tmp, sidecar)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return parquet
+
+
+def read_metadata(rec_dir: str | Path) -> dict:
+    """The sidecar of the recording in ``rec_dir``; :class:`InputError` if absent or corrupted."""
+    sidecar = Path(rec_dir) / SIDECAR_NAME
+    if not sidecar.exists():
+        raise InputError(f"no complete recording in {rec_dir} ({SIDECAR_NAME} missing): "
+                         f"write one with `inttrajsim generate --out {rec_dir}`")
+    try:
+        meta = json.loads(sidecar.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{sidecar} is corrupted ({exc}): regenerate the recording") from None
+    if meta.get("recording_version") != RECORDING_VERSION:
+        raise InputError(f"{sidecar} has recording version {meta.get('recording_version')}, "
+                         f"this code reads version {RECORDING_VERSION}: regenerate the recording")
+    return meta
+
+
+def read_recording(rec_dir: str | Path, verify: bool = True) -> tuple[pd.DataFrame, dict]:
+    """Load a Recording folder: (table sorted by step then vehicle, sidecar).
+
+    With ``verify`` the parquet's checksum is compared with the sidecar's, so a truncated or
+    altered file is an error, not silently wrong data.
+    """
+    meta = read_metadata(rec_dir)
+    parquet = Path(rec_dir) / PARQUET_NAME
+    if not parquet.exists():
+        raise InputError(f"{parquet} is missing: regenerate the recording")
+    if verify and _sha256(parquet) != meta["parquet_sha256"]:
+        raise InputError(f"{parquet} does not match the checksum in its sidecar (corrupted or "
+                         f"modified): regenerate the recording")
+    try:
+        table = pq.read_table(parquet, schema=SCHEMA)
+    except (pa.ArrowException, OSError) as exc:
+        raise InputError(f"{parquet} cannot be read ({exc}): regenerate the recording") from None
+    return table.to_pandas(), meta
