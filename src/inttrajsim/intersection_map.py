@@ -24,9 +24,9 @@ from .scenario import TLS_ID, compile_network
 STUDY_HALF_WIDTH = 60.0
 #: Map matching: a position farther than half a lane width from every lane centre line is off-lane.
 #: Headings only break ties between internal (junction) lanes, which overlap where movements cross;
-#: this is the cost in metres of one radian of heading difference there. On the legs lanes never
-#: overlap and the nearest centre line decides, so a reversing vehicle (whose heading flips) stays
-#: on its lane.
+#: this is the cost in metres of one radian of heading difference among them. On the legs lanes
+#: never overlap and the nearest centre line decides, so a reversing vehicle (whose heading flips)
+#: stays on its lane.
 INTERNAL_HEADING_WEIGHT = 2.0
 #: Rows per block in vectorized map matching (bounds the point x segment temporaries).
 _MATCH_CHUNK = 16384
@@ -330,15 +330,22 @@ class IntersectionMap:
             t = np.clip((rel * self._seg_d).sum(-1) / self._seg_len2, 0.0, 1.0)
             diff = rel - t[..., None] * self._seg_d
             dist = np.sqrt((diff**2).sum(-1))
-            cost = dist.copy()
+            rows = np.arange(len(p))
+            allowed = self._allowed[codes[lo:lo + _MATCH_CHUNK]]
+            # Nearest leg lane by distance; nearest junction lane by distance plus heading
+            # penalty; the junction lane wins only if it is also the nearer of the two, so the
+            # penalty never moves a position off the lane it lies on.
+            leg_dist = np.where(allowed & ~self._seg_internal, dist, np.inf)
+            j_leg = np.argmin(leg_dist, axis=1)
+            junction_cost = np.where(allowed & self._seg_internal, dist, np.inf)
             if heading is not None:
                 h = np.asarray(heading, dtype=np.float64)[lo:lo + _MATCH_CHUNK]
                 dh = np.abs(np.angle(np.exp(1j * (h[:, None] - self._seg_heading[None]))))
-                cost += np.where(self._seg_internal[None], INTERNAL_HEADING_WEIGHT * dh, 0.0)
-            cost[~self._allowed[codes[lo:lo + _MATCH_CHUNK]]] = np.inf
-            j = np.argmin(cost, axis=1)
+                junction_cost = junction_cost + INTERNAL_HEADING_WEIGHT * dh
+            j_junction = np.argmin(junction_cost, axis=1)
+            j = np.where(dist[rows, j_junction] < leg_dist[rows, j_leg], j_junction, j_leg)
             best_seg[lo:lo + len(p)] = j
-            best_dist[lo:lo + len(p)] = dist[np.arange(len(p)), j]
+            best_dist[lo:lo + len(p)] = dist[rows, j]
         lane_index = self._seg_lane[best_seg]
         off = best_dist > self._lane_half_width[lane_index]
         lane_index = np.where(off, -1, lane_index)

@@ -1,0 +1,27 @@
+# The two commands of the README. Both create .venv from environment.lock when it is missing
+# (and only then), then run.
+PYTHON ?= python3.11
+VENV := .venv
+STAMP := $(VENV)/.installed
+SCALE ?= paper
+SEED ?= 42
+
+.PHONY: test reproduce benchmark
+
+$(STAMP):
+	rm -rf $(VENV)
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(VENV)/bin/python -m pip install --quiet -r environment.lock
+	$(VENV)/bin/python -m pip install --quiet --no-deps -e .
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(VENV)/bin/python -m pytest
+
+# The pipeline as far as it exists: the ground-truth recordings of the chosen scale.
+reproduce: $(STAMP)
+	$(VENV)/bin/inttrajsim generate --scale $(SCALE) --seed $(SEED) --out data/$(SCALE)
+
+benchmark: $(STAMP)
+	$(VENV)/bin/python benchmarks/generate.py
