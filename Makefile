@@ -11,7 +11,6 @@ SEED ?= 42
 $(STAMP):
 	rm -rf $(VENV)
 	$(PYTHON) -m venv $(VENV)
-	$(VENV)/bin/python -m pip install --quiet --upgrade pip
 	$(VENV)/bin/python -m pip install --quiet -r environment.lock
 	$(VENV)/bin/python -m pip install --quiet --no-deps -e .
 	touch $(STAMP)

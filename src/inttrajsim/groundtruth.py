@@ -17,7 +17,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from .intersection_map import IntersectionMap
-from .recording import annotate, code_version, compress_timeline
+from .recording import COLUMNS, annotate, code_version, compress_timeline
 from .scenario import STEP_LENGTH, TLS_ID, Scenario
 
 #: Seconds the run may go on after the demand horizon for the last vehicles to leave.
@@ -153,4 +153,5 @@ def _to_recording(rows: list[tuple], ids: list[str], movements: list[tuple[str, 
         **{c: raw[c].to_numpy() for c in DIAGNOSTIC_COLUMNS if diagnostics},
     })[keep].reset_index(drop=True)
     frame = annotate(frame, imap, timeline)
-    return frame.sort_values(["step", "vehicle_id"], kind="stable").reset_index(drop=True)
+    columns = [*COLUMNS, *(DIAGNOSTIC_COLUMNS if diagnostics else ())]
+    return frame[columns].sort_values(["step", "vehicle_id"], kind="stable").reset_index(drop=True)

@@ -1,0 +1,67 @@
+"""Signal plans: shipped names, user files, and clear errors for bad ones."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from inttrajsim.errors import InputError
+from inttrajsim.groundtruth import record_ground_truth
+from inttrajsim.recording import states_at
+from inttrajsim.scenario import Scenario, load_plan, plan_names, plans_dir
+
+TWO_PHASE = """<additional>
+  <tlLogic id="C" type="static" programID="twophase" offset="0">
+    <phase duration="30" state="GGGgrrrGGGg"/>
+    <phase duration="{d2}" state="{s2}"/>
+  </tlLogic>
+</additional>"""
+
+
+def write(tmp_path, text, name="plan.add.xml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_shipped_plan_names():
+    assert "paper" in plan_names()
+    assert load_plan("paper").path == plans_dir() / "paper.add.xml"
+
+
+@pytest.mark.parametrize("text, message", [
+    ("<additional><tlLogic id='C'", "not well-formed XML"),
+    ("<additional/>", "0 <tlLogic id=\"C\">"),
+    ("<additional><tlLogic id='C'/></additional>", "no <phase>"),
+    (TWO_PHASE.format(d2="0", s2="rrrrGGGrrrr"), "positive number"),
+    (TWO_PHASE.format(d2="abc", s2="rrrrGGGrrrr"), "positive number"),
+    (TWO_PHASE.format(d2="20", s2="rrrrGGG"), "7 characters but the network has 11"),
+    (TWO_PHASE.format(d2="20", s2="rrrrGGGrrrX"), "invalid characters ['X']"),
+])
+def test_malformed_plan_files_name_the_problem(tmp_path, text, message):
+    path = write(tmp_path, text)
+    with pytest.raises(InputError) as info:
+        load_plan(path, n_links=11)
+    assert message in str(info.value) and str(path) in str(info.value)
+
+
+def test_unknown_plan_name_lists_the_known_ones():
+    with pytest.raises(InputError, match="unknown signal plan 'rush'.*paper"):
+        load_plan("rush")
+
+
+def test_a_user_plan_file_drives_sumo(tmp_path, imap):
+    """A what-if plan is one file: SUMO runs it and the recording's timeline follows it."""
+    plan = load_plan(write(tmp_path, TWO_PHASE.format(d2="20", s2="rrrrGGGrrrr")),
+                     n_links=imap.n_links)
+    assert plan.name == "plan" and plan.cycle == 50.0
+    frame, meta = record_ground_truth(Scenario(plan, 5, 120.0), imap, progress=False)
+    timeline = meta["signal_timeline"]
+    changes = [step for step, _ in timeline]
+    assert [state for _, state in timeline[:3]] == ["GGGgrrrGGGg", "rrrrGGGrrrr", "GGGgrrrGGGg"]
+    assert changes[1] - changes[0] == 300 and changes[2] - changes[1] == 200
+    # each row's signal is its link's character of the state in force
+    rows = frame[frame["signal"] != ""]
+    states = states_at(timeline, rows["step"].to_numpy())
+    assert set(np.unique(states)) <= set("Ggr")
+    assert set(rows["signal"]) <= {"G", "g", "r"}
