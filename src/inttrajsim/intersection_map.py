@@ -14,6 +14,7 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import sumolib
 from matplotlib.path import Path as MplPath
 
@@ -300,6 +301,10 @@ class IntersectionMap:
         table = {key: code for code, key in enumerate(self.movement_keys)}
         return np.array([table.get((a, m), -1) for a, m in zip(approach, maneuver)],
                         dtype=np.int64)
+
+    def lane_index_of(self, lane_ids: np.ndarray) -> np.ndarray:
+        """Index into :attr:`lane_ids` of each lane id; -1 for "" (off-lane) or unknown ids."""
+        return np.asarray(pd.Categorical(lane_ids, categories=self.lane_ids).codes, dtype=np.int64)
 
     def in_study_area(self, xy: np.ndarray) -> np.ndarray:
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)

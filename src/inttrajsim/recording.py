@@ -58,9 +58,6 @@ SCHEMA = pa.schema([
 COLUMNS = tuple(SCHEMA.names)
 _FLOAT_COLUMNS = tuple(f.name for f in SCHEMA if pa.types.is_floating(f.type))
 
-#: Link code of a row on an exit lane: no link ahead, signal "".
-_NO_LINK = -2
-
 
 def code_version() -> str:
     """Package version, plus the git commit (and ``-dirty``) when run from a checkout."""
@@ -98,36 +95,49 @@ def states_at(timeline: list[list], steps: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- annotation
 
 
+def vehicle_links(frame: pd.DataFrame, imap: IntersectionMap) -> tuple[np.ndarray, np.ndarray]:
+    """The signal link of each row's vehicle and whether it has reached its exit lane.
+
+    ``frame`` holds ``vehicle_id, lane_id, in_junction, maneuver`` with steps increasing within
+    each vehicle. The link is the one the vehicle's lane leads to for its maneuver (the nearest
+    lane that serves it while the vehicle still has to change lanes) or the link of the junction
+    lane it is on; where the position alone does not tell (inside the junction off the junction
+    lanes, off-lane, on the exit lane) the last known link is carried forward, so after the stop
+    line it is the link the vehicle crossed on. -1 where the vehicle never showed one.
+    """
+    lane_index = imap.lane_index_of(frame["lane_id"].to_numpy())
+    kind = np.array([*(imap.lanes[i].kind for i in imap.lane_ids), "off"])[lane_index]
+    in_junction = frame["in_junction"].to_numpy(bool)
+    maneuver_index = pd.Categorical(frame["maneuver"], categories=MANEUVERS).codes
+    table_link = imap.approach_link_table[lane_index, np.clip(maneuver_index, 0, None)]
+    known = ((kind == "internal") | ((kind == "approach") & ~in_junction)) & (maneuver_index >= 0)
+    by_vehicle = frame["vehicle_id"].to_numpy()
+    link = (pd.Series(np.where(known, table_link, np.nan), index=frame.index)
+            .groupby(by_vehicle, sort=False).ffill().groupby(by_vehicle, sort=False).bfill())
+    on_exit = pd.Series((kind == "exit") & ~in_junction, index=frame.index)
+    reached_exit = on_exit.groupby(by_vehicle, sort=False).cummax().to_numpy()
+    return link.fillna(-1).to_numpy().astype(np.int64), reached_exit
+
+
 def annotate(frame: pd.DataFrame, imap: IntersectionMap, timeline: list[list]) -> pd.DataFrame:
     """Add the map-derived columns ``lane_id``, ``in_junction`` and ``signal``.
 
-    ``frame`` holds ``step, vehicle_id, x, y, heading, approach, maneuver`` sorted by vehicle
-    then step; the same function serves SUMO's ground truth and a driver's own positions.
-    The vehicle's link is the one its lane leads to for its maneuver (the nearest lane that
-    serves it while it still has to change lanes), the link of the junction lane it is on, and
-    is carried forward where the position alone does not tell (inside the junction off the
-    junction lanes, off-lane): it is the link the vehicle actually crossed its stop line on.
+    ``frame`` holds ``step, vehicle_id, x, y, heading, approach, maneuver`` with steps
+    increasing within each vehicle; the same function serves SUMO's ground truth and a
+    driver's own positions. ``signal`` is the state of the vehicle's link (see
+    :func:`vehicle_links`), "" once the vehicle has reached its exit lane.
     """
-    xy = frame[["x", "y"]].to_numpy()
-    match = imap.match(xy, frame["heading"].to_numpy(),
+    match = imap.match(frame[["x", "y"]].to_numpy(), frame["heading"].to_numpy(),
                        imap.movement_code(frame["approach"].to_numpy(),
                                           frame["maneuver"].to_numpy()))
-    kind = np.array([*(imap.lanes[i].kind for i in imap.lane_ids), "off"])[match.lane_index]
-    maneuver_index = pd.Categorical(frame["maneuver"], categories=MANEUVERS).codes
-    table_link = imap.approach_link_table[match.lane_index, np.clip(maneuver_index, 0, None)]
-    known_link = (kind == "internal") | ((kind == "approach") & ~match.in_junction)
-    on_exit = (kind == "exit") & ~match.in_junction
-    raw = np.where(known_link & (maneuver_index >= 0), table_link, np.nan)
-    raw = np.where(on_exit, _NO_LINK, raw)
-    link = (pd.Series(raw, index=frame.index).groupby(frame["vehicle_id"].to_numpy(), sort=False)
-            .ffill().fillna(_NO_LINK).to_numpy().astype(np.int64))
-    states = states_at(timeline, frame["step"].to_numpy())
-    has_link = link >= 0
-    signal = np.full(len(frame), "", dtype=object)
-    signal[has_link] = states[np.flatnonzero(has_link), link[has_link]]
     out = frame.copy()
     out["lane_id"] = match.lane_id
     out["in_junction"] = match.in_junction
+    link, reached_exit = vehicle_links(out, imap)
+    states = states_at(timeline, frame["step"].to_numpy())
+    shown = (link >= 0) & ~reached_exit
+    signal = np.full(len(frame), "", dtype=object)
+    signal[shown] = states[np.flatnonzero(shown), link[shown]]
     out["signal"] = signal
     return out
 
