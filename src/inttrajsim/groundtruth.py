@@ -10,6 +10,7 @@ After the demand horizon the run goes on until every vehicle has left the networ
 from __future__ import annotations
 
 import datetime as dt
+from collections.abc import Sequence
 
 import libsumo
 import numpy as np
@@ -54,16 +55,17 @@ def kinematics(x: np.ndarray, y: np.ndarray, group_start: np.ndarray) -> tuple[n
 
 
 def record_ground_truth(scenario: Scenario, imap: IntersectionMap | None = None,
-                        progress: bool = True, diagnostics: bool = False
-                        ) -> tuple[pd.DataFrame, dict]:
+                        progress: bool = True, diagnostics: bool = False,
+                        extra_options: Sequence[str] = ()) -> tuple[pd.DataFrame, dict]:
     """Run SUMO on ``scenario`` and return the Recording table and its sidecar metadata.
 
     With ``diagnostics`` the table also holds SUMO's own speed, acceleration, lane and lateral
-    offset (columns :data:`DIAGNOSTIC_COLUMNS`), which the writer drops.
+    offset (columns :data:`DIAGNOSTIC_COLUMNS`), which the writer drops. ``extra_options`` are
+    appended to SUMO's command line (measurement devices such as SSM).
     """
     imap = imap or IntersectionMap()
     variables = _TRACKED + (_DIAGNOSTIC if diagnostics else ())
-    command = scenario.sumo_command()
+    command = [*scenario.sumo_command(), *extra_options]
     libsumo.start(command)
     vehicle_index: dict[str, int] = {}
     movements: list[tuple[str, str]] = []

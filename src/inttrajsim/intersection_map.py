@@ -206,6 +206,9 @@ class IntersectionMap:
             self._movement_of_edges[edges] = key
         self.movement_keys: tuple[tuple[str, str], ...] = tuple(sorted(self.movements))
 
+        #: foes[i, j]: links i and j cross or merge in the junction (netconvert's foe matrix).
+        self.foes = np.array([[node.areFoes(i, j) for j in range(len(links))]
+                              for i in range(len(links))], dtype=bool)
         self.stop_lines: dict[str, np.ndarray] = {
             lane_id: self._stop_line(lane) for lane_id, lane in lanes.items()
             if lane.kind == "approach"}

@@ -29,9 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import subprocess
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +39,7 @@ import pyarrow.parquet as pq
 
 from . import __version__
 from .errors import InputError
+from .fileio import atomic_write, atomic_write_text
 from .intersection_map import MANEUVERS, IntersectionMap
 
 #: Bumped whenever the meaning of a column or of the sidecar changes.
@@ -167,13 +166,6 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _atomic_target(path: Path):
-    """A temporary path beside ``path`` (same folder, so the final rename is atomic)."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    return Path(tmp)
-
-
 def write_recording(frame: pd.DataFrame, metadata: dict, out_dir: str | Path) -> Path:
     """Write ``frame`` and its sidecar into ``out_dir``; returns the parquet path.
 
@@ -188,21 +180,10 @@ def write_recording(frame: pd.DataFrame, metadata: dict, out_dir: str | Path) ->
         schema=SCHEMA, preserve_index=False)
     parquet, sidecar = out / PARQUET_NAME, out / SIDECAR_NAME
     sidecar.unlink(missing_ok=True)  # an old sidecar must never vouch for a new parquet
-    tmp = _atomic_target(parquet)
-    try:
-        pq.write_table(table, tmp, compression="zstd")
-        digest = _sha256(tmp)
-        os.replace(tmp, parquet)
-    finally:
-        tmp.unlink(missing_ok=True)
+    atomic_write(parquet, lambda tmp: pq.write_table(table, tmp, compression="zstd"))
     meta = {**metadata, "recording_version": RECORDING_VERSION, "rows": table.num_rows,
-            "parquet_sha256": digest}
-    tmp = _atomic_target(sidecar)
-    try:
-        tmp.write_text(json.dumps(meta, indent=1))
-        os.replace(tmp, sidecar)
-    finally:
-        tmp.unlink(missing_ok=True)
+            "parquet_sha256": _sha256(parquet)}
+    atomic_write_text(sidecar, json.dumps(meta, indent=1))
     return parquet
 
 

@@ -1,0 +1,82 @@
+"""`inttrajsim evaluate`: every table of one Recording, from the metrics and macro modules."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+from .fileio import atomic_write, atomic_write_text
+from .intersection_map import IntersectionMap
+from .macro import distributions, macro_table
+from .metrics import Rows, cluster_table, rows_of, ttc_events, vehicle_metrics
+from .recording import code_version, read_recording
+from .tables import PAPER_TABLES, paper_table, side_by_side, side_by_side_markdown, to_latex, to_markdown
+
+_DRIVER_NAMES = {"sumo": "SUMO ground truth", "inttrajsim": "IntTrajSim",
+                 "earlier": "the earlier model", "constant-velocity": "constant velocity"}
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """All results of one recording."""
+
+    rows: Rows
+    vehicles: pd.DataFrame  # one row per vehicle: cluster and events
+    table: pd.DataFrame  # per cluster, the paper's columns
+    events: pd.DataFrame  # one row per TTC event
+    macro: pd.DataFrame  # movement and queue statistics (long format)
+    distributions: pd.DataFrame  # fixed-bin histograms
+
+
+def evaluate(frame: pd.DataFrame, meta: dict, imap: IntersectionMap) -> Evaluation:
+    rows = rows_of(frame, imap)
+    vehicles = vehicle_metrics(rows, meta["signal_timeline"], imap)
+    return Evaluation(rows=rows, vehicles=vehicles, table=cluster_table(vehicles, imap),
+                      events=ttc_events(rows.frame, rows.link, rows.reached_exit, imap),
+                      macro=macro_table(vehicles, rows, meta, imap),
+                      distributions=distributions(vehicles, rows))
+
+
+def write_evaluation(result: Evaluation, meta: dict, rec_dir: str | Path, out_dir: str | Path
+                     ) -> list[Path]:
+    """table.csv/.md/.tex, vehicles.parquet, events.csv, macro.csv, distributions.csv,
+    evaluation.json and, where the paper has a table for the driver, table_vs_paper.csv/.md."""
+    out = Path(out_dir)
+    driver = meta.get("driver", "")
+    name = _DRIVER_NAMES.get(driver, driver)
+    scenario = meta["scenario"]
+    caption = (f"Evaluation metrics of {name} (seed {scenario['seed']}, "
+               f"{scenario['duration_s']:g} s, plan {scenario['plan']['name']})")
+    written = [
+        atomic_write(out / "table.csv", lambda p: result.table.to_csv(p, index=False)),
+        atomic_write_text(out / "table.md", to_markdown(result.table)),
+        atomic_write_text(out / "table.tex", to_latex(result.table, caption,
+                                                      f"tab:{driver or 'run'}")),
+        atomic_write(out / "vehicles.parquet", lambda p: result.vehicles.to_parquet(p, index=False)),
+        atomic_write(out / "events.csv", lambda p: result.events.to_csv(p, index=False)),
+        atomic_write(out / "macro.csv", lambda p: result.macro.to_csv(p, index=False)),
+        atomic_write(out / "distributions.csv",
+                     lambda p: result.distributions.to_csv(p, index=False)),
+    ]
+    if driver in PAPER_TABLES:
+        paper = paper_table(driver)
+        written.append(atomic_write(out / "table_vs_paper.csv", lambda p: side_by_side(
+            result.table, paper).to_csv(p, index=False)))
+        written.append(atomic_write_text(out / "table_vs_paper.md", side_by_side_markdown(
+            result.table, paper)))
+    info = {"recording": str(rec_dir), "recording_sha256": meta["parquet_sha256"],
+            "driver": driver, "scenario": {k: scenario[k] for k in ("seed", "duration_s")},
+            "plan": scenario["plan"]["name"], "vehicles": len(result.vehicles),
+            "code_version": code_version()}
+    written.append(atomic_write_text(out / "evaluation.json", json.dumps(info, indent=1)))
+    return written
+
+
+def evaluate_dir(rec_dir: str | Path, out_dir: str | Path,
+                 imap: IntersectionMap | None = None) -> tuple[Evaluation, list[Path]]:
+    frame, meta = read_recording(rec_dir)
+    result = evaluate(frame, meta, imap or IntersectionMap())
+    return result, write_evaluation(result, meta, rec_dir, out_dir)

@@ -1,0 +1,135 @@
+"""Macro statistics and distribution summaries of a Recording ("macro- and micro-statistics").
+
+Beyond the paper's tables: per movement throughput, travel time and control delay; per
+approach the longest queue of each signal cycle; fixed-bin histograms of speed, longitudinal
+acceleration and travel time, and the KL and Jensen-Shannon divergences that compare a
+rollout's histograms with the ground truth's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from .intersection_map import IntersectionMap
+from .metrics import STOP_SPEED, Rows
+from .scenario import STEP_LENGTH
+
+#: Fixed histogram bins (edges). Values outside are counted in the first or last bin, so every
+#: row or vehicle is in some bin and histograms of different recordings are comparable.
+SPEED_BINS = np.arange(0.0, 20.0 + 1e-9, 0.5)  # m/s, longitudinal
+ACCEL_BINS = np.arange(-10.0, 10.0 + 1e-9, 0.25)  # m/s^2, smoothed longitudinal
+TRAVEL_TIME_BINS = np.arange(0.0, 300.0 + 1e-9, 5.0)  # s through the study area
+#: Smoothing mass added to every bin before a divergence, so empty bins stay finite.
+DIVERGENCE_EPS = 1e-6
+
+
+def movement_stats(vehicles: pd.DataFrame, rows: Rows, meta: dict, imap: IntersectionMap
+                   ) -> pd.DataFrame:
+    """Per movement (and ``all``): vehicles, throughput (veh/h), travel time mean and 95th
+    percentile (s), mean control delay (s).
+
+    Throughput counts vehicles that crossed their stop line per hour of demand horizon. Control
+    delay is the travel time through the study area minus the time its driven distance takes at
+    the approach's speed limit (so it includes the slow-down of turning).
+    """
+    hours = meta["scenario"]["duration_s"] / 3600.0
+    limit = {link.approach: imap.lanes[link.from_lane].speed for link in imap.links}
+    v = vehicles.assign(movement=vehicles["approach"] + " " + vehicles["maneuver"])
+    v["delay_s"] = v["travel_time_s"] - v["distance_m"] / v["approach"].map(limit)
+    v["crossed"] = v["stop_line_step"] >= 0
+    groups = [(name, g) for name, g in v.groupby("movement")] + [("all", v)]
+    records = [{"movement": name, "vehicles": len(g),
+                "throughput_veh_h": g["crossed"].sum() / hours,
+                "travel_time_mean_s": g["travel_time_s"].mean(),
+                "travel_time_p95_s": g["travel_time_s"].quantile(0.95),
+                "control_delay_mean_s": g["delay_s"].mean()} for name, g in groups]
+    return pd.DataFrame.from_records(records).round(3)
+
+
+def queue_stats(rows: Rows, meta: dict) -> pd.DataFrame:
+    """Per approach: the longest queue (stopped vehicles upstream of the stop line) of each
+    signal cycle; mean and maximum over the cycles of the recording."""
+    plan = meta["scenario"]["plan"]
+    f = rows.frame
+    queued = (f["speed"].to_numpy() < STOP_SPEED) & (rows.along < 0.0)
+    per_step = (pd.DataFrame({"approach": f["approach"], "step": f["step"], "q": queued})
+                .groupby(["approach", "step"])["q"].sum().reset_index())
+    cycle_steps = plan["cycle_s"] / STEP_LENGTH
+    per_step["cycle"] = np.floor((per_step["step"] - plan["offset"] / STEP_LENGTH)
+                                 / cycle_steps).astype(np.int64)
+    per_cycle = per_step.groupby(["approach", "cycle"])["q"].max().reset_index()
+    return (per_cycle.groupby("approach")["q"]
+            .agg(queue_mean_of_cycle_max_veh="mean", queue_max_veh="max", cycles="size")
+            .reset_index().round(3))
+
+
+def macro_table(vehicles: pd.DataFrame, rows: Rows, meta: dict, imap: IntersectionMap
+                ) -> pd.DataFrame:
+    """Movement and queue statistics in one long table: ``scope, key, statistic, value``."""
+    parts = []
+    for scope, table, key in (("movement", movement_stats(vehicles, rows, meta, imap),
+                               "movement"), ("approach", queue_stats(rows, meta), "approach")):
+        long = table.melt(id_vars=key, var_name="statistic", value_name="value")
+        parts.append(long.rename(columns={key: "key"}).assign(scope=scope))
+    return pd.concat(parts)[["scope", "key", "statistic", "value"]].reset_index(drop=True)
+
+
+def _histogram(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    values = np.asarray(values, dtype=np.float64)
+    values = np.clip(values[np.isfinite(values)], edges[0], edges[-1])
+    return np.histogram(values, bins=edges)[0]
+
+
+def distributions(vehicles: pd.DataFrame, rows: Rows) -> pd.DataFrame:
+    """Fixed-bin histograms: ``quantity, group, bin_lo, bin_hi, count``.
+
+    Speed and acceleration are per row (all vehicles, and per cluster); travel time per vehicle
+    and cluster.
+    """
+    cluster_of_row = vehicles["cluster"].to_numpy()[rows.vehicle_code]
+    parts = []
+
+    def add(quantity, group, values, edges):
+        parts.append(pd.DataFrame({"quantity": quantity, "group": group, "bin_lo": edges[:-1],
+                                   "bin_hi": edges[1:], "count": _histogram(values, edges)}))
+
+    for group in ["all", *sorted(c for c in set(vehicles["cluster"]) if c)]:
+        sel = np.ones(len(cluster_of_row), bool) if group == "all" else cluster_of_row == group
+        add("speed_mps", group, rows.signed_speed[sel], SPEED_BINS)
+        add("accel_mps2", group, rows.smoothed_accel[sel], ACCEL_BINS)
+        vsel = (np.ones(len(vehicles), bool) if group == "all"
+                else (vehicles["cluster"] == group).to_numpy())
+        add("travel_time_s", group, vehicles["travel_time_s"].to_numpy()[vsel], TRAVEL_TIME_BINS)
+    return pd.concat(parts, ignore_index=True)
+
+
+def _normalise(counts: np.ndarray) -> np.ndarray:
+    p = np.asarray(counts, dtype=np.float64) + DIVERGENCE_EPS
+    return p / p.sum()
+
+
+def kl_divergence(p: np.ndarray, q: np.ndarray) -> float:
+    """KL(p || q) in nats of two histograms on the same bins (counts or probabilities)."""
+    p, q = _normalise(p), _normalise(q)
+    return float(np.sum(p * np.log(p / q)))
+
+
+def js_divergence(p: np.ndarray, q: np.ndarray) -> float:
+    """Jensen-Shannon divergence in bits (0 = identical, 1 = disjoint) of two histograms."""
+    p, q = _normalise(p), _normalise(q)
+    m = (p + q) / 2
+    return float((np.sum(p * np.log2(p / m)) + np.sum(q * np.log2(q / m))) / 2)
+
+
+def compare_distributions(reference: pd.DataFrame, other: pd.DataFrame) -> pd.DataFrame:
+    """KL(reference || other) and JS per quantity and group present in both tables."""
+    records = []
+    for (quantity, group), ref in reference.groupby(["quantity", "group"], sort=True):
+        oth = other[(other["quantity"] == quantity) & (other["group"] == group)]
+        if len(oth) != len(ref):
+            continue
+        p, q = ref["count"].to_numpy(), oth["count"].to_numpy()
+        records.append({"quantity": quantity, "group": group, "kl_nats": kl_divergence(p, q),
+                        "js_bits": js_divergence(p, q)})
+    return pd.DataFrame.from_records(records)

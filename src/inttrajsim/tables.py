@@ -1,0 +1,94 @@
+"""Writers of the cluster table (CSV, Markdown, LaTeX in the paper's booktabs style) and the
+side-by-side comparison with the paper's published tables."""
+
+from __future__ import annotations
+
+from importlib import resources
+
+import pandas as pd
+
+from .errors import InputError
+from .metrics import EVENT_COLUMNS, METRIC_COLUMNS, TABLE_COLUMNS
+
+#: The paper's tables (copied from the paper into the package) and the driver each reports.
+PAPER_TABLES = {"sumo": "table3_sumo_ground_truth", "inttrajsim": "table1_new_model",
+                "earlier": "table2_earlier_model"}
+_PAPER_CSV_COLUMNS = {"cluster": "Trajectory Cluster", "total": "Total Count",
+                      "red_light_violation": "Red Light Violation",
+                      "mid_intersection_stoppage": "Mid-Intersection Stoppage",
+                      "pre_stopbar_stoppage": "Pre-Stopbar Stoppage",
+                      "unsafe_deceleration": "Unsafe Deceleration", "reversing": "Reversing",
+                      "ttc_events": "TTC Events"}
+
+
+def _cells(table: pd.DataFrame) -> list[list[str]]:
+    """Rows of display cells: metric columns as ``count (share%)``, events as counts."""
+    out = []
+    for _, row in table.iterrows():
+        cells = [str(row["Trajectory Cluster"]), str(int(row["Total Count"]))]
+        cells += [f"{int(row[c])} ({row[f'{c} %']:.1f}%)" for c in METRIC_COLUMNS]
+        cells += [str(int(row[c])) for c in EVENT_COLUMNS]
+        out.append(cells)
+    return out
+
+
+def to_markdown(table: pd.DataFrame) -> str:
+    """GitHub Markdown table with the paper's columns (and the rear-end TTC column)."""
+    lines = ["| " + " | ".join(TABLE_COLUMNS) + " |",
+             "|" + "|".join(["---"] + ["---:"] * (len(TABLE_COLUMNS) - 1)) + "|"]
+    for cells in _cells(table):
+        if cells[0] == "Total":
+            cells = [f"**{c}**" for c in cells]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def to_latex(table: pd.DataFrame, caption: str, label: str) -> str:
+    """A ``table*`` in the paper's style (booktabs, tabularx, Total row after a midrule)."""
+    n = len(TABLE_COLUMNS) - 1
+    lines = [r"\begin{table*}[ht]", r"\centering", r"\small", rf"\caption{{{caption}}}",
+             rf"\begin{{tabularx}}{{\textwidth}}{{l *{{{n}}}{{>{{\centering\arraybackslash}}X}}}}",
+             r"\toprule", " & ".join(TABLE_COLUMNS) + r" \\", r"\midrule"]
+    for cells in _cells(table):
+        if cells[0] == "Total":
+            lines.append(r"\midrule")
+        lines.append(" & ".join(c.replace("%", r"\%") for c in cells) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabularx}", rf"\label{{{label}}}", r"\end{table*}"]
+    return "\n".join(lines) + "\n"
+
+
+def paper_table(driver: str) -> pd.DataFrame:
+    """The paper's published table for ``driver`` (sumo, inttrajsim or earlier)."""
+    if driver not in PAPER_TABLES:
+        raise InputError(f"the paper has no table for driver {driver!r}: use one of "
+                         f"{', '.join(PAPER_TABLES)}")
+    path = resources.files("inttrajsim") / "paper_tables" / f"{PAPER_TABLES[driver]}.csv"
+    with path.open() as f:
+        return pd.read_csv(f).rename(columns=_PAPER_CSV_COLUMNS)
+
+
+def side_by_side(ours: pd.DataFrame, paper: pd.DataFrame) -> pd.DataFrame:
+    """Our counts and the paper's, column by column, on the union of clusters (ours first)."""
+    columns = [c for c in TABLE_COLUMNS[1:] if c in paper.columns]
+    a = ours.set_index("Trajectory Cluster")[columns]
+    b = paper.set_index("Trajectory Cluster")[columns]
+    order = list(a.index) + [c for c in b.index if c not in a.index]
+    joined = pd.concat({"ours": a, "paper": b}, axis=1).reindex(order)
+    joined = joined.swaplevel(axis=1)[columns]
+    joined.columns = [f"{metric} ({who})" for metric, who in joined.columns]
+    return joined.reset_index().rename(columns={"index": "Trajectory Cluster"})
+
+
+def side_by_side_markdown(ours: pd.DataFrame, paper: pd.DataFrame) -> str:
+    """Markdown of :func:`side_by_side`: each cell ``ours / paper`` (``-`` where absent)."""
+    columns = [c for c in TABLE_COLUMNS[1:] if c in paper.columns]
+    joined = side_by_side(ours, paper)
+    lines = ["| Trajectory Cluster | " + " | ".join(columns) + " |",
+             "|---|" + "---:|" * len(columns)]
+    for _, row in joined.iterrows():
+        cells = []
+        for c in columns:
+            pair = [row[f"{c} (ours)"], row[f"{c} (paper)"]]
+            cells.append(" / ".join("-" if pd.isna(v) else str(int(v)) for v in pair))
+        lines.append(f"| {row['Trajectory Cluster']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
