@@ -1,4 +1,4 @@
-"""Command line: ``inttrajsim generate ...``.
+"""Command line: ``inttrajsim generate | evaluate | ssm-check``.
 
 Bad input ends with one line on stderr naming the problem and the fix, and exit code 2.
 """
@@ -58,6 +58,33 @@ def _generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _evaluate(args: argparse.Namespace) -> int:
+    from .evaluation import evaluate_dir
+
+    result, written = evaluate_dir(args.recording, args.out)
+    total = result.table[result.table["Trajectory Cluster"] == "Total"].iloc[0]
+    print(f"{args.out}: {len(result.vehicles)} vehicles, "
+          + ", ".join(f"{c} {int(total[c])}" for c in result.table.columns[2:9]))
+    for path in written:
+        print(f"  {path}")
+    return 0
+
+
+def _ssm_check(args: argparse.Namespace) -> int:
+    from .fileio import atomic_write
+    from .intersection_map import IntersectionMap
+    from .recording import read_recording
+    from .ssm import ttc_cross_check
+
+    frame, meta = read_recording(args.recording)
+    pairs, summary = ttc_cross_check(frame, meta, IntersectionMap(), progress=not args.quiet)
+    out = Path(args.out)
+    atomic_write(out / "ttc_cross_check_pairs.csv", lambda p: pairs.to_csv(p, index=False))
+    atomic_write(out / "ttc_cross_check.csv", lambda p: summary.to_csv(p, index=False))
+    print(summary.to_string(index=False))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="inttrajsim", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -77,6 +104,25 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--force", action="store_true", help="overwrite existing recordings")
     gen.add_argument("--quiet", action="store_true", help="no progress bar")
     gen.set_defaults(func=_generate)
+
+    ev = sub.add_parser(
+        "evaluate", help="traffic-engineering metrics of a recording, per trajectory cluster",
+        description="Write DIR/table.csv|md|tex (the paper's columns per cluster), "
+                    "vehicles.parquet, events.csv, macro.csv, distributions.csv and, for a "
+                    "driver the paper reports, table_vs_paper.csv|md.")
+    ev.add_argument("recording", help="folder with recording.parquet and recording.json")
+    ev.add_argument("--out", required=True, help="output folder")
+    ev.set_defaults(func=_evaluate)
+
+    ssm = sub.add_parser(
+        "ssm-check", help="rerun a SUMO recording with SUMO's SSM device and compare TTC",
+        description="Rerun the recording's scenario with SUMO's SSM device (TTC < 1 s) and "
+                    "write DIR/ttc_cross_check.csv (per movement pair) and "
+                    "DIR/ttc_cross_check_pairs.csv.")
+    ssm.add_argument("recording", help="folder of a ground-truth recording")
+    ssm.add_argument("--out", required=True, help="output folder")
+    ssm.add_argument("--quiet", action="store_true", help="no progress bar")
+    ssm.set_defaults(func=_ssm_check)
     return parser
 
 

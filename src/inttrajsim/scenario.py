@@ -170,7 +170,9 @@ class SignalPlan:
         return hashlib.sha256(self.path.read_bytes()).hexdigest()
 
     def to_json(self) -> dict:
-        return {"name": self.name, "file": self.path.name, "sha256": self.sha256,
+        shipped = self.path.parent == plans_dir()
+        return {"name": self.name, "file": self.path.name if shipped else str(self.path),
+                "sha256": self.sha256,
                 "program_id": self.program_id, "type": self.type, "offset": self.offset,
                 "cycle_s": self.cycle,
                 "phases": [[p.duration, p.state, p.name] for p in self.phases]}
@@ -294,3 +296,18 @@ class Scenario:
                 "demand": {"tool": "randomTrips.py",
                            "options": demand_options(self.seed, self.duration)},
                 "sumo_options": list(SUMO_OPTIONS)}
+
+
+def scenario_from_metadata(meta: dict) -> Scenario:
+    """The Scenario a recording's sidecar describes, to rerun it (e.g. with SUMO's SSM device).
+
+    The plan is found by name among the shipped plans or at its recorded path, and must have
+    the recorded checksum.
+    """
+    info = meta["scenario"]["plan"]
+    candidate = info["name"] if info["name"] in plan_names() else info["file"]
+    plan = load_plan(candidate)
+    if plan.sha256 != info["sha256"]:
+        raise InputError(f"signal plan {candidate!r} has changed since the recording was made "
+                         f"(checksum differs): regenerate the recording")
+    return Scenario(plan, int(meta["scenario"]["seed"]), float(meta["scenario"]["duration_s"]))
