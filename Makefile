@@ -18,9 +18,13 @@ $(STAMP):
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest
 
-# The pipeline as far as it exists: the ground-truth recordings of the chosen scale.
+# The pipeline as far as it exists: the ground-truth recordings of the chosen scale, the
+# metrics of the evaluation recording (our Table III) and the TTC cross-check with SUMO's SSM.
 reproduce: $(STAMP)
 	$(VENV)/bin/inttrajsim generate --scale $(SCALE) --seed $(SEED) --out data/$(SCALE)
+	$(VENV)/bin/inttrajsim evaluate data/$(SCALE)/eval --out results/$(SCALE)/ground_truth
+	$(VENV)/bin/inttrajsim ssm-check data/$(SCALE)/eval --out results/$(SCALE)/ground_truth --quiet
 
 benchmark: $(STAMP)
-	$(VENV)/bin/python benchmarks/generate.py
+	$(VENV)/bin/python benchmarks/generate.py --train
+	$(VENV)/bin/python benchmarks/metrics.py

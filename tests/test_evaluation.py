@@ -65,6 +65,7 @@ def test_table_writers(evaluated):
     assert total["TTC Events"] == body["TTC Events"].sum()
     md = to_markdown(table)
     assert md.count("\n") == len(table) + 2 and "| L on WBL |" in md
+    assert to_markdown(table, "Caption").startswith("Caption\n\n|")
     tex = to_latex(table, "caption", "tab:x")
     for token in (r"\toprule", r"\midrule", r"\bottomrule", r"\label{tab:x}", r"(0.0\%)"):
         assert token in tex

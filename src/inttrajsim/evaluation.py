@@ -33,9 +33,10 @@ class Evaluation:
 
 def evaluate(frame: pd.DataFrame, meta: dict, imap: IntersectionMap) -> Evaluation:
     rows = rows_of(frame, imap)
-    vehicles = vehicle_metrics(rows, meta["signal_timeline"], imap)
+    events = ttc_events(rows.frame, rows.link, rows.reached_exit, imap)
+    vehicles = vehicle_metrics(rows, meta["signal_timeline"], imap, events)
     return Evaluation(rows=rows, vehicles=vehicles, table=cluster_table(vehicles, imap),
-                      events=ttc_events(rows.frame, rows.link, rows.reached_exit, imap),
+                      events=events,
                       macro=macro_table(vehicles, rows, meta, imap),
                       distributions=distributions(vehicles, rows))
 
@@ -48,11 +49,12 @@ def write_evaluation(result: Evaluation, meta: dict, rec_dir: str | Path, out_di
     driver = meta.get("driver", "")
     name = _DRIVER_NAMES.get(driver, driver)
     scenario = meta["scenario"]
-    caption = (f"Evaluation metrics of {name} (seed {scenario['seed']}, "
+    scale = meta.get("scale", "custom")
+    caption = (f"Evaluation metrics of {name} (scale {scale}, seed {scenario['seed']}, "
                f"{scenario['duration_s']:g} s, plan {scenario['plan']['name']})")
     written = [
         atomic_write(out / "table.csv", lambda p: result.table.to_csv(p, index=False)),
-        atomic_write_text(out / "table.md", to_markdown(result.table)),
+        atomic_write_text(out / "table.md", to_markdown(result.table, caption)),
         atomic_write_text(out / "table.tex", to_latex(result.table, caption,
                                                       f"tab:{driver or 'run'}")),
         atomic_write(out / "vehicles.parquet", lambda p: result.vehicles.to_parquet(p, index=False)),
@@ -66,9 +68,10 @@ def write_evaluation(result: Evaluation, meta: dict, rec_dir: str | Path, out_di
         written.append(atomic_write(out / "table_vs_paper.csv", lambda p: side_by_side(
             result.table, paper).to_csv(p, index=False)))
         written.append(atomic_write_text(out / "table_vs_paper.md", side_by_side_markdown(
-            result.table, paper)))
+            result.table, paper, f"{caption}: ours / the paper's")))
     info = {"recording": str(rec_dir), "recording_sha256": meta["parquet_sha256"],
-            "driver": driver, "scenario": {k: scenario[k] for k in ("seed", "duration_s")},
+            "driver": driver, "scale": scale,
+            "scenario": {k: scenario[k] for k in ("seed", "duration_s")},
             "plan": scenario["plan"]["name"], "vehicles": len(result.vehicles),
             "code_version": code_version()}
     written.append(atomic_write_text(out / "evaluation.json", json.dumps(info, indent=1)))

@@ -157,11 +157,13 @@ def rows_of(frame: pd.DataFrame, imap: IntersectionMap) -> Rows:
                 _smoothed_accel(signed, group_start, vehicle_code))
 
 
-def vehicle_metrics(rows: Rows, timeline: list[list], imap: IntersectionMap) -> pd.DataFrame:
+def vehicle_metrics(rows: Rows, timeline: list[list], imap: IntersectionMap,
+                    events: pd.DataFrame | None = None) -> pd.DataFrame:
     """One row per vehicle: movement, cluster, stop-line crossing, travel time and its events.
 
-    ``timeline`` is the recording's signal timeline (sidecar ``signal_timeline``). Flags are
-    booleans (did the vehicle show the event at least once); TTC columns count events.
+    ``timeline`` is the recording's signal timeline (sidecar ``signal_timeline``); ``events``
+    the recording's :func:`ttc_events`, computed here when not given. Flags are booleans (did
+    the vehicle show the event at least once); TTC columns count events.
     """
     f, group_start, vehicle_code = rows.frame, rows.group_start, rows.vehicle_code
     ids = f["vehicle_id"].to_numpy()[group_start]
@@ -202,7 +204,8 @@ def vehicle_metrics(rows: Rows, timeline: list[list], imap: IntersectionMap) -> 
     unsafe = rows.smoothed_accel < -UNSAFE_DECEL
     reversing = _run_lengths(rows.signed_speed < 0.0, group_start) >= REVERSING_MIN_FRAMES
 
-    events = ttc_events(f, rows.link, rows.reached_exit, imap)
+    if events is None:
+        events = ttc_events(f, rows.link, rows.reached_exit, imap)
     out = pd.DataFrame({
         "vehicle_id": ids,
         "approach": approach[group_start], "maneuver": maneuver[group_start],
@@ -300,19 +303,23 @@ def _smoothed_accel(signed: np.ndarray, group_start: np.ndarray, vehicle_code: n
 
 
 def _boxes_overlap(c1, h1, c2, h2, width: float) -> np.ndarray:
-    """Separating-axis test of two sets of VEHICLE_LENGTH x ``width`` boxes."""
-    u1 = np.stack([np.cos(h1), np.sin(h1)], -1)
-    u2 = np.stack([np.cos(h2), np.sin(h2)], -1)
-    n1 = np.stack([-u1[..., 1], u1[..., 0]], -1)
-    n2 = np.stack([-u2[..., 1], u2[..., 0]], -1)
-    d = c2 - c1
+    """Separating-axis test of two sets of VEHICLE_LENGTH x ``width`` boxes (centres, headings).
+
+    In 2-d the four axes are each box's heading and normal; with ``c, s = |cos|, |sin|`` of the
+    heading difference the other box's half-extent on them is ``hl*c + hw*s`` (its own
+    heading's axis) or ``hl*s + hw*c`` (its normal's).
+    """
     hl, hw = VEHICLE_LENGTH / 2, width / 2
-    separated = np.zeros(d.shape[:-1], dtype=bool)
-    for axis in (u1, n1, u2, n2):
-        r1 = hl * np.abs((u1 * axis).sum(-1)) + hw * np.abs((n1 * axis).sum(-1))
-        r2 = hl * np.abs((u2 * axis).sum(-1)) + hw * np.abs((n2 * axis).sum(-1))
-        separated |= np.abs((d * axis).sum(-1)) > r1 + r2
-    return ~separated
+    dx, dy = c2[..., 0] - c1[..., 0], c2[..., 1] - c1[..., 1]
+    delta = h2 - h1
+    c, s = np.abs(np.cos(delta)), np.abs(np.sin(delta))
+    cos1, sin1, cos2, sin2 = np.cos(h1), np.sin(h1), np.cos(h2), np.sin(h2)
+    along_ext, across_ext = hl * c + hw * s, hl * s + hw * c
+    overlap = np.abs(dx * cos1 + dy * sin1) <= hl + along_ext
+    overlap &= np.abs(-dx * sin1 + dy * cos1) <= hw + across_ext
+    overlap &= np.abs(dx * cos2 + dy * sin2) <= hl + along_ext
+    overlap &= np.abs(-dx * sin2 + dy * cos2) <= hw + across_ext
+    return overlap
 
 
 def _along_own_path(rows, tau, xy, heading, speed, arc, vehicle_last):

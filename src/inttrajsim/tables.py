@@ -32,9 +32,10 @@ def _cells(table: pd.DataFrame) -> list[list[str]]:
     return out
 
 
-def to_markdown(table: pd.DataFrame) -> str:
+def to_markdown(table: pd.DataFrame, caption: str = "") -> str:
     """GitHub Markdown table with the paper's columns (and the rear-end TTC column)."""
-    lines = ["| " + " | ".join(TABLE_COLUMNS) + " |",
+    lines = [f"{caption}\n"] if caption else []
+    lines += ["| " + " | ".join(TABLE_COLUMNS) + " |",
              "|" + "|".join(["---"] + ["---:"] * (len(TABLE_COLUMNS) - 1)) + "|"]
     for cells in _cells(table):
         if cells[0] == "Total":
@@ -79,11 +80,12 @@ def side_by_side(ours: pd.DataFrame, paper: pd.DataFrame) -> pd.DataFrame:
     return joined.reset_index().rename(columns={"index": "Trajectory Cluster"})
 
 
-def side_by_side_markdown(ours: pd.DataFrame, paper: pd.DataFrame) -> str:
+def side_by_side_markdown(ours: pd.DataFrame, paper: pd.DataFrame, caption: str = "") -> str:
     """Markdown of :func:`side_by_side`: each cell ``ours / paper`` (``-`` where absent)."""
     columns = [c for c in TABLE_COLUMNS[1:] if c in paper.columns]
     joined = side_by_side(ours, paper)
-    lines = ["| Trajectory Cluster | " + " | ".join(columns) + " |",
+    lines = [f"{caption}\n"] if caption else []
+    lines += ["| Trajectory Cluster | " + " | ".join(columns) + " |",
              "|---|" + "---:|" * len(columns)]
     for _, row in joined.iterrows():
         cells = []
