@@ -23,6 +23,7 @@ test: $(STAMP)
 reproduce: $(STAMP)
 	$(VENV)/bin/inttrajsim generate --scale $(SCALE) --seed $(SEED) --out data/$(SCALE)
 	$(VENV)/bin/inttrajsim evaluate data/$(SCALE)/eval --out results/$(SCALE)/ground_truth
+	$(VENV)/bin/inttrajsim evaluate data/$(SCALE)/train --out results/$(SCALE)/ground_truth_train
 	$(VENV)/bin/inttrajsim ssm-check data/$(SCALE)/eval --out results/$(SCALE)/ground_truth --quiet
 
 benchmark: $(STAMP)
