@@ -10,7 +10,7 @@ After the demand horizon the run goes on until every vehicle has left the networ
 from __future__ import annotations
 
 import datetime as dt
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import libsumo
 import numpy as np
@@ -54,6 +54,88 @@ def kinematics(x: np.ndarray, y: np.ndarray, group_start: np.ndarray) -> tuple[n
     return speed, accel
 
 
+class SumoRun:
+    """One in-process SUMO run of a scenario through libsumo.
+
+    :meth:`steps` advances SUMO one 0.1 s step at a time and yields the step and the subscribed
+    variables of every vehicle on the network; between two yields the caller may act on the
+    simulation (the closed loop places its vehicles). It runs to the demand horizon and then
+    until the network is empty (at most :data:`DRAIN_CAP_S` more), and keeps the vehicles'
+    movements and the signal timeline.
+    """
+
+    def __init__(self, scenario: Scenario, imap: IntersectionMap, variables: Sequence[int],
+                 progress: bool = True, extra_options: Sequence[str] = (),
+                 label: str = "SUMO") -> None:
+        self.scenario, self.imap, self.variables = scenario, imap, tuple(variables)
+        self.command = [*scenario.sumo_command(), *extra_options]
+        self.progress, self.label = progress, label
+        self.vehicle_index: dict[str, int] = {}
+        self.movements: list[tuple[str, str]] = []
+        self.still_running: list[str] = []
+        self.step = 0
+        self._timeline_steps: list[int] = []
+        self._timeline_states: list[str] = []
+        self.bar: tqdm | None = None
+
+    @property
+    def timeline(self) -> list[list]:
+        return compress_timeline(np.array(self._timeline_steps), self._timeline_states)
+
+    def steps(self) -> Iterator[tuple[int, dict[str, dict]]]:
+        horizon = int(round(self.scenario.duration / STEP_LENGTH))
+        cap = int(round((self.scenario.duration + DRAIN_CAP_S) / STEP_LENGTH))
+        libsumo.start(self.command)
+        self.bar = tqdm(total=horizon, unit="step", disable=not self.progress, mininterval=1.0,
+                        desc=f"{self.label} seed {self.scenario.seed}")
+        try:
+            if libsumo.trafficlight.getProgram(TLS_ID) != self.scenario.plan.program_id:
+                raise RuntimeError(f"SUMO did not activate plan {self.scenario.plan.program_id!r}")
+            while self.step < horizon or (libsumo.simulation.getMinExpectedNumber() > 0
+                                          and self.step < cap):
+                libsumo.simulationStep()
+                self.step = int(round(libsumo.simulation.getTime() / STEP_LENGTH))
+                for vid in libsumo.simulation.getDepartedIDList():
+                    libsumo.vehicle.subscribe(vid, self.variables)
+                    self.vehicle_index[vid] = len(self.movements)
+                    self.movements.append(self.imap.movement_of_route(
+                        libsumo.vehicle.getRoute(vid)))
+                state = libsumo.trafficlight.getRedYellowGreenState(TLS_ID)
+                if not self._timeline_states or self._timeline_states[-1] != state:
+                    self._timeline_steps.append(self.step)
+                    self._timeline_states.append(state)
+                yield self.step, libsumo.vehicle.getAllSubscriptionResults()
+                if self.step <= horizon:
+                    self.bar.update(1)
+            self.still_running = list(libsumo.vehicle.getIDList())
+        finally:
+            self.bar.close()
+            libsumo.close()
+
+    def metadata(self, kind: str, driver: str, frame: pd.DataFrame, **extra) -> dict:
+        """The sidecar of the run's Recording."""
+        ids = list(self.vehicle_index)
+        recorded = set(frame["vehicle_id"].unique())
+        vehicles = extra.pop("vehicles", {})
+        return {
+            "kind": kind,
+            "scenario": self.scenario.to_json(),
+            "driver": driver,
+            "code_version": code_version(),
+            "created_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+            "end_time_s": round(self.step * STEP_LENGTH, 6),
+            "signal_timeline": self.timeline,
+            **extra,
+            "vehicles": {
+                "inserted": len(ids),
+                "recorded": len(recorded),
+                "never_in_study_area": sorted(set(ids) - recorded),
+                "still_in_network_at_end": sorted(self.still_running),
+                **vehicles,
+            },
+        }
+
+
 def record_ground_truth(scenario: Scenario, imap: IntersectionMap | None = None,
                         progress: bool = True, diagnostics: bool = False,
                         extra_options: Sequence[str] = ()) -> tuple[pd.DataFrame, dict]:
@@ -65,70 +147,30 @@ def record_ground_truth(scenario: Scenario, imap: IntersectionMap | None = None,
     """
     imap = imap or IntersectionMap()
     variables = _TRACKED + (_DIAGNOSTIC if diagnostics else ())
-    command = [*scenario.sumo_command(), *extra_options]
-    libsumo.start(command)
-    vehicle_index: dict[str, int] = {}
-    movements: list[tuple[str, str]] = []
+    run = SumoRun(scenario, imap, variables, progress, extra_options)
     rows: list[tuple] = []
-    timeline_steps: list[int] = []
-    timeline_states: list[str] = []
-    horizon_steps = int(round(scenario.duration / STEP_LENGTH))
-    cap_steps = int(round((scenario.duration + DRAIN_CAP_S) / STEP_LENGTH))
-    bar = tqdm(total=horizon_steps, unit="step", disable=not progress, mininterval=1.0,
-               desc=f"SUMO seed {scenario.seed}")
-    try:
-        if libsumo.trafficlight.getProgram(TLS_ID) != scenario.plan.program_id:
-            raise RuntimeError(f"SUMO did not activate plan {scenario.plan.program_id!r}")
-        step = 0
-        while step < horizon_steps or (libsumo.simulation.getMinExpectedNumber() > 0
-                                       and step < cap_steps):
-            libsumo.simulationStep()
-            step = int(round(libsumo.simulation.getTime() / STEP_LENGTH))
-            for vid in libsumo.simulation.getDepartedIDList():
-                libsumo.vehicle.subscribe(vid, variables)
-                vehicle_index[vid] = len(movements)
-                movements.append(imap.movement_of_route(libsumo.vehicle.getRoute(vid)))
-            state = libsumo.trafficlight.getRedYellowGreenState(TLS_ID)
-            if not timeline_states or timeline_states[-1] != state:
-                timeline_steps.append(step)
-                timeline_states.append(state)
-            for vid, values in libsumo.vehicle.getAllSubscriptionResults().items():
-                rows.append((vehicle_index[vid], step, *values[_TRACKED[0]],
-                             *(values[v] for v in variables[1:])))
-            if step <= horizon_steps:
-                bar.update(1)
-        still_running = list(libsumo.vehicle.getIDList())
-    finally:
-        bar.close()
-        libsumo.close()
-
-    timeline = compress_timeline(np.array(timeline_steps), timeline_states)
-    frame = _to_recording(rows, list(vehicle_index), movements, imap, timeline, diagnostics)
-    ids = list(vehicle_index)
-    recorded = set(frame["vehicle_id"].unique())
-    metadata = {
-        "kind": "ground_truth",
-        "scenario": scenario.to_json(),
-        "driver": "sumo",
-        "checkpoint_sha256": None,
-        "code_version": code_version(),
-        "created_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-        "end_time_s": round(step * STEP_LENGTH, 6),
-        "signal_timeline": timeline,
-        "vehicles": {
-            "inserted": len(ids),
-            "recorded": len(recorded),
-            "never_in_study_area": sorted(set(ids) - recorded),
-            "still_in_network_at_end": sorted(still_running),
-        },
-    }
-    return frame, metadata
+    for step, results in run.steps():
+        index = run.vehicle_index
+        for vid, values in results.items():
+            rows.append((index[vid], step, *values[_TRACKED[0]], values[_TRACKED[1]], 0,
+                         *(values[v] for v in variables[2:])))
+    frame = to_recording(rows, list(run.vehicle_index), run.movements, imap, run.timeline,
+                         ("sumo",), diagnostics)
+    return frame, run.metadata("ground_truth", "sumo", frame, checkpoint_sha256=None)
 
 
-def _to_recording(rows: list[tuple], ids: list[str], movements: list[tuple[str, str]],
-                  imap: IntersectionMap, timeline: list[list], diagnostics: bool) -> pd.DataFrame:
-    names = ["vidx", "step", "x", "y", "angle"] + (
-        ["sumo_speed", "sumo_accel", "sumo_lane_id", "sumo_lateral"] if diagnostics else [])
+def to_recording(rows: list[tuple], ids: list[str], movements: list[tuple[str, str]],
+                 imap: IntersectionMap, timeline: list[list], controllers: Sequence[str],
+                 diagnostics: bool = False) -> pd.DataFrame:
+    """The Recording table of a SUMO run from its raw per-step rows.
+
+    A raw row is ``(vehicle index, step, x, y, SUMO angle in degrees, controller index, *SUMO
+    diagnostics)`` for every vehicle on the network at every step; ``controllers`` names the
+    controller indices. Kinematics come from the positions over the whole trajectory; rows are
+    kept from the vehicle's entry into the study area until it leaves.
+    """
+    names = ["vidx", "step", "x", "y", "angle", "ctrl"] + (
+        list(DIAGNOSTIC_COLUMNS) if diagnostics else [])
     raw = pd.DataFrame.from_records(rows, columns=names)
     raw = raw.sort_values(["vidx", "step"], kind="stable").reset_index(drop=True)
     vidx = raw["vidx"].to_numpy()
@@ -151,7 +193,7 @@ def _to_recording(rows: list[tuple], ids: list[str], movements: list[tuple[str, 
         "vehicle_id": np.array(ids, dtype=object)[vidx],
         "x": x, "y": y, "heading": heading, "speed": speed, "accel": accel,
         "approach": approach[vidx], "maneuver": maneuver[vidx],
-        "controller": "sumo",
+        "controller": np.asarray(controllers, dtype=object)[raw["ctrl"].to_numpy()],
         **{c: raw[c].to_numpy() for c in DIAGNOSTIC_COLUMNS if diagnostics},
     })[keep].reset_index(drop=True)
     frame = annotate(frame, imap, timeline)
