@@ -1,4 +1,4 @@
-"""Command line: ``inttrajsim generate | evaluate | ssm-check``.
+"""Command line: ``inttrajsim generate | simulate | evaluate | ssm-check``.
 
 Bad input ends with one line on stderr naming the problem and the fix, and exit code 2.
 """
@@ -13,18 +13,41 @@ from .errors import InputError
 from .scales import DEFAULT_SEED, SCALES, eval_seed, get_scale
 
 
-def _generate(args: argparse.Namespace) -> int:
-    from .groundtruth import record_ground_truth
-    from .intersection_map import IntersectionMap
-    from .recording import read_metadata, write_recording
-    from .scenario import Scenario, load_plan
+def _kept(folder: Path, expected: dict, force: bool) -> bool:
+    """True if ``folder`` already holds the recording ``expected`` describes (then it is kept);
+    an :class:`InputError` if it holds another one and ``force`` is not set."""
+    from .recording import read_metadata
 
-    scale = get_scale(args.scale)
+    if force or not (folder / "recording.json").exists():
+        return False
+    meta = read_metadata(folder)
+    if all(meta.get(key) == value for key, value in expected.items()):
+        print(f"{folder}: recording of this scenario already present, kept (--force "
+              f"regenerates it)")
+        return True
+    old = meta.get("scenario", {})
+    raise InputError(
+        f"{folder} already holds a recording of another run (driver {meta.get('driver')}, seed "
+        f"{old.get('seed')}, {old.get('duration_s')} s, plan {old.get('plan', {}).get('name')}):"
+        f" pass --force to overwrite it or choose another --out")
+
+
+def _scenario_args(args: argparse.Namespace) -> None:
     if args.duration is not None and not args.duration > 0:
         raise InputError(f"--duration {args.duration} is not positive: pass a number of "
                          f"simulated seconds > 0")
     if args.seed < 0:
         raise InputError(f"--seed {args.seed} is negative: pass a seed >= 0")
+
+
+def _generate(args: argparse.Namespace) -> int:
+    from .groundtruth import record_ground_truth
+    from .intersection_map import IntersectionMap
+    from .recording import write_recording
+    from .scenario import Scenario, load_plan
+
+    scale = get_scale(args.scale)
+    _scenario_args(args)
     imap = IntersectionMap()
     plan = load_plan(args.plan, n_links=imap.n_links)
     out = Path(args.out)
@@ -34,27 +57,42 @@ def _generate(args: argparse.Namespace) -> int:
         jobs = [(out / "train", Scenario(plan, args.seed, scale.train_duration)),
                 (out / "eval", Scenario(plan, eval_seed(args.seed), scale.eval_duration))]
 
-    todo = []
-    for folder, scenario in jobs:  # check every target before the first long run
-        if (folder / "recording.json").exists() and not args.force:
-            meta = read_metadata(folder)
-            if meta.get("scenario") == scenario.to_json():
-                print(f"{folder}: recording of this scenario already present, kept "
-                      f"(--force regenerates it)")
-                continue
-            old = meta.get("scenario", {})
-            raise InputError(
-                f"{folder} already holds a recording of another scenario (seed "
-                f"{old.get('seed')}, {old.get('duration_s')} s, plan "
-                f"{old.get('plan', {}).get('name')}): pass --force to overwrite it or choose "
-                f"another --out")
-        todo.append((folder, scenario))
+    todo = [(folder, scenario) for folder, scenario in jobs  # check all before the first run
+            if not _kept(folder, {"scenario": scenario.to_json(), "driver": "sumo"}, args.force)]
     for folder, scenario in todo:
         frame, meta = record_ground_truth(scenario, imap, progress=not args.quiet)
         path = write_recording(frame, {**meta, "scale": scale.name}, folder)
         v = meta["vehicles"]
         print(f"{path}: {len(frame)} rows, {v['recorded']} of {v['inserted']} vehicles, "
               f"seed {scenario.seed}, {scenario.duration:g} s, plan {scenario.plan.name}")
+    return 0
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from .closed_loop import make_driver, simulate
+    from .intersection_map import IntersectionMap
+    from .recording import write_recording
+    from .scenario import Scenario, load_plan
+
+    scale = get_scale(args.scale)
+    _scenario_args(args)
+    driver = make_driver(args.driver, args.checkpoint, sample=args.sample, seed=args.seed)
+    imap = IntersectionMap()
+    plan = load_plan(args.plan, n_links=imap.n_links)
+    scenario = Scenario(plan, eval_seed(args.seed),
+                        args.duration if args.duration is not None else scale.eval_duration)
+    out = Path(args.out)
+    expected = {"scenario": scenario.to_json(), "driver": driver.name,
+                "checkpoint_sha256": getattr(driver, "checkpoint_sha256", None)}
+    if _kept(out, expected, args.force):
+        return 0
+    frame, meta = simulate(scenario, driver, imap, progress=not args.quiet)
+    path = write_recording(frame, {**meta, "scale": scale.name}, out)
+    v = meta["vehicles"]
+    removed = ", ".join(f"{k} {len(ids)}" for k, ids in v["removed"].items()) or "none"
+    print(f"{path}: {len(frame)} rows, driver {driver.name}, {v['inserted']} vehicles inserted, "
+          f"{v['driven_by_driver']} driven by the driver, {len(v['completed'])} completed, "
+          f"removed: {removed}")
     return 0
 
 
@@ -104,6 +142,27 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--force", action="store_true", help="overwrite existing recordings")
     gen.add_argument("--quiet", action="store_true", help="no progress bar")
     gen.set_defaults(func=_generate)
+
+    sim = sub.add_parser(
+        "simulate", help="simulation-in-the-loop: a driver drives the vehicles inside SUMO",
+        description="SUMO inserts the evaluation demand (seed + 1000) and runs the plan; each "
+                    "vehicle is driven by SUMO for its first 20 steps in the study area, then "
+                    "by the driver. Writes DIR/recording.parquet and DIR/recording.json.")
+    sim.add_argument("--driver", required=True,
+                     help="sumo, constant-velocity, inttrajsim or earlier")
+    sim.add_argument("--checkpoint", help="model checkpoint (drivers inttrajsim and earlier)")
+    sim.add_argument("--sample", action="store_true",
+                     help="sample the next position instead of the most likely mode's mean")
+    sim.add_argument("--scale", default="paper", help=f"one of {', '.join(SCALES)} "
+                     "(default paper: the 4000 s evaluation demand)")
+    sim.add_argument("--seed", type=int, default=DEFAULT_SEED,
+                     help="seed of the scale (the evaluation demand uses seed + 1000)")
+    sim.add_argument("--duration", type=float, help="seconds of demand instead of the scale's")
+    sim.add_argument("--plan", default="paper", help="signal plan name or file")
+    sim.add_argument("--out", required=True, help="output folder")
+    sim.add_argument("--force", action="store_true", help="overwrite an existing recording")
+    sim.add_argument("--quiet", action="store_true", help="no progress bar")
+    sim.set_defaults(func=_simulate)
 
     ev = sub.add_parser(
         "evaluate", help="traffic-engineering metrics of a recording, per trajectory cluster",

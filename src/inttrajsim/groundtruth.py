@@ -79,6 +79,11 @@ class SumoRun:
         self.bar: tqdm | None = None
 
     @property
+    def signal_state(self) -> str:
+        """The signal state of the current step."""
+        return self._timeline_states[-1]
+
+    @property
     def timeline(self) -> list[list]:
         return compress_timeline(np.array(self._timeline_steps), self._timeline_states)
 

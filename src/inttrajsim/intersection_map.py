@@ -301,13 +301,14 @@ class IntersectionMap:
 
     def movement_code(self, approach: np.ndarray, maneuver: np.ndarray) -> np.ndarray:
         """Index into :attr:`movement_keys` of each (approach, maneuver); -1 where unknown."""
-        table = {key: code for code, key in enumerate(self.movement_keys)}
-        return np.array([table.get((a, m), -1) for a, m in zip(approach, maneuver)],
-                        dtype=np.int64)
+        keys = pd.Index([f"{a} {m}" for a, m in self.movement_keys])
+        rows = pd.Series(approach, dtype=object) + " " + pd.Series(maneuver, dtype=object)
+        return keys.get_indexer(rows.to_numpy()).astype(np.int64)
 
     def lane_index_of(self, lane_ids: np.ndarray) -> np.ndarray:
         """Index into :attr:`lane_ids` of each lane id; -1 for "" (off-lane) or unknown ids."""
-        return np.asarray(pd.Categorical(lane_ids, categories=self.lane_ids).codes, dtype=np.int64)
+        return pd.Index(self.lane_ids).get_indexer(np.asarray(lane_ids, dtype=object)).astype(
+            np.int64)
 
     def in_study_area(self, xy: np.ndarray) -> np.ndarray:
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)

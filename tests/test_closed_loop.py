@@ -1,0 +1,109 @@
+"""Simulation-in-the-loop with real SUMO: accounting, fidelity to the driver, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from inttrajsim.closed_loop import (WARMUP_STEPS, ConstantVelocityDriver, SumoDriver,
+                                    make_driver, simulate)
+from inttrajsim.errors import InputError
+from inttrajsim.evaluation import evaluate
+from inttrajsim.scenario import Scenario
+
+DURATION = 240.0
+
+
+class LoggingDriver(ConstantVelocityDriver):
+    """Constant velocity that remembers what it returned, and breaks one vehicle on purpose."""
+
+    name = "logging-cv"
+
+    def __init__(self, poison: int | None = None) -> None:
+        self.returned: dict[tuple[str, int], np.ndarray] = {}
+        self.poison = poison  # the n-th vehicle it drives gets a NaN prediction
+        self.seen: list[str] = []
+
+    def predict(self, scene):
+        out = super().predict(scene)
+        ids = [v for v, c in zip(scene.vehicle_ids, scene.controlled) if c]
+        for k, vid in enumerate(ids):
+            if vid not in self.seen:
+                self.seen.append(vid)
+            if self.poison is not None and self.seen[self.poison:self.poison + 1] == [vid]:
+                out[k] = np.nan
+            self.returned[(vid, scene.step + 1)] = out[k].copy()
+        assert scene.history.shape == (len(scene.vehicle_ids), self.history_steps, 2)
+        assert np.isfinite(scene.history[scene.controlled]).all()  # full history when driven
+        return out
+
+
+@pytest.fixture(scope="module")
+def scenario(paper_plan):
+    return Scenario(paper_plan, 11, DURATION)
+
+
+@pytest.fixture(scope="module")
+def cv_run(scenario, imap):
+    return simulate(scenario, ConstantVelocityDriver(), imap, progress=False)
+
+
+def accounted(meta) -> int:
+    v = meta["vehicles"]
+    return (len(v["completed"]) + len(v["completed_by_sumo"])
+            + sum(len(ids) for ids in v["removed"].values()) + len(v["never_in_study_area"])
+            + len(v["still_in_network_at_end"]))
+
+
+def test_sumo_driver_through_the_loop_is_the_ground_truth(scenario, imap):
+    from inttrajsim.groundtruth import record_ground_truth
+
+    truth, truth_meta = record_ground_truth(scenario, imap, progress=False)
+    loop, loop_meta = simulate(scenario, SumoDriver(), imap, progress=False)
+    pd.testing.assert_frame_equal(truth, loop)
+    pd.testing.assert_frame_equal(evaluate(truth, truth_meta, imap).table,
+                                  evaluate(loop, loop_meta, imap).table)
+    assert loop_meta["vehicles"]["driven_by_driver"] == 0
+    assert accounted(loop_meta) == loop_meta["vehicles"]["inserted"]
+
+
+def test_every_inserted_vehicle_is_accounted_for(cv_run):
+    frame, meta = cv_run
+    v = meta["vehicles"]
+    assert v["inserted"] > 30 and v["driven_by_driver"] > 0
+    assert accounted(meta) == v["inserted"]
+    all_ids = (v["completed"] + v["completed_by_sumo"] + v["never_in_study_area"]
+               + v["still_in_network_at_end"] + [i for ids in v["removed"].values() for i in ids])
+    assert len(all_ids) == len(set(all_ids))  # each vehicle has exactly one outcome
+    assert set(frame["controller"]) == {"sumo", "constant-velocity"}
+    assert meta["driver"] == "constant-velocity" and meta["kind"] == "rollout"
+
+
+def test_warmup_then_driver_and_same_seed_same_table(cv_run, scenario, imap):
+    frame, meta = cv_run
+    first_rows = frame.sort_values("step").groupby("vehicle_id").head(WARMUP_STEPS)
+    assert set(first_rows["controller"]) == {"sumo"}
+    again, again_meta = simulate(scenario, ConstantVelocityDriver(), imap, progress=False)
+    pd.testing.assert_frame_equal(frame, again)
+    pd.testing.assert_frame_equal(evaluate(frame, meta, imap).table,
+                                  evaluate(again, again_meta, imap).table)
+
+
+def test_recording_holds_exactly_what_the_driver_returned(scenario, imap):
+    driver = LoggingDriver(poison=3)
+    frame, meta = simulate(scenario, driver, imap, progress=False)
+    driven = frame[frame["controller"] == driver.name]
+    assert len(driven) > 100
+    for row in driven.itertuples():
+        np.testing.assert_array_equal([row.x, row.y], driver.returned[(row.vehicle_id, row.step)])
+    poisoned = driver.seen[3]
+    assert meta["vehicles"]["removed"]["invalid_prediction"] == [poisoned]
+    assert accounted(meta) == meta["vehicles"]["inserted"]
+
+
+def test_driver_names_and_checkpoints_are_checked_before_sumo_starts():
+    with pytest.raises(InputError, match="unknown driver 'magic'"):
+        make_driver("magic")
+    with pytest.raises(InputError, match="takes no --checkpoint"):
+        make_driver("constant-velocity", "model.pt")
