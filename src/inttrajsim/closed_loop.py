@@ -17,6 +17,7 @@ sidecar.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -172,7 +173,12 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
         own_heading.pop(vid)
         history.drop(vid)
 
+    timing = {"sumo": 0.0, "driver": 0.0, "bookkeeping": 0.0}
+    clock = time.perf_counter()
     for step, results in run.steps():
+        now = time.perf_counter()
+        timing["sumo"] += now - clock
+        clock = now
         index = run.vehicle_index
         ids = list(results)
         xy = np.empty((len(ids), 2))
@@ -217,6 +223,9 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
             scene_ids = [v for v in scene_ids if v not in outcome]
             controlled_ids = [v for v in scene_ids if v in own]
         if not (driver_moves and controlled_ids):
+            now = time.perf_counter()
+            timing["bookkeeping"] += now - clock
+            clock = now
             continue
         movement = [run.movements[index[v]] for v in scene_ids]
         scene = Scene(step=step, signal_state=run.signal_state,
@@ -225,7 +234,11 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
                       maneuver=np.array([m[1] for m in movement], dtype=object),
                       history=history.window(scene_ids, step), heading=heading[scene_rows],
                       controlled=np.array([v in own for v in scene_ids]))
+        now = time.perf_counter()
+        timing["bookkeeping"] += now - clock
         nxt = np.asarray(driver.predict(scene), dtype=np.float64).reshape(-1, 2)
+        clock = time.perf_counter()
+        timing["driver"] += clock - now
         for vid, p in zip(controlled_ids, nxt):
             if not np.isfinite(p).all():
                 remove(vid, "invalid_prediction")
@@ -242,6 +255,9 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
         if run.bar is not None and step % 100 == 0:
             run.bar.set_postfix(active=len(own), exited=sum(
                 r == "completed" for r in outcome.values()), refresh=False)
+        now = time.perf_counter()
+        timing["bookkeeping"] += now - clock
+        clock = now
 
     frame = to_recording(rows, list(run.vehicle_index), run.movements, imap, run.timeline,
                          controllers)
@@ -257,6 +273,7 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
     meta = run.metadata("rollout" if driver_moves else "ground_truth", driver.name, frame,
                         checkpoint_sha256=getattr(driver, "checkpoint_sha256", None),
                         loop={"warmup_steps": WARMUP_STEPS, "lifetime_cap_s": LIFETIME_CAP_S,
-                              "off_map_distance_m": OFF_MAP_DISTANCE_M},
+                              "off_map_distance_m": OFF_MAP_DISTANCE_M,
+                              "timing_s": {k: round(v, 3) for k, v in timing.items()}},
                         vehicles=accounting)
     return frame, meta
