@@ -10,89 +10,22 @@ import sys
 from pathlib import Path
 
 from .errors import InputError
-from .scales import DEFAULT_SEED, SCALES, eval_seed, get_scale
-
-
-def _kept(folder: Path, expected: dict, force: bool) -> bool:
-    """True if ``folder`` already holds the recording ``expected`` describes (then it is kept);
-    an :class:`InputError` if it holds another one and ``force`` is not set."""
-    from .recording import read_metadata
-
-    if force or not (folder / "recording.json").exists():
-        return False
-    meta = read_metadata(folder)
-    if all(meta.get(key) == value for key, value in expected.items()):
-        print(f"{folder}: recording of this scenario already present, kept (--force "
-              f"regenerates it)")
-        return True
-    old = meta.get("scenario", {})
-    raise InputError(
-        f"{folder} already holds a recording of another run (driver {meta.get('driver')}, seed "
-        f"{old.get('seed')}, {old.get('duration_s')} s, plan {old.get('plan', {}).get('name')}):"
-        f" pass --force to overwrite it or choose another --out")
-
-
-def _scenario_args(args: argparse.Namespace) -> None:
-    if args.duration is not None and not args.duration > 0:
-        raise InputError(f"--duration {args.duration} is not positive: pass a number of "
-                         f"simulated seconds > 0")
-    if args.seed < 0:
-        raise InputError(f"--seed {args.seed} is negative: pass a seed >= 0")
+from .scales import DEFAULT_SEED, SCALES
 
 
 def _generate(args: argparse.Namespace) -> int:
-    from .groundtruth import record_ground_truth
-    from .intersection_map import IntersectionMap
-    from .recording import write_recording
-    from .scenario import Scenario, load_plan
+    from .pipeline import generate_recordings
 
-    scale = get_scale(args.scale)
-    _scenario_args(args)
-    imap = IntersectionMap()
-    plan = load_plan(args.plan, n_links=imap.n_links)
-    out = Path(args.out)
-    if args.duration is not None:
-        jobs = [(out, Scenario(plan, args.seed, args.duration))]
-    else:
-        jobs = [(out / "train", Scenario(plan, args.seed, scale.train_duration)),
-                (out / "eval", Scenario(plan, eval_seed(args.seed), scale.eval_duration))]
-
-    todo = [(folder, scenario) for folder, scenario in jobs  # check all before the first run
-            if not _kept(folder, {"scenario": scenario.to_json(), "driver": "sumo"}, args.force)]
-    for folder, scenario in todo:
-        frame, meta = record_ground_truth(scenario, imap, progress=not args.quiet)
-        path = write_recording(frame, {**meta, "scale": scale.name}, folder)
-        v = meta["vehicles"]
-        print(f"{path}: {len(frame)} rows, {v['recorded']} of {v['inserted']} vehicles, "
-              f"seed {scenario.seed}, {scenario.duration:g} s, plan {scenario.plan.name}")
+    generate_recordings(args.out, args.scale, args.seed, args.duration, args.plan,
+                        force=args.force, progress=not args.quiet)
     return 0
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from .closed_loop import make_driver, simulate
-    from .intersection_map import IntersectionMap
-    from .recording import write_recording
-    from .scenario import Scenario, load_plan
+    from .pipeline import run_rollout
 
-    scale = get_scale(args.scale)
-    _scenario_args(args)
-    driver = make_driver(args.driver, args.checkpoint, sample=args.sample, seed=args.seed)
-    imap = IntersectionMap()
-    plan = load_plan(args.plan, n_links=imap.n_links)
-    scenario = Scenario(plan, eval_seed(args.seed),
-                        args.duration if args.duration is not None else scale.eval_duration)
-    out = Path(args.out)
-    expected = {"scenario": scenario.to_json(), "driver": driver.name,
-                "checkpoint_sha256": getattr(driver, "checkpoint_sha256", None)}
-    if _kept(out, expected, args.force):
-        return 0
-    frame, meta = simulate(scenario, driver, imap, progress=not args.quiet)
-    path = write_recording(frame, {**meta, "scale": scale.name}, out)
-    v = meta["vehicles"]
-    removed = ", ".join(f"{k} {len(ids)}" for k, ids in v["removed"].items()) or "none"
-    print(f"{path}: {len(frame)} rows, driver {driver.name}, {v['inserted']} vehicles inserted, "
-          f"{v['driven_by_driver']} driven by the driver, {len(v['completed'])} completed, "
-          f"removed: {removed}")
+    run_rollout(args.out, args.driver, args.checkpoint, args.scale, args.seed, args.duration,
+                args.plan, args.sample, args.force, progress=not args.quiet)
     return 0
 
 

@@ -94,3 +94,66 @@ def side_by_side_markdown(ours: pd.DataFrame, paper: pd.DataFrame, caption: str 
             cells.append(" / ".join("-" if pd.isna(v) else str(int(v)) for v in pair))
         lines.append(f"| {row['Trajectory Cluster']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+#: The paper's claims (section VI.C): the new model has fewer of these than the earlier model ...
+CLAIMED_IMPROVEMENTS = ("Mid-Intersection Stoppage", "Unsafe Deceleration", "Reversing",
+                        "TTC Events")
+#: ... and is comparable to the ground truth on these.
+CLAIMED_COMPARABLE = ("Mid-Intersection Stoppage", "Pre-Stopbar Stoppage", "Unsafe Deceleration",
+                      "Reversing")
+#: "Comparable": the Total-row shares differ by at most this many percentage points.
+COMPARABLE_POINTS = 2.0
+
+
+def _total(table: pd.DataFrame) -> pd.Series:
+    return table.set_index("Trajectory Cluster").loc["Total"]
+
+
+def _share(total: pd.Series, column: str) -> float:
+    return 100.0 * float(total[column]) / float(total["Total Count"])
+
+
+def paper_claims(new: pd.DataFrame, earlier: pd.DataFrame, truth: pd.DataFrame) -> pd.DataFrame:
+    """Each of the paper's claims, checked on the paper's tables and on ours.
+
+    Improvements compare Total-row shares (TTC: event counts); "comparable" means within
+    :data:`COMPARABLE_POINTS` percentage points of the ground truth.
+    """
+    ours = {"new": _total(new), "earlier": _total(earlier), "truth": _total(truth)}
+    paper = {k: _total(paper_table(d)) for k, d in
+             (("new", "inttrajsim"), ("earlier", "earlier"), ("truth", "sumo"))}
+
+    def value(totals, who, column):
+        return float(totals[who][column]) if column == "TTC Events" else _share(totals[who], column)
+
+    records = []
+    for column in CLAIMED_IMPROVEMENTS:
+        row = {"claim": f"IntTrajSim has fewer {column} than the earlier model", "metric": column}
+        for side, totals in (("paper", paper), ("ours", ours)):
+            a, b = value(totals, "new", column), value(totals, "earlier", column)
+            row.update({f"{side}_inttrajsim": a, f"{side}_earlier": b, f"holds_{side}": a < b})
+        records.append(row)
+    for column in CLAIMED_COMPARABLE:
+        row = {"claim": f"IntTrajSim is comparable to SUMO on {column}", "metric": column}
+        for side, totals in (("paper", paper), ("ours", ours)):
+            a, b = value(totals, "new", column), value(totals, "truth", column)
+            row.update({f"{side}_inttrajsim": a, f"{side}_sumo": b,
+                        f"holds_{side}": abs(a - b) <= COMPARABLE_POINTS})
+        records.append(row)
+    return pd.DataFrame.from_records(records)
+
+
+def claims_in_words(claims: pd.DataFrame) -> str:
+    """The claims table as sentences, numbers included (shares in %, TTC as event counts)."""
+    lines = []
+    for row in claims.itertuples():
+        unit = "" if row.metric == "TTC Events" else "%"
+        other = "earlier" if "earlier" in row.claim else "sumo"
+        ours = f"{getattr(row, 'ours_inttrajsim'):.1f}{unit} vs {getattr(row, f'ours_{other}'):.1f}{unit}"
+        paper = (f"{getattr(row, 'paper_inttrajsim'):.1f}{unit} vs "
+                 f"{getattr(row, f'paper_{other}'):.1f}{unit}")
+        verdict = "holds" if row.holds_ours else "does not hold"
+        lines.append(f"- {row.claim}: {verdict} for us ({ours}); the paper: {paper}"
+                     f" ({'holds' if row.holds_paper else 'does not hold'}).")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,65 @@
+"""Support for the papermill notebooks: parameter checks and the `reproduce` runner.
+
+The notebooks in ``notebooks/`` are thin: they call the package and show its tables and
+figures. ``reproduce`` executes them in order with papermill and keeps the executed copies in
+``results/<scale>/notebooks/``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from .errors import InputError
+from .scales import Scale, get_scale
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+NOTEBOOKS = ("01_data", "02_train", "03_closed_loop", "04_paper")
+MODELS = ("inttrajsim", "earlier")
+DRIVERS = ("sumo", "constant-velocity", *MODELS)
+
+
+def check_parameters(scale: str, seed: int = 0, model: str | None = None,
+                     driver: str | None = None, checkpoint: str | None = None) -> Scale:
+    """Validate a notebook's parameters in its first cell, with the fix in the message."""
+    sizes = get_scale(scale)
+    if not isinstance(seed, int) or seed < 0:
+        raise InputError(f"parameter seed={seed!r} must be an integer >= 0")
+    if model is not None and model not in MODELS:
+        raise InputError(f"parameter model={model!r} is unknown: use one of {', '.join(MODELS)}")
+    if driver is not None and driver not in DRIVERS:
+        raise InputError(f"parameter driver={driver!r} is unknown: use one of "
+                         f"{', '.join(DRIVERS)}")
+    if driver in MODELS:
+        if not checkpoint:
+            raise InputError(f"driver {driver} needs parameter checkpoint: the path of a "
+                             f"checkpoint written by `inttrajsim train --model {driver}`")
+        if not Path(checkpoint).is_file():
+            raise InputError(f"checkpoint {checkpoint} does not exist: train one with "
+                             f"`inttrajsim train --model {driver}` or fix the path")
+    return sizes
+
+
+def _notebook_dir() -> Path:
+    folder = REPO_ROOT / "notebooks"
+    if not (folder / "01_data.ipynb").exists():
+        raise InputError(f"notebooks not found in {folder}: run `inttrajsim reproduce` from a "
+                         f"checkout of the repository (pip install -e .)")
+    return folder
+
+
+def run_notebook(name: str, parameters: dict, scale: str, label: str | None = None) -> Path:
+    """Execute ``notebooks/<name>.ipynb`` with papermill into ``results/<scale>/notebooks/``."""
+    import papermill
+
+    out_dir = REPO_ROOT / "results" / scale / "notebooks"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    output = out_dir / f"{label or name}.ipynb"
+    start = time.perf_counter()
+    print(f"[reproduce] {label or name} ...", flush=True)
+    papermill.execute_notebook(str(_notebook_dir() / f"{name}.ipynb"), str(output),
+                               parameters=parameters, cwd=str(REPO_ROOT), progress_bar=False,
+                               kernel_name="python3")
+    print(f"[reproduce] {label or name} done in {time.perf_counter() - start:.0f} s -> {output}",
+          flush=True)
+    return output
