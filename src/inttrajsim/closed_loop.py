@@ -100,17 +100,29 @@ class ConstantVelocityDriver:
         return last + (last - scene.history[scene.controlled, -2])
 
 
+MODEL_DRIVERS = ("inttrajsim", "earlier")
+
+
 def make_driver(name: str, checkpoint: str | None = None, sample: bool = False,
-                seed: int = 0) -> Driver:
-    """The driver called ``name``; :class:`InputError` for an unknown name or a checkpoint
-    that a driver does not take."""
+                seed: int = 0, imap: IntersectionMap | None = None) -> Driver:
+    """The driver called ``name``, its checkpoint loaded and checked before SUMO starts;
+    :class:`InputError` for an unknown name, a missing or mismatched checkpoint, or a
+    checkpoint given to a driver that takes none."""
     simple = {"sumo": SumoDriver, "constant-velocity": ConstantVelocityDriver}
     if name in simple:
         if checkpoint:
             raise InputError(f"driver {name} takes no --checkpoint: drop it, or use driver "
                              f"inttrajsim or earlier")
         return simple[name]()
-    raise InputError(f"unknown driver {name!r}: use one of {', '.join(simple)}")
+    if name in MODEL_DRIVERS:
+        if not checkpoint:
+            raise InputError(f"driver {name} needs --checkpoint: the best.pt written by "
+                             f"`inttrajsim train --model {name}`")
+        from .model_driver import ModelDriver
+
+        return ModelDriver(checkpoint, imap or IntersectionMap(), name, sample=sample, seed=seed)
+    raise InputError(f"unknown driver {name!r}: use one of "
+                     f"{', '.join([*simple, *MODEL_DRIVERS])}")
 
 
 class _History:
@@ -222,7 +234,7 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
             scene_rows = [k for k, v in zip(scene_rows, scene_ids) if v not in outcome]
             scene_ids = [v for v in scene_ids if v not in outcome]
             controlled_ids = [v for v in scene_ids if v in own]
-        if not (driver_moves and controlled_ids):
+        if not (driver_moves and scene_ids):  # drivers see every step of their scenes
             now = time.perf_counter()
             timing["bookkeeping"] += now - clock
             clock = now

@@ -48,18 +48,60 @@ def _notebook_dir() -> Path:
     return folder
 
 
-def run_notebook(name: str, parameters: dict, scale: str, label: str | None = None) -> Path:
-    """Execute ``notebooks/<name>.ipynb`` with papermill into ``results/<scale>/notebooks/``."""
+def run_notebook(name: str, parameters: dict, root: Path, scale: str,
+                 label: str | None = None) -> Path:
+    """Execute ``notebooks/<name>.ipynb`` with papermill in ``root``; the executed copy goes to
+    ``root/results/<scale>/notebooks/``."""
     import papermill
 
-    out_dir = REPO_ROOT / "results" / scale / "notebooks"
+    out_dir = root / "results" / scale / "notebooks"
     out_dir.mkdir(parents=True, exist_ok=True)
     output = out_dir / f"{label or name}.ipynb"
     start = time.perf_counter()
     print(f"[reproduce] {label or name} ...", flush=True)
     papermill.execute_notebook(str(_notebook_dir() / f"{name}.ipynb"), str(output),
-                               parameters=parameters, cwd=str(REPO_ROOT), progress_bar=False,
+                               parameters=parameters, cwd=str(root), progress_bar=False,
                                kernel_name="python3")
     print(f"[reproduce] {label or name} done in {time.perf_counter() - start:.0f} s -> {output}",
           flush=True)
     return output
+
+
+def checkpoint_path(root: Path, scale: str, model: str) -> Path:
+    """Where the best checkpoint of ``model`` at ``scale`` lives."""
+    return root / "results" / scale / "checkpoints" / model / "best.pt"
+
+
+def reproduce(scale: str = "paper", seed: int = 42, from_scratch: bool = False,
+              root: str | Path = REPO_ROOT) -> None:
+    """Run the notebooks in order: data, (training,) one closed loop per driver, the paper.
+
+    At paper scale the default evaluates the committed checkpoints; ``from_scratch`` also
+    generates the training recording and trains both models. The ``ci`` scale always runs from
+    scratch. Figures go to ``figures/`` at paper scale, else to ``results/<scale>/figures/``.
+    """
+    check_parameters(scale, seed)
+    root = Path(root)
+    scratch = from_scratch or scale != "paper"
+    figures_dir = "figures" if scale == "paper" else f"results/{scale}/figures"
+    common = {"scale": scale, "seed": seed, "data_dir": "data", "results_dir": "results",
+              "figures_dir": figures_dir}
+    if not scratch:
+        missing = [str(checkpoint_path(root, scale, m)) for m in MODELS
+                   if not checkpoint_path(root, scale, m).is_file()]
+        if missing:
+            raise InputError(f"no committed checkpoint {', '.join(missing)}: run `make reproduce "
+                             f"FROM_SCRATCH=1` to train the models")
+    run_notebook("01_data", {**common, "parts": ["train", "eval"] if scratch else ["eval"]},
+                 root, scale)
+    for model in MODELS if scratch else ():
+        run_notebook("02_train", {**common, "model": model, "checkpoint_dir": str(
+            checkpoint_path(root, scale, model).parent.relative_to(root))}, root, scale,
+            label=f"02_train_{model}")
+    for driver in ("constant-velocity", *MODELS):
+        checkpoint = (str(checkpoint_path(root, scale, driver).relative_to(root))
+                      if driver in MODELS else "")
+        run_notebook("03_closed_loop", {**common, "driver": driver, "checkpoint": checkpoint},
+                     root, scale, label=f"03_closed_loop_{driver}")
+    run_notebook("04_paper", {k: common[k] for k in ("scale", "results_dir", "figures_dir")},
+                 root, scale)

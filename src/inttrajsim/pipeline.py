@@ -89,8 +89,8 @@ def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
 
     sizes = get_scale(scale)
     check_run_arguments(seed, duration)
-    the_driver = make_driver(driver, checkpoint, sample=sample, seed=seed)
     imap = IntersectionMap()
+    the_driver = make_driver(driver, checkpoint, sample=sample, seed=seed, imap=imap)
     scenario = Scenario(load_plan(plan, n_links=imap.n_links), eval_seed(seed),
                         duration if duration is not None else sizes.eval_duration)
     out = Path(out)
