@@ -1,4 +1,4 @@
-"""Command line: ``inttrajsim generate ...``.
+"""Command line: ``inttrajsim generate | train | evaluate-open-loop ...``.
 
 Bad input ends with one line on stderr naming the problem and the fix, and exit code 2.
 """
@@ -58,6 +58,49 @@ def _generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from .train import default_config, resume_config, train
+
+    if args.epochs is not None and args.epochs < 1:
+        raise InputError(f"--epochs {args.epochs} is not positive: pass at least 1")
+    if args.seed < 0:
+        raise InputError(f"--seed {args.seed} is negative: pass a seed >= 0")
+    get_scale(args.scale)
+    data = Path(args.data) if args.data else Path("data") / args.scale / "train"
+    if not (data / "recording.json").exists():
+        raise InputError(f"no training recording in {data}: write one with `inttrajsim "
+                         f"generate --scale {args.scale} --out data/{args.scale}` or pass --data")
+    if args.resume:
+        config = resume_config(args.resume, args.model, args.epochs)
+    else:
+        overrides = {}
+        if args.exemplars_per_epoch is not None:
+            if args.exemplars_per_epoch < 1:
+                raise InputError(f"--exemplars-per-epoch {args.exemplars_per_epoch} is not "
+                                 f"positive")
+            overrides["exemplars_per_epoch"] = args.exemplars_per_epoch
+        config = default_config(args.model, args.scale, seed=args.seed, epochs=args.epochs,
+                                **overrides)
+    last = train(config, data, args.out, device=args.device, resume=args.resume,
+                 progress=not args.quiet)
+    print(f"{args.out}: {config.model.model} trained for {last.get('epoch', 0)} epochs, "
+          f"last validation NLL {last.get('val_nll', float('nan')):.2f}, best checkpoint "
+          f"{Path(args.out) / 'best.pt'}")
+    return 0
+
+
+def _evaluate_open_loop(args: argparse.Namespace) -> int:
+    from .evaluate import evaluate_open_loop
+
+    if not (Path(args.data) / "recording.json").exists():
+        raise InputError(f"no recording in {args.data}: pass a folder written by `inttrajsim "
+                         f"generate` (e.g. data/paper/eval)")
+    path = evaluate_open_loop(args.checkpoint, args.data, args.out, device=args.device,
+                              progress=not args.quiet)
+    print(path.read_text(), end="")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="inttrajsim", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -77,6 +120,37 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--force", action="store_true", help="overwrite existing recordings")
     gen.add_argument("--quiet", action="store_true", help="no progress bar")
     gen.set_defaults(func=_generate)
+
+    tr = sub.add_parser(
+        "train", help="train IntTrajSim or the earlier model on a training recording",
+        description="Train one model; writes OUT/best.pt, OUT/last.pt, OUT/metrics.csv and "
+                    "OUT/config.json. Features are built once per recording and cached.")
+    tr.add_argument("--model", required=True, help="inttrajsim or earlier")
+    tr.add_argument("--scale", default="paper", help=f"one of {', '.join(SCALES)}: sets the "
+                    "epochs, batch size and exemplars per epoch (default paper)")
+    tr.add_argument("--data", help="training recording folder (default data/SCALE/train)")
+    tr.add_argument("--epochs", type=int, help="epochs (default: the scale's; with --resume, "
+                    "the checkpoint's, or more to train longer)")
+    tr.add_argument("--seed", type=int, default=0, help="weights, data order, latent noise")
+    tr.add_argument("--exemplars-per-epoch", type=int, help="random training exemplars per "
+                    "epoch (default: the scale's)")
+    tr.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
+    tr.add_argument("--resume", help="OUT/last.pt of an interrupted run: go on from there "
+                    "with its configuration")
+    tr.add_argument("--out", required=True, help="output folder")
+    tr.add_argument("--quiet", action="store_true", help="no progress bar")
+    tr.set_defaults(func=_train)
+
+    ev = sub.add_parser(
+        "evaluate-open-loop", help="ADE/FDE, minADE_25/minFDE_25 and NLL on a recording",
+        description="Predict every exemplar of the recording with each checkpoint and with "
+                    "constant velocity; writes OUT/open_loop.csv.")
+    ev.add_argument("--checkpoint", required=True, nargs="+", help="checkpoint(s) (best.pt)")
+    ev.add_argument("--data", required=True, help="recording folder (e.g. data/paper/eval)")
+    ev.add_argument("--out", required=True, help="output folder")
+    ev.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
+    ev.add_argument("--quiet", action="store_true", help="no progress bar")
+    ev.set_defaults(func=_evaluate_open_loop)
     return parser
 
 

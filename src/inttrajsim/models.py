@@ -1,0 +1,435 @@
+"""The two CVAE trajectory models (DESIGN.md section 6, paper section IV).
+
+Both share ONE latent, decoder and likelihood (:class:`LatentDecoder`) and differ only in how
+they encode the scene into ``h_enc``:
+
+* :class:`IntTrajSim` (the paper's model): LSTM history encoder, LSTM neighbour encoder (one
+  set of weights for both neighbours), LSTM polyline encoder, MLP signal encoder, each
+  ``hidden`` (128) wide; 4-head attention with query = Linear(h_hist), keys and values =
+  Linear(neighbour, polyline and signal embeddings), masked keys getting exactly zero weight;
+  ``h_enc = h_hist + MultiHead(Q, K, V)``. (The paper's Linear before each head's W_i is folded
+  into one Linear per role: the composition of two linear maps is one.)
+* :class:`EarlierModel`: our reconstruction of the paper's reference [Ranjan2025PAKDD], whose
+  details are not public: a Trajectron++-style CVAE with the same latent and decoder, an LSTM
+  history encoder, the neighbour LSTM embeddings summed (no attention), an "intersection
+  position encoder" (MLP of the absolute position and heading in the intersection frame) and
+  the one-hot signal state, all concatenated; no lane polylines, no stop line.
+
+Latent and decoder: discrete z with ``modes`` (25) values, prior p(z|x) from h_enc, posterior
+q(z|x,y) from [h_enc, h_fut] (h_fut: Bi-LSTM over the future, training only). A GRU (hidden
+128) decodes 20 steps from input [y_{t-1}, z, h_enc], y_{t-1} being its own previous mean (the
+paper's hat-y; the same in training and inference, so no exposure bias); a mixture-density
+head gives a bivariate Gaussian per step, whose mean advances by a predicted displacement.
+Over z this is a 25-component GMM of whole 2 s trajectories with weights p(z|x).
+
+Objective (:meth:`TrajectoryModel.loss`): -(E_q[log p(y|x,z)] - beta KL(q||p)). The
+expectation uses ONE z drawn from q with the straight-through Gumbel-softmax estimator (hard
+one-hot forward, soft gradient into q), not the exact sum over all 25 modes: decoding every mode
+for every exemplar costs 25 times the decoder, far beyond 2 CPU cores. Inference decodes all
+modes (:meth:`mixture`) or just the one needed (:meth:`most_likely`, :meth:`sample`).
+
+Inputs are the :mod:`.features` arrays as torch tensors (:func:`to_batch`), in SI units; the
+models scale them by the fixed constants below.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .features import (FUTURE_STEPS, POSITION_FEATURES, SIGNAL_CLASSES, STEP_FEATURES,
+                       VECTOR_FEATURES, VECTOR_LENGTH, Features)
+from .intersection_map import STUDY_HALF_WIDTH
+
+#: Input scales: metres, m/s and m/s^2 divided by these are of order one for urban traffic.
+POSITION_SCALE = 10.0
+VELOCITY_SCALE = 10.0
+ACCELERATION_SCALE = 5.0
+#: Absolute positions (earlier model) are scaled by the study area's half width.
+INTERSECTION_SCALE = STUDY_HALF_WIDTH
+#: Bounds of each step's log standard deviation (m): 1 cm to 20 m. The floor keeps the
+#: likelihood of SUMO's very regular motion finite; the ceiling exceeds any 2 s error.
+LOG_SIGMA_MIN = math.log(0.01)
+LOG_SIGMA_MAX = math.log(20.0)
+#: |correlation| of each step's Gaussian stays below this, keeping its covariance invertible.
+RHO_LIMIT = 0.95
+#: Temperature of the Gumbel-softmax relaxation behind the straight-through gradient.
+GUMBEL_TEMPERATURE = 1.0
+#: Precisions the encoders may run in (:attr:`ModelConfig.encoder_precision`).
+ENCODER_PRECISIONS = ("bfloat16", "float32")
+
+Batch = dict[str, torch.Tensor]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of one model; DESIGN.md section 6 fixes the defaults."""
+
+    model: str = "inttrajsim"
+    hidden: int = 128
+    heads: int = 4
+    modes: int = 25
+    future_hidden: int = 64  # per direction: h_fut = [forward, backward] is 128 wide
+    horizon: int = FUTURE_STEPS
+    # The LSTM encoders (scene and future) run under bfloat16 autocast by default: on CPUs
+    # with native bfloat16 (AMX, AVX512-BF16; this project's machines) training is ~1.4x
+    # faster, and the recurrences stay numerically harmless. The decoder, whose means
+    # accumulate over 20 steps with centimetre standard deviations, and the likelihood always
+    # run in float32. Part of the architecture so that inference uses what training used.
+    encoder_precision: str = "bfloat16"
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _encoder_autocast(precision: str, device: torch.device) -> torch.autocast:
+    """Autocast context of the encoders (see :attr:`ModelConfig.encoder_precision`)."""
+    if precision not in ENCODER_PRECISIONS:
+        raise ValueError(f"encoder precision {precision!r}: one of {ENCODER_PRECISIONS}")
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bfloat16")
+
+
+def to_batch(features: Features | dict[str, np.ndarray], device: torch.device | str = "cpu",
+             future: np.ndarray | None = None) -> Batch:
+    """Feature arrays (and optionally the training target ``future``) as tensors on ``device``."""
+    arrays = ({k: getattr(features, k) for k in Features.names()}
+              if isinstance(features, Features) else dict(features))
+    if future is not None:
+        arrays["future"] = future
+    return {k: torch.as_tensor(np.asarray(v)).to(device) for k, v in arrays.items()}
+
+
+# --------------------------------------------------------------------------- input scaling
+
+
+def _scale_steps(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """History steps (..., 20, 6) scaled, with the step mask appended as a 7th channel.
+
+    The mask channel lets the LSTM tell a missing early step from a vehicle at rest.
+    """
+    scale = x.new_tensor([POSITION_SCALE] * 2 + [VELOCITY_SCALE] * 2 + [ACCELERATION_SCALE] * 2)
+    return torch.cat([x / scale, mask.unsqueeze(-1).to(x.dtype)], dim=-1)
+
+
+def _scale_lanes(x: torch.Tensor) -> torch.Tensor:
+    scale = x.new_tensor([POSITION_SCALE, POSITION_SCALE, VECTOR_LENGTH, 1.0, 1.0])
+    return x / scale
+
+
+def _scale_signal(x: torch.Tensor) -> torch.Tensor:
+    scale = x.new_tensor([POSITION_SCALE] * 4 + [1.0] * len(SIGNAL_CLASSES))
+    return x / scale
+
+
+def _scale_position(x: torch.Tensor) -> torch.Tensor:
+    return x / x.new_tensor([INTERSECTION_SCALE, INTERSECTION_SCALE, 1.0, 1.0])
+
+
+# --------------------------------------------------------------------------- building blocks
+
+
+class SequenceEncoder(nn.Module):
+    """An LSTM over a sequence; the embedding is its last hidden state."""
+
+    def __init__(self, in_dim: int, hidden: int) -> None:
+        super().__init__()
+        self.lstm = nn.LSTM(in_dim, hidden, batch_first=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        _, (h, _) = self.lstm(x)
+        return h[-1]
+
+
+class NeighbourEncoder(nn.Module):
+    """One LSTM for every neighbour slot; absent neighbours are not run and embed as zeros."""
+
+    def __init__(self, hidden: int) -> None:
+        super().__init__()
+        self.hidden = hidden
+        self.encoder = SequenceEncoder(STEP_FEATURES + 1, hidden)
+
+    def forward(self, neighbours: torch.Tensor, step_mask: torch.Tensor,
+                mask: torch.Tensor) -> torch.Tensor:
+        b, k = mask.shape
+        flat = _scale_steps(neighbours, step_mask).reshape(b * k, *neighbours.shape[2:3], -1)
+        out = flat.new_zeros(b * k, self.hidden)
+        present = mask.reshape(-1).nonzero(as_tuple=True)[0]
+        if len(present):
+            out = out.index_copy(0, present, self.encoder(flat[present]))
+        return out.reshape(b, k, self.hidden)
+
+
+class MaskedMultiHeadAttention(nn.Module):
+    """Multi-head attention of one query over a set of keys, with a key mask.
+
+    Masked keys get exactly zero weight; a query with no valid key attends to nothing (all
+    weights zero, output the projection's bias).
+    """
+
+    def __init__(self, dim: int, heads: int) -> None:
+        super().__init__()
+        if dim % heads:
+            raise ValueError(f"embedding width {dim} is not divisible by {heads} heads")
+        self.heads, self.head_dim = heads, dim // heads
+        self.query, self.key, self.value = nn.Linear(dim, dim), nn.Linear(dim, dim), nn.Linear(dim, dim)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, query: torch.Tensor, keys: torch.Tensor, mask: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``query`` (B, D), ``keys`` (B, N, D), ``mask`` (B, N) -> output (B, D), weights (B, H, N)."""
+        b, n, _ = keys.shape
+        q = self.query(query).view(b, self.heads, 1, self.head_dim)
+        k = self.key(keys).view(b, n, self.heads, self.head_dim).transpose(1, 2)
+        v = self.value(keys).view(b, n, self.heads, self.head_dim).transpose(1, 2)
+        scores = (q @ k.transpose(-1, -2)).squeeze(2) / math.sqrt(self.head_dim)  # (B, H, N)
+        keep = mask.unsqueeze(1)
+        scores = scores.masked_fill(~keep, torch.finfo(scores.dtype).min)
+        weights = torch.softmax(scores, dim=-1) * keep
+        out = (weights.unsqueeze(-1) * v).sum(dim=2).reshape(b, -1)
+        return self.out(out), weights
+
+
+def _mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, out_dim))
+
+
+def gaussian_log_prob(y: torch.Tensor, mean: torch.Tensor, log_sigma: torch.Tensor,
+                      rho: torch.Tensor) -> torch.Tensor:
+    """Log density of bivariate Gaussians: ``y``, ``mean``, ``log_sigma`` (..., 2), ``rho`` (...)."""
+    d = (y - mean) * torch.exp(-log_sigma)
+    one_minus = 1.0 - rho**2
+    quad = (d[..., 0]**2 + d[..., 1]**2 - 2.0 * rho * d[..., 0] * d[..., 1]) / one_minus
+    return -math.log(2 * math.pi) - log_sigma.sum(-1) - 0.5 * torch.log(one_minus) - 0.5 * quad
+
+
+@dataclass
+class Mixture:
+    """The predicted distribution of B futures: a GMM over modes of per-step Gaussians.
+
+    ``log_pi`` (B, K) = log p(z|x); ``mean``, ``log_sigma`` (B, K, T, 2); ``rho`` (B, K, T).
+    Positions are relative to each actor's current position, in metres.
+    """
+
+    log_pi: torch.Tensor
+    mean: torch.Tensor
+    log_sigma: torch.Tensor
+    rho: torch.Tensor
+
+    def log_prob(self, y: torch.Tensor) -> torch.Tensor:
+        """log p(y|x) (B,) of whole futures ``y`` (B, T, 2), summed over the steps."""
+        per_mode = gaussian_log_prob(y.unsqueeze(1), self.mean, self.log_sigma, self.rho).sum(-1)
+        return torch.logsumexp(self.log_pi + per_mode, dim=-1)
+
+    def most_likely(self) -> torch.Tensor:
+        """The mean (B, T, 2) of the mode with the largest p(z|x)."""
+        k = self.log_pi.argmax(dim=-1)
+        return self.mean[torch.arange(len(k), device=k.device), k]
+
+
+class LatentDecoder(nn.Module):
+    """The shared CVAE part: future encoder, prior, posterior, GRU decoder and Gaussian head."""
+
+    def __init__(self, enc_dim: int, config: ModelConfig) -> None:
+        super().__init__()
+        h, k = config.hidden, config.modes
+        self.modes, self.hidden, self.horizon = k, h, config.horizon
+        self.precision = config.encoder_precision
+        self.future_encoder = nn.LSTM(2, config.future_hidden, batch_first=True,
+                                      bidirectional=True)
+        self.prior = _mlp(enc_dim, h, k)
+        self.posterior = _mlp(enc_dim + 2 * config.future_hidden, h, k)
+        # GRU with input [y_{t-1}, z, h_enc], written out so that the part of the input
+        # projection that does not change over the 20 steps ([z, h_enc]) is computed once.
+        self.init_state = nn.Linear(k + enc_dim, h)
+        self.input_const = nn.Linear(k + enc_dim, 3 * h)
+        self.input_y = nn.Linear(2, 3 * h, bias=False)
+        self.recurrent = nn.Linear(h, 3 * h)
+        self.head = nn.Linear(h, 5)  # displacement x, y; log sigma x, y; correlation
+
+    def encode_future(self, future: torch.Tensor) -> torch.Tensor:
+        with _encoder_autocast(self.precision, future.device):
+            _, (h, _) = self.future_encoder(future / POSITION_SCALE)
+        return torch.cat([h[0], h[1]], dim=-1).float()
+
+    def decode(self, h_enc: torch.Tensor, z: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Gaussians of T steps for each row: ``h_enc`` (M, E), one-hot ``z`` (M, K).
+
+        Returns mean, log_sigma (M, T, 2) and rho (M, T).
+        """
+        c = torch.cat([z, h_enc], dim=-1)
+        gx_const = self.input_const(c)
+        state = torch.tanh(self.init_state(c))
+        y = h_enc.new_zeros(len(h_enc), 2)
+        means, log_sigmas, rhos = [], [], []
+        hd = self.hidden
+        for _ in range(self.horizon):
+            gx = gx_const + self.input_y(y / POSITION_SCALE)
+            gh = self.recurrent(state)
+            r = torch.sigmoid(gx[:, :hd] + gh[:, :hd])
+            u = torch.sigmoid(gx[:, hd:2 * hd] + gh[:, hd:2 * hd])
+            n = torch.tanh(gx[:, 2 * hd:] + r * gh[:, 2 * hd:])
+            state = (1.0 - u) * n + u * state
+            out = self.head(state)
+            y = y + out[:, :2]
+            means.append(y)
+            log_sigmas.append(out[:, 2:4].clamp(LOG_SIGMA_MIN, LOG_SIGMA_MAX))
+            rhos.append(RHO_LIMIT * torch.tanh(out[:, 4]))
+        return torch.stack(means, 1), torch.stack(log_sigmas, 1), torch.stack(rhos, 1)
+
+    def prior_log_probs(self, h_enc: torch.Tensor) -> torch.Tensor:
+        return F.log_softmax(self.prior(h_enc), dim=-1)
+
+    def mixture(self, h_enc: torch.Tensor) -> Mixture:
+        b, k = len(h_enc), self.modes
+        z = torch.eye(k, device=h_enc.device, dtype=h_enc.dtype).repeat(b, 1)
+        mean, log_sigma, rho = self.decode(h_enc.repeat_interleave(k, dim=0), z)
+        t = self.horizon
+        return Mixture(self.prior_log_probs(h_enc), mean.view(b, k, t, 2),
+                       log_sigma.view(b, k, t, 2), rho.view(b, k, t))
+
+    def loss(self, h_enc: torch.Tensor, future: torch.Tensor, beta: float,
+             generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+        log_p = self.prior_log_probs(h_enc)
+        log_q = F.log_softmax(self.posterior(torch.cat([h_enc, self.encode_future(future)], -1)),
+                              dim=-1)
+        u = torch.rand(log_q.shape, generator=generator, device=log_q.device, dtype=log_q.dtype)
+        gumbel = -torch.log(-torch.log(u.clamp(1e-10, 1.0 - 1e-7)))
+        soft = torch.softmax((log_q + gumbel) / GUMBEL_TEMPERATURE, dim=-1)
+        hard = F.one_hot(soft.argmax(-1), self.modes).to(soft.dtype)
+        z = hard + soft - soft.detach()
+        mean, log_sigma, rho = self.decode(h_enc, z)
+        log_lik = gaussian_log_prob(future, mean, log_sigma, rho).sum(-1)
+        kl = (log_q.exp() * (log_q - log_p)).sum(-1)
+        loss = (-log_lik + beta * kl).mean()
+        return loss, {"nll_q": float(-log_lik.detach().mean()), "kl": float(kl.detach().mean())}
+
+    def sample(self, h_enc: torch.Tensor, generator: torch.Generator | None = None
+               ) -> torch.Tensor:
+        """One future per row: z ~ p(z|x), then every step ~ its Gaussian (independently)."""
+        k = torch.multinomial(self.prior_log_probs(h_enc).exp(), 1, generator=generator)[:, 0]
+        mean, log_sigma, rho = self.decode(h_enc, F.one_hot(k, self.modes).to(h_enc.dtype))
+        eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        sigma = log_sigma.exp()
+        dx = sigma[..., 0] * eps[..., 0]
+        dy = sigma[..., 1] * (rho * eps[..., 0] + torch.sqrt(1.0 - rho**2) * eps[..., 1])
+        return mean + torch.stack([dx, dy], dim=-1)
+
+    def most_likely(self, h_enc: torch.Tensor) -> torch.Tensor:
+        """Mean (B, T, 2) of the most likely mode, decoding that mode only."""
+        k = self.prior_log_probs(h_enc).argmax(-1)
+        return self.decode(h_enc, F.one_hot(k, self.modes).to(h_enc.dtype))[0]
+
+
+# --------------------------------------------------------------------------- the two models
+
+
+class TrajectoryModel(nn.Module):
+    """A scene encoder in front of the shared :class:`LatentDecoder`."""
+
+    name = ""
+
+    def __init__(self, config: ModelConfig, enc_dim: int) -> None:
+        super().__init__()
+        if config.model != self.name:
+            raise ValueError(f"config is for model {config.model!r}, not {self.name!r}")
+        self.config = config
+        self.latent = LatentDecoder(enc_dim, config)
+
+    def encode(self, batch: Batch) -> torch.Tensor:
+        """The scene encoding h_enc (B, enc_dim) of each model, in the autocast of ``h_enc``."""
+        raise NotImplementedError
+
+    def h_enc(self, batch: Batch) -> torch.Tensor:
+        """h_enc in float32, the encoders run in :attr:`ModelConfig.encoder_precision`."""
+        with _encoder_autocast(self.config.encoder_precision, batch["history"].device):
+            return self.encode(batch).float()
+
+    def loss(self, batch: Batch, beta: float, generator: torch.Generator | None = None
+             ) -> tuple[torch.Tensor, dict[str, float]]:
+        """Training loss -(E_q[log p(y|x,z)] - beta KL(q||p)), mean over the batch."""
+        return self.latent.loss(self.h_enc(batch), batch["future"], beta, generator)
+
+    def mixture(self, batch: Batch) -> Mixture:
+        """All modes: the full 25-component predicted distribution."""
+        return self.latent.mixture(self.h_enc(batch))
+
+    def most_likely(self, batch: Batch) -> torch.Tensor:
+        """The most likely mode's mean (B, 20, 2), relative to each actor's current position."""
+        return self.latent.most_likely(self.h_enc(batch))
+
+    def sample(self, batch: Batch, generator: torch.Generator | None = None) -> torch.Tensor:
+        """One sampled future (B, 20, 2) per actor."""
+        return self.latent.sample(self.h_enc(batch), generator)
+
+
+class IntTrajSim(TrajectoryModel):
+    """The paper's model: encoders of history, neighbours, polylines and signal, attention."""
+
+    name = "inttrajsim"
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__(config, config.hidden)
+        h = config.hidden
+        self.history_encoder = SequenceEncoder(STEP_FEATURES + 1, h)
+        self.neighbour_encoder = NeighbourEncoder(h)
+        self.lane_encoder = SequenceEncoder(VECTOR_FEATURES, h)
+        self.signal_encoder = _mlp(4 + len(SIGNAL_CLASSES), h, h)
+        self.attention = MaskedMultiHeadAttention(h, config.heads)
+
+    def encode_with_attention(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """h_enc (B, 128) and the attention weights (B, heads, 5) over the keys
+        [neighbour 1, neighbour 2, polyline 1, polyline 2, signal]."""
+        h_hist = self.history_encoder(_scale_steps(batch["history"], batch["history_mask"]))
+        h_nbr = self.neighbour_encoder(batch["neighbours"], batch["neighbour_step_mask"],
+                                       batch["neighbour_mask"])
+        lanes = batch["lanes"]
+        b, p = lanes.shape[:2]
+        h_lane = self.lane_encoder(_scale_lanes(lanes).reshape(b * p, *lanes.shape[2:]))
+        h_sig = self.signal_encoder(_scale_signal(batch["signal"]))
+        keys = torch.cat([h_nbr, h_lane.view(b, p, -1), h_sig.unsqueeze(1)], dim=1)
+        mask = torch.cat([batch["neighbour_mask"], batch["lane_mask"],
+                          batch["signal_mask"].unsqueeze(1)], dim=1)
+        attended, weights = self.attention(h_hist, keys, mask)
+        return h_hist + attended, weights
+
+    def encode(self, batch: Batch) -> torch.Tensor:
+        return self.encode_with_attention(batch)[0]
+
+
+class EarlierModel(TrajectoryModel):
+    """Our reconstruction of the earlier model (Trajectron++-style, no attention, no lanes)."""
+
+    name = "earlier"
+
+    def __init__(self, config: ModelConfig) -> None:
+        h = config.hidden
+        super().__init__(config, 3 * h + len(SIGNAL_CLASSES))
+        self.history_encoder = SequenceEncoder(STEP_FEATURES + 1, h)
+        self.neighbour_encoder = NeighbourEncoder(h)
+        self.position_encoder = _mlp(POSITION_FEATURES, h, h)
+
+    def encode(self, batch: Batch) -> torch.Tensor:
+        h_hist = self.history_encoder(_scale_steps(batch["history"], batch["history_mask"]))
+        h_nbr = self.neighbour_encoder(batch["neighbours"], batch["neighbour_step_mask"],
+                                       batch["neighbour_mask"]).sum(dim=1)
+        h_pos = self.position_encoder(_scale_position(batch["position"]))
+        onehot = batch["signal"][:, 4:]
+        return torch.cat([h_hist, h_nbr, h_pos, onehot], dim=-1)
+
+
+#: The learned models by name (the ``--model`` choices).
+MODELS: dict[str, type[TrajectoryModel]] = {m.name: m for m in (IntTrajSim, EarlierModel)}
+
+
+def build_model(config: ModelConfig) -> TrajectoryModel:
+    """A freshly initialised model of ``config`` (seed torch first for reproducible weights)."""
+    try:
+        return MODELS[config.model](config)
+    except KeyError:
+        raise ValueError(f"unknown model {config.model!r}: one of {', '.join(MODELS)}") from None

@@ -1,0 +1,333 @@
+"""Training of the two models (`inttrajsim train`) and their checkpoints.
+
+One run trains one model on the exemplars of a training Recording (:mod:`.dataset`, split by
+time: the last 10 % validates). Adam with a per-epoch exponential learning-rate decay, beta
+annealed linearly from 0 to ``beta_max`` over the first ``anneal_epochs`` epochs (so that the
+posterior first learns to use z, then the prior learns to match it), gradient-norm clipping,
+validation (:func:`.evaluate.open_loop_metrics` on a fixed, evenly spaced subset of the
+validation period) after every epoch.
+
+Output folder: ``best.pt`` (the epoch of lowest validation NLL: weights, full config, feature
+version, data hash, metrics so far; small), ``last.pt`` (the same plus the optimizer state, for
+``--resume``), ``metrics.csv`` (one row per epoch) and ``config.json``; every file is written
+to a temporary name and renamed into place, so an interruption never leaves half a file.
+
+Reproducibility: the weights are initialised after ``torch.manual_seed(seed)``; epoch e draws
+its exemplars and its Gumbel noise from generators seeded with ``seed`` and e alone, so a run
+resumed from ``last.pt`` after epoch e continues exactly as the uninterrupted run would, and
+the same seed gives the same result on the same device (and thread count).
+
+Scales (:data:`SCALE_DEFAULTS`): ``ci`` is plumbing (2 epochs over the ci recording);
+``paper`` is sized for about 90 minutes per model on 2 CPU cores (see its entry).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import pickle
+import time
+import zipfile
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .errors import InputError
+from .evaluate import exemplar_tensors, gather, open_loop_metrics
+from .features import FEATURE_VERSION
+from .models import MODELS, ModelConfig, TrajectoryModel, build_model
+from .recording import code_version
+
+#: Bumped when the checkpoint layout changes.
+CHECKPOINT_FORMAT = 1
+BEST_NAME, LAST_NAME = "best.pt", "last.pt"
+METRICS_NAME, CONFIG_NAME = "metrics.csv", "config.json"
+#: Epoch e's generators are seeded with ``seed * EPOCH_SEED_STRIDE + e`` (+1 for the Gumbel
+#: noise): distinct for every (seed, epoch) pair of any realistic run.
+EPOCH_SEED_STRIDE = 100_003
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that determines a training run besides the data and the device."""
+
+    model: ModelConfig
+    scale: str
+    epochs: int
+    batch_size: int
+    exemplars_per_epoch: int | None  # None: every training exemplar, every epoch
+    learning_rate: float
+    lr_decay: float  # learning rate multiplied by this after every epoch
+    grad_clip: float  # maximal gradient norm
+    beta_max: float
+    anneal_epochs: float
+    val_fraction: float
+    val_exemplars: int
+    seed: int
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        return cls(**{**d, "model": ModelConfig(**d["model"])})
+
+
+#: Per-scale defaults of the training run (the CLI's --epochs and --seed override them).
+#:
+#: ``paper``: 1.34M training exemplars (6 h recording, last 10 % held out). An epoch presents a
+#: fresh random 600,000 of them (consecutive steps of one vehicle are nearly identical, so a
+#: subsample loses little and gives more frequent validation and checkpoints); 12 epochs =
+#: 7.2M exemplars, about 5.4 passes over the data. At the measured ~2,900 training
+#: exemplars/s of IntTrajSim on 2 cores (benchmarks/train.py) an epoch takes about 3.5 min
+#: plus ~25 s of validation: about 50 min per model on an unshared machine, under 90 when the
+#: two cores are shared. The earlier model is faster. On a GPU the same run takes minutes.
+SCALE_DEFAULTS: dict[str, dict] = {
+    "ci": dict(epochs=2, batch_size=256, exemplars_per_epoch=None, learning_rate=1e-3,
+               lr_decay=0.9, grad_clip=5.0, beta_max=1.0, anneal_epochs=1.0,
+               val_fraction=0.1, val_exemplars=2_000),
+    "paper": dict(epochs=12, batch_size=512, exemplars_per_epoch=600_000, learning_rate=1e-3,
+                  lr_decay=0.85, grad_clip=5.0, beta_max=1.0, anneal_epochs=2.0,
+                  val_fraction=0.1, val_exemplars=10_000),
+}
+
+
+def default_config(model: str, scale: str, seed: int = 0, epochs: int | None = None,
+                   **overrides) -> TrainConfig:
+    """The scale's training configuration for ``model`` (``overrides``: any other field)."""
+    if model not in MODELS:
+        raise InputError(f"unknown model {model!r}: use one of {', '.join(MODELS)}")
+    if scale not in SCALE_DEFAULTS:
+        raise InputError(f"unknown scale {scale!r}: use one of {', '.join(SCALE_DEFAULTS)}")
+    fields = {**SCALE_DEFAULTS[scale], **overrides}
+    if epochs is not None:
+        fields["epochs"] = epochs
+    model_config = fields.pop("model_config", ModelConfig(model=model))
+    return TrainConfig(model=model_config, scale=scale, seed=seed, **fields)
+
+
+def resume_config(checkpoint: str | Path, model: str, epochs: int | None = None
+                  ) -> TrainConfig:
+    """The configuration of the run in ``checkpoint``, with ``epochs`` raised if given."""
+    config = TrainConfig.from_dict(read_checkpoint(checkpoint, model)["config"])
+    return config if epochs is None else replace(config, epochs=epochs)
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    """``auto`` is CUDA when available, else CPU; asking for an absent CUDA is an error."""
+    if isinstance(device, torch.device):
+        return device
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise InputError("--device cuda but no CUDA GPU is available: use --device cpu or auto")
+    if device not in ("cpu", "cuda"):
+        raise InputError(f"unknown device {device!r}: use auto, cpu or cuda")
+    return torch.device(device)
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+
+def _atomic_write(path: Path, write) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def save_checkpoint(path: Path, model: TrajectoryModel, config: TrainConfig, data_sha256: str,
+                    epoch: int, metrics: list[dict], optimizer: torch.optim.Optimizer | None
+                    ) -> None:
+    """Write a checkpoint atomically; ``optimizer`` only into the one that resumes."""
+    payload = {
+        "format": CHECKPOINT_FORMAT, "model": config.model.model,
+        "config": config.to_dict(), "feature_version": FEATURE_VERSION,
+        "data_sha256": data_sha256, "epoch": epoch, "metrics": metrics,
+        "code_version": code_version(), "torch_version": torch.__version__,
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+    }
+    if optimizer is not None:
+        payload["optimizer"] = optimizer.state_dict()
+    _atomic_write(path, lambda tmp: torch.save(payload, tmp))
+
+
+def read_checkpoint(path: str | Path, expected_model: str | None = None) -> dict:
+    """The checkpoint's contents, checked; :class:`InputError` naming the problem otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"no checkpoint at {path}: train one with `inttrajsim train --out DIR`")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError,
+            zipfile.BadZipFile) as exc:
+        raise InputError(f"checkpoint {path} is truncated or corrupted ({type(exc).__name__}): "
+                         f"use another checkpoint or train again") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise InputError(f"{path} is not an inttrajsim checkpoint of format "
+                         f"{CHECKPOINT_FORMAT}: train again")
+    if ckpt.get("model") not in MODELS:
+        raise InputError(f"checkpoint {path} is of unknown model {ckpt.get('model')!r}")
+    if expected_model is not None and ckpt["model"] != expected_model:
+        raise InputError(f"checkpoint {path} is of model {ckpt['model']!r}, not "
+                         f"{expected_model!r}: pass a checkpoint of {expected_model!r}")
+    if ckpt.get("feature_version") != FEATURE_VERSION:
+        raise InputError(f"checkpoint {path} was trained on feature version "
+                         f"{ckpt.get('feature_version')}, this code builds version "
+                         f"{FEATURE_VERSION}: retrain the model")
+    return ckpt
+
+
+def load_checkpoint(path: str | Path, expected_model: str | None = None,
+                    device: str | torch.device = "cpu") -> tuple[TrajectoryModel, dict]:
+    """The model of a checkpoint, in eval mode on ``device``, and the checkpoint's contents.
+
+    Raises :class:`InputError` for a missing, truncated or corrupted file, a checkpoint of
+    another model than ``expected_model``, or of another feature version.
+    """
+    ckpt = read_checkpoint(path, expected_model)
+    config = TrainConfig.from_dict(ckpt["config"])
+    model = build_model(config.model)
+    try:
+        model.load_state_dict(ckpt["state_dict"])
+    except (RuntimeError, KeyError) as exc:
+        raise InputError(f"checkpoint {path} does not fit its model's architecture ({exc}): "
+                         f"train again") from None
+    return model.to(resolve_device(device)).eval(), ckpt
+
+
+def _write_metrics(path: Path, metrics: list[dict]) -> None:
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(metrics[0]))
+            writer.writeheader()
+            writer.writerows(metrics)
+
+    _atomic_write(path, write)
+
+
+# --------------------------------------------------------------------------- training
+
+
+def beta_at(config: TrainConfig, step: int, steps_per_epoch: int) -> float:
+    """KL weight at optimizer step ``step``: linear from 0 to beta_max over anneal_epochs."""
+    if config.anneal_epochs <= 0:
+        return config.beta_max
+    return config.beta_max * min(1.0, step / (config.anneal_epochs * steps_per_epoch))
+
+
+def _epoch_generator(seed: int, epoch: int, offset: int, device: torch.device) -> torch.Generator:
+    return torch.Generator(device=device).manual_seed(seed * EPOCH_SEED_STRIDE + epoch + offset)
+
+
+def train(config: TrainConfig, data_dir: str | Path, out_dir: str | Path,
+          device: str | torch.device = "auto", resume: str | Path | None = None,
+          progress: bool = True) -> dict:
+    """Train (or, with ``resume``, go on training) one model; returns the last epoch's metrics.
+
+    With ``resume`` (a ``last.pt``), ``config`` must be the checkpoint's own configuration
+    except perhaps ``epochs``, which may be raised to train longer (:func:`resume_config`);
+    the data must be the checkpoint's.
+    """
+    from .dataset import load_exemplars, time_split
+
+    dev = resolve_device(device)
+    out = Path(out_dir)
+    if resume is None and (out / LAST_NAME).exists():
+        raise InputError(f"{out} already holds a training run: pass --resume "
+                         f"{out / LAST_NAME} to continue it, or choose another --out")
+    ckpt = None
+    if resume is not None:
+        ckpt = read_checkpoint(resume, config.model.model)
+        if "optimizer" not in ckpt:
+            raise InputError(f"{resume} holds no optimizer state (a best checkpoint?): resume "
+                             f"from {Path(resume).with_name(LAST_NAME)}")
+        if replace(TrainConfig.from_dict(ckpt["config"]), epochs=config.epochs) != config:
+            raise InputError(f"{resume} was trained with another configuration: resume it "
+                             f"with its own (only --epochs may change)")
+    if config.epochs < 1 or config.batch_size < 1:
+        raise InputError(f"epochs {config.epochs} and batch size {config.batch_size} must be "
+                         f"positive")
+
+    ex = load_exemplars(data_dir, progress=progress)
+    sha = ex.meta["parquet_sha256"]
+    if ckpt is not None and ckpt["data_sha256"] != sha:
+        raise InputError(f"{resume} was trained on another recording than {data_dir}: pass "
+                         f"the --data it was trained on")
+    train_idx, val_idx = time_split(ex.arrays["step"], config.val_fraction)
+    if len(train_idx) == 0 or len(val_idx) == 0:
+        raise InputError(f"recording {data_dir} is too short to train on ({len(ex)} "
+                         f"exemplars): generate a longer one")
+    val_idx = val_idx[np.unique(np.linspace(0, len(val_idx) - 1,
+                                            min(config.val_exemplars, len(val_idx))).astype(int))]
+    tensors = exemplar_tensors(ex.arrays)
+
+    torch.manual_seed(config.seed)
+    model = build_model(config.model).to(dev)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    metrics: list[dict] = []
+    if ckpt is not None:
+        model.load_state_dict(ckpt["state_dict"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        metrics = list(ckpt["metrics"])
+    start = len(metrics)
+    out.mkdir(parents=True, exist_ok=True)
+    _atomic_write(out / CONFIG_NAME, lambda tmp: tmp.write_text(json.dumps({
+        "train_config": config.to_dict(), "feature_version": FEATURE_VERSION,
+        "data": str(data_dir), "data_sha256": sha, "train_exemplars": len(train_idx),
+        "val_exemplars": len(val_idx), "device": str(dev), "threads": torch.get_num_threads(),
+        "torch_version": torch.__version__, "code_version": code_version()}, indent=1)))
+
+    per_epoch = min(config.exemplars_per_epoch or len(train_idx), len(train_idx))
+    steps_per_epoch = math.ceil(per_epoch / config.batch_size)
+    for epoch in range(start, config.epochs):
+        t0 = time.perf_counter()
+        order_gen = _epoch_generator(config.seed, epoch, 0, torch.device("cpu"))
+        order = train_idx[torch.randperm(len(train_idx), generator=order_gen)[:per_epoch].numpy()]
+        noise = _epoch_generator(config.seed, epoch, 1, dev)
+        for group in optimizer.param_groups:
+            group["lr"] = config.learning_rate * config.lr_decay**epoch
+        model.train()
+        totals = dict.fromkeys(("loss", "nll_q", "kl"), 0.0)
+        bar = tqdm(range(steps_per_epoch), desc=f"{config.model.model} epoch {epoch + 1}/"
+                   f"{config.epochs}", unit="batch", disable=not progress, mininterval=1.0)
+        for i in bar:
+            beta = beta_at(config, epoch * steps_per_epoch + i, steps_per_epoch)
+            batch = gather(tensors, order[i * config.batch_size:(i + 1) * config.batch_size], dev)
+            loss, stats = model.loss(batch, beta, noise)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            optimizer.step()
+            totals["loss"] += float(loss.detach())
+            totals["nll_q"] += stats["nll_q"]
+            totals["kl"] += stats["kl"]
+            bar.set_postfix(loss=f"{totals['loss'] / (i + 1):.2f}", beta=f"{beta:.2f}",
+                            refresh=False)
+        bar.close()
+        train_seconds = time.perf_counter() - t0
+        val = open_loop_metrics(model, tensors, val_idx, dev)
+        record = {"epoch": epoch + 1, "beta": beta,
+                  "lr": config.learning_rate * config.lr_decay**epoch,
+                  **{f"train_{k}": v / steps_per_epoch for k, v in totals.items()},
+                  **{f"val_{k}": v for k, v in val.items()},
+                  "train_exemplars_per_s": per_epoch / train_seconds,
+                  "seconds": time.perf_counter() - t0}
+        metrics.append(record)
+        save_checkpoint(out / LAST_NAME, model, config, sha, epoch + 1, metrics, optimizer)
+        finite = [m["val_nll"] for m in metrics if math.isfinite(m["val_nll"])]
+        if not (out / BEST_NAME).exists() or (finite and record["val_nll"] <= min(finite)):
+            save_checkpoint(out / BEST_NAME, model, config, sha, epoch + 1, metrics, None)
+        _write_metrics(out / METRICS_NAME, metrics)
+        if progress:
+            print(f"epoch {epoch + 1}: train loss {record['train_loss']:.2f}, val NLL "
+                  f"{val['nll']:.2f}, ADE {val['ade']:.3f} m, FDE {val['fde']:.3f} m, "
+                  f"minADE_25 {val['min_ade_25']:.3f} m ({record['seconds']:.0f} s)")
+    return metrics[-1] if metrics else {}
