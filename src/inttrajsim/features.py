@@ -70,6 +70,11 @@ VECTOR_LENGTH = 4.0
 #: A step shorter than this (m, i.e. slower than 0.5 m/s) says nothing about the heading; the
 #: same rule the closed loop uses for a driven vehicle's heading (DESIGN.md section 4).
 HEADING_MIN_STEP = 0.05
+#: Geometric decisions (ahead or not, in the corridor or not, within the radius, moved or not,
+#: which neighbour is nearer) are taken on values rounded to micrometres, so that the float
+#: noise of a rigid motion of the whole scene cannot flip them: SUMO puts lane-changing
+#: vehicles exactly on lane boundaries, i.e. exactly at the corridor's edge.
+GEOMETRY_DECIMALS = 6
 #: Signal-state characters of the one-hot, in order; other SUMO states are refused.
 SIGNAL_CLASSES = ("r", "y", "g", "G")
 #: Feature width of one history step: x, y, vx, vy, ax, ay.
@@ -291,9 +296,9 @@ def _neighbours(fmap: FeatureMap, scene_id: np.ndarray, actors: np.ndarray, link
     la = link[a]
     ok = (pair_j != a) & (la >= 0) & present[pair_j]
     pair_actor, pair_j, a, la = pair_actor[ok], pair_j[ok], a[ok], la[ok]
-    gap = s[pair_j, la] - s[a, la]
-    lateral = np.abs(offset[pair_j, la] - offset[a, la])
-    dist = np.hypot(*(xy[pair_j] - xy[a]).T)
+    gap = np.round(s[pair_j, la] - s[a, la], GEOMETRY_DECIMALS)
+    lateral = np.round(np.abs(offset[pair_j, la] - offset[a, la]), GEOMETRY_DECIMALS)
+    dist = np.round(np.hypot(*(xy[pair_j] - xy[a]).T), GEOMETRY_DECIMALS)
     ok = (gap > 0.0) & (lateral <= fmap.lane_half_width) & (dist <= ATTENTION_RADIUS)
     pair_actor, pair_j, gap = pair_actor[ok], pair_j[ok], gap[ok]
     sel = np.lexsort((gap, pair_actor))
@@ -385,7 +390,8 @@ def build_features(fmap: FeatureMap, scene: Scene, actors: np.ndarray | None = N
 
     step = np.diff(positions[actors], axis=1)
     moved = (valid[actors, 1:] & valid[actors, :-1]
-             & (np.hypot(step[..., 0], step[..., 1]) > HEADING_MIN_STEP))
+             & (np.round(np.hypot(step[..., 0], step[..., 1]), GEOMETRY_DECIMALS)
+                > HEADING_MIN_STEP))
     last = WINDOW - 2 - np.argmax(moved[:, ::-1], axis=1)
     direction = step[np.arange(b), last]
     route_dir = (points[:, 1] - points[:, 0])  # the route's direction at the actor

@@ -1,0 +1,205 @@
+"""Scene features and the exemplar dataset: shapes, invariance, no leak, masks, polylines, cache."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from inttrajsim.dataset import count_exemplars, load_exemplars, recording_exemplars, time_split
+from inttrajsim.features import (ATTENTION_RADIUS, FUTURE_STEPS, HISTORY_STEPS, SIGNAL_CLASSES,
+                                 WINDOW, FeatureMap, Features, Scene, build_features,
+                                 carry_links, feature_shapes, observed_links)
+from inttrajsim.intersection_map import Polyline
+from inttrajsim.recording import write_recording
+from inttrajsim.scenario import STEP_LENGTH
+
+#: A state with every link protected green (only the geometry matters in most tests).
+ALL_GREEN = "G" * 11
+
+
+@pytest.fixture(scope="module")
+def fmap(imap):
+    return FeatureMap.from_map(imap)
+
+
+@pytest.fixture(scope="module")
+def exemplars(short_recording, imap, fmap):
+    frame, meta = short_recording
+    return recording_exemplars(frame, meta, imap, fmap)
+
+
+def track(end_xy, velocity, n_valid=WINDOW):
+    """Positions at t-21..t of a vehicle moving at ``velocity`` (m/s) to ``end_xy``."""
+    k = np.arange(-WINDOW + 1, 1)[:, None] * STEP_LENGTH
+    positions = np.asarray(end_xy, float) + np.asarray(velocity, float) * k
+    return positions, np.arange(WINDOW) >= WINDOW - n_valid
+
+
+def scene_of(imap, fmap, vehicles, state=ALL_GREEN):
+    """A live scene as the closed loop builds it: map matching, link tracking, one state."""
+    positions = np.stack([v[0] for v in vehicles])
+    valid = np.stack([v[1] for v in vehicles])
+    movement = imap.movement_code([v[2] for v in vehicles], [v[3] for v in vehicles])
+    cur = positions[:, -1]
+    heading = np.arctan2(*(cur - positions[:, -2]).T[::-1])
+    match = imap.match(cur, heading, movement)
+    link, on_exit = observed_links(fmap, match.lane_index, match.in_junction, movement)
+    n = len(vehicles)
+    link, reached = carry_links(link, on_exit, np.full(n, -1), np.zeros(n, bool))
+    return Scene.single(positions, valid, movement, link, reached, state)
+
+
+def test_shapes_and_dtypes(imap, fmap, exemplars):
+    scene = scene_of(imap, fmap, [(*track((-40.0, -8.0), (10.0, 0.0)), "EB", "T"),
+                                  (*track((-20.0, -8.0), (8.0, 0.0), 5), "EB", "T")])
+    feats = build_features(fmap, scene)
+    for name, (shape, dtype) in feature_shapes().items():
+        arr = getattr(feats, name)
+        assert arr.shape == (2, *shape) and arr.dtype == dtype, name
+        assert exemplars.arrays[name].shape[1:] == shape and exemplars.arrays[name].dtype == dtype
+        assert np.isfinite(arr).all() if arr.dtype == np.float32 else True
+    assert exemplars.arrays["future"].shape[1:] == (FUTURE_STEPS, 2)
+    assert exemplars.arrays["future"].dtype == np.float32
+    assert set(Features.names()) == set(feature_shapes())
+
+
+def test_history_is_relative_and_causal_with_masks(imap, fmap):
+    positions, valid = track((-40.0, -8.0), (10.0, 0.0), n_valid=5)
+    feats = build_features(fmap, scene_of(imap, fmap, [(positions, valid, "EB", "T")]))
+    h, m = feats.history[0], feats.history_mask[0]
+    assert m.sum() == 5 and m[-5:].all()
+    np.testing.assert_allclose(h[-1, :2], 0.0)
+    np.testing.assert_allclose(h[-5:, 0], [-4.0, -3.0, -2.0, -1.0, 0.0], atol=1e-5)
+    np.testing.assert_allclose(h[-4:, 2], 10.0, atol=1e-3)  # velocity needs one earlier step
+    assert h[-5, 2] == 0.0 and (h[-5:-3, 4] == 0.0).all()  # ... acceleration two
+    assert (h[~m] == 0).all()
+
+
+def test_translating_the_whole_scene_changes_no_feature(short_recording, imap, fmap, exemplars):
+    frame, meta = short_recording
+    d = np.array([1234.5, -678.25])
+    moved = frame.copy()
+    moved["x"] += d[0]
+    moved["y"] += d[1]
+    moved_map = dataclasses.replace(
+        fmap, routes=tuple(Polyline(r.points + d) for r in fmap.routes),
+        stop_lines=fmap.stop_lines + d, origin=fmap.origin + d)
+    other = recording_exemplars(moved, meta, imap, moved_map)
+    assert len(other) == len(exemplars)
+    for name, arr in exemplars.arrays.items():
+        if arr.dtype == np.float32:
+            np.testing.assert_allclose(other.arrays[name], arr, atol=2e-3, rtol=0, err_msg=name)
+        else:
+            np.testing.assert_array_equal(other.arrays[name], arr, err_msg=name)
+    assert exemplars.arrays["neighbour_mask"][:, 0].mean() > 0.3  # real neighbours were compared
+
+
+def test_no_input_feature_sees_the_future(short_recording, imap, fmap, exemplars):
+    frame, meta = short_recording
+    t0 = int(np.median(frame["step"]))
+    later = frame["step"] > t0
+    changed = frame.copy()
+    rng = np.random.default_rng(0)
+    changed.loc[later, "x"] += rng.normal(0, 5, later.sum())
+    changed.loc[later, "y"] += rng.normal(0, 5, later.sum())
+    other = recording_exemplars(changed, meta, imap, fmap)
+    upto = exemplars.arrays["step"] <= t0
+    assert upto.sum() > 1000
+    for name in Features.names():
+        np.testing.assert_array_equal(other.arrays[name][upto], exemplars.arrays[name][upto],
+                                      err_msg=name)
+    assert not np.allclose(other.arrays["future"][upto], exemplars.arrays["future"][upto])
+
+
+def test_neighbours_are_the_nearest_ahead_in_lane_and_absent_ones_masked(imap, fmap):
+    actor = (*track((-50.0, -8.0), (10.0, 0.0)), "EB", "T")
+    alone = build_features(fmap, scene_of(imap, fmap, [actor]))
+    assert not alone.neighbour_mask.any() and not alone.neighbour_step_mask.any()
+    assert (alone.neighbours == 0).all()
+
+    others = [
+        (*track((-20.0, -8.0), (6.0, 0.0), n_valid=8), "EB", "R"),  # 30 m ahead, same lane
+        (*track((-35.0, -8.0), (8.0, 0.0)), "EB", "T"),  # 15 m ahead, same lane
+        (*track((-45.0, -8.0), (8.0, 0.0)), "EB", "T"),  # 5 m ahead: the nearest
+        (*track((-55.0, -8.0), (8.0, 0.0)), "EB", "T"),  # behind
+        (*track((-40.0, -4.8), (8.0, 0.0)), "EB", "T"),  # next lane
+        (*track((45.0, 1.6), (-8.0, 0.0)), "WB", "T"),  # oncoming
+    ]
+    feats = build_features(fmap, scene_of(imap, fmap, [actor, *others]), actors=np.array([0]))
+    assert feats.neighbour_mask[0].tolist() == [True, True]
+    np.testing.assert_allclose(feats.neighbours[0, :, -1, :2], [[5.0, 0.0], [15.0, 0.0]],
+                               atol=1e-4)
+    np.testing.assert_allclose(feats.neighbours[0, 0, -1, 2:4], [-2.0, 0.0], atol=1e-3)
+
+    only_far = build_features(fmap, scene_of(imap, fmap, [actor, others[0], others[3]]),
+                              actors=np.array([0]))
+    assert only_far.neighbour_mask[0].tolist() == [True, False]
+    assert only_far.neighbour_step_mask[0, 0].sum() == 8  # its short history is masked too
+    assert (only_far.neighbours[0, 1] == 0).all() and not only_far.neighbour_step_mask[0, 1].any()
+
+    beyond = (*track((-50.0 + ATTENTION_RADIUS + 1.0, -8.0), (8.0, 0.0)), "EB", "T")
+    assert not build_features(fmap, scene_of(imap, fmap, [actor, beyond]),
+                              actors=np.array([0])).neighbour_mask.any()
+
+
+def test_polylines_follow_the_route_through_the_junction(imap, fmap):
+    # a westbound left turner 4.6 m before its stop line (x = 10.4) on WB_in_2 (y = 1.6)
+    actor = (*track((15.0, 1.6), (-8.0, 0.0)), "WB", "L")
+    feats = build_features(fmap, scene_of(imap, fmap, [actor]))
+    link = imap.links[imap.movements[("WB", "L")][0]]
+    lanes = feats.lanes[0].reshape(-1, 5).astype(np.float64)
+    starts = lanes[:, :2] + [15.0, 1.6]
+    assert feats.lane_mask[0].all()
+    np.testing.assert_allclose(link.centre_line.project(starts).offset, 0.0, atol=1e-4)
+    ends = starts + lanes[:, 2:3] * lanes[:, [4, 3]]  # start + length * (cos, sin)
+    np.testing.assert_allclose(ends[:-1], starts[1:], atol=1e-4)  # connected vectors
+    np.testing.assert_allclose(np.hypot(lanes[:, 3], lanes[:, 4]), 1.0, atol=1e-5)
+    assert (lanes[:, 2] <= 4.0 + 1e-5).all() and (lanes[:, 2] > 3.5).all()
+    assert imap.in_junction(starts).sum() >= 3  # into the junction...
+    angle = np.unwrap(np.arctan2(lanes[:, 3], lanes[:, 4]))
+    assert angle[0] == pytest.approx(np.pi, abs=0.05)  # ... starting westward
+    assert np.all(np.diff(angle) >= -1e-6) and angle[-1] - angle[0] > np.radians(30)  # left
+    # the stop line of its lane, ahead at 4.6 m, and the link's state (permissive green)
+    state = "".join("g" if i == link.index else "r" for i in range(imap.n_links))
+    feats = build_features(fmap, scene_of(imap, fmap, [actor], state))
+    np.testing.assert_allclose(feats.signal[0, :4], [-4.6, -1.6, -4.6, 1.6], atol=1e-4)
+    assert feats.signal[0, 4:].tolist() == [0, 0, 1, 0]
+
+
+def test_signal_one_hot_and_kinematics_agree_with_the_recording(short_recording, exemplars):
+    frame, _ = short_recording
+    rows = frame.set_index(["vehicle_id", "step"])
+    ids = np.asarray(exemplars.meta["vehicle_ids"])[exemplars.arrays["vehicle"]]
+    recorded = rows.loc[list(zip(ids, exemplars.arrays["step"]))]
+    onehot = exemplars.arrays["signal"][:, 4:]
+    expected = np.array([[c == k for k in SIGNAL_CLASSES] for c in recorded["signal"]])
+    np.testing.assert_array_equal(onehot.astype(bool), expected)
+    assert (recorded["signal"] == "").any() and (recorded["signal"] == "r").any()
+    speed = np.hypot(*exemplars.arrays["history"][:, -1, 2:4].T)
+    np.testing.assert_allclose(speed, recorded["speed"], atol=1e-3)
+
+
+def test_dataset_count_cache_and_time_split(short_recording, imap, tmp_path, monkeypatch):
+    frame, meta = short_recording
+    per_vehicle = frame.groupby("vehicle_id").size()
+    expected = int(np.clip(per_vehicle - (HISTORY_STEPS - 1) - FUTURE_STEPS, 0, None).sum())
+    assert count_exemplars(frame) == expected
+    rec = tmp_path / "rec"
+    write_recording(frame, meta, rec)
+    monkeypatch.setenv("INTTRAJSIM_CACHE", str(tmp_path / "cache"))
+    first = load_exemplars(rec, imap, progress=False)
+    assert len(first) == expected
+    (folder,) = (tmp_path / "cache").glob("features-*")
+    again = load_exemplars(rec, imap, progress=False)  # from the cache
+    np.testing.assert_array_equal(again.arrays["neighbours"], first.arrays["neighbours"])
+    (folder / "history.npy").write_bytes(b"truncated")  # a damaged cache is rebuilt
+    rebuilt = load_exemplars(rec, imap, progress=False)
+    np.testing.assert_array_equal(rebuilt.arrays["history"], first.arrays["history"])
+
+    steps = first.arrays["step"]
+    train, val = time_split(steps, 0.1)
+    assert len(val) > 0 and len(train) > 0.8 * len(steps)
+    assert steps[train].max() + FUTURE_STEPS < steps[val].min()  # no training target in val
+    assert np.all(np.diff(steps) >= 0)  # exemplars are stored in time order
