@@ -57,9 +57,6 @@ class ExemplarSet:
     def __len__(self) -> int:
         return len(self.arrays["step"])
 
-    def features(self, index: np.ndarray | slice = slice(None)) -> Features:
-        return Features(**{k: self.arrays[k][index] for k in Features.names()})
-
 
 def _track_offsets(vehicle: np.ndarray, step: np.ndarray, lags: np.ndarray) -> np.ndarray:
     """(n, len(lags)) bool: row r - lag is the same vehicle exactly lag steps earlier.

@@ -220,9 +220,6 @@ class Features:
     def names() -> tuple[str, ...]:
         return tuple(f.name for f in fields(Features))
 
-    def __len__(self) -> int:
-        return len(self.history)
-
 
 def feature_shapes() -> dict[str, tuple[tuple[int, ...], type]]:
     """Per-actor shape and dtype of every feature array (the cache and the tests check them)."""

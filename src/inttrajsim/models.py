@@ -35,7 +35,7 @@ models scale them by the fixed constants below.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -82,9 +82,6 @@ class ModelConfig:
     # accumulate over 20 steps with centimetre standard deviations, and the likelihood always
     # run in float32. Part of the architecture so that inference uses what training used.
     encoder_precision: str = "bfloat16"
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def _encoder_autocast(precision: str, device: torch.device) -> torch.autocast:
@@ -176,12 +173,16 @@ class MaskedMultiHeadAttention(nn.Module):
         if dim % heads:
             raise ValueError(f"embedding width {dim} is not divisible by {heads} heads")
         self.heads, self.head_dim = heads, dim // heads
-        self.query, self.key, self.value = nn.Linear(dim, dim), nn.Linear(dim, dim), nn.Linear(dim, dim)
+        self.query, self.key = nn.Linear(dim, dim), nn.Linear(dim, dim)
+        self.value = nn.Linear(dim, dim)
         self.out = nn.Linear(dim, dim)
 
     def forward(self, query: torch.Tensor, keys: torch.Tensor, mask: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``query`` (B, D), ``keys`` (B, N, D), ``mask`` (B, N) -> output (B, D), weights (B, H, N)."""
+        """``query`` (B, D), ``keys`` (B, N, D), ``mask`` (B, N).
+
+        Returns the output (B, D) and the weights (B, heads, N).
+        """
         b, n, _ = keys.shape
         q = self.query(query).view(b, self.heads, 1, self.head_dim)
         k = self.key(keys).view(b, n, self.heads, self.head_dim).transpose(1, 2)
@@ -200,7 +201,7 @@ def _mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
 
 def gaussian_log_prob(y: torch.Tensor, mean: torch.Tensor, log_sigma: torch.Tensor,
                       rho: torch.Tensor) -> torch.Tensor:
-    """Log density of bivariate Gaussians: ``y``, ``mean``, ``log_sigma`` (..., 2), ``rho`` (...)."""
+    """Log density of bivariate Gaussians: ``y``, ``mean``, ``log_sigma`` (..., 2); ``rho``."""
     d = (y - mean) * torch.exp(-log_sigma)
     one_minus = 1.0 - rho**2
     quad = (d[..., 0]**2 + d[..., 1]**2 - 2.0 * rho * d[..., 0] * d[..., 1]) / one_minus

@@ -151,7 +151,7 @@ def save_checkpoint(path: Path, model: TrajectoryModel, config: TrainConfig, dat
         "format": CHECKPOINT_FORMAT, "model": config.model.model,
         "config": config.to_dict(), "feature_version": FEATURE_VERSION,
         "data_sha256": data_sha256, "epoch": epoch, "metrics": metrics,
-        "code_version": code_version(), "torch_version": torch.__version__,
+        "code_version": code_version(), "torch_version": str(torch.__version__),
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
     }
     if optimizer is not None:
@@ -168,8 +168,9 @@ def read_checkpoint(path: str | Path, expected_model: str | None = None) -> dict
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError,
             zipfile.BadZipFile) as exc:
-        raise InputError(f"checkpoint {path} is truncated or corrupted ({type(exc).__name__}): "
-                         f"use another checkpoint or train again") from None
+        raise InputError(f"checkpoint {path} is truncated, corrupted or no checkpoint "
+                         f"({type(exc).__name__}): use another checkpoint or train again"
+                         ) from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise InputError(f"{path} is not an inttrajsim checkpoint of format "
                          f"{CHECKPOINT_FORMAT}: train again")
@@ -283,7 +284,7 @@ def train(config: TrainConfig, data_dir: str | Path, out_dir: str | Path,
         "train_config": config.to_dict(), "feature_version": FEATURE_VERSION,
         "data": str(data_dir), "data_sha256": sha, "train_exemplars": len(train_idx),
         "val_exemplars": len(val_idx), "device": str(dev), "threads": torch.get_num_threads(),
-        "torch_version": torch.__version__, "code_version": code_version()}, indent=1)))
+        "torch_version": str(torch.__version__), "code_version": code_version()}, indent=1)))
 
     per_epoch = min(config.exemplars_per_epoch or len(train_idx), len(train_idx))
     steps_per_epoch = math.ceil(per_epoch / config.batch_size)

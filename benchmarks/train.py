@@ -1,0 +1,105 @@
+"""Benchmark of feature building and training: exemplars per second on this machine.
+
+    python benchmarks/train.py [--data data/paper/train] [--device auto|cpu|cuda] [--steps 40]
+
+1. Features: the one builder over the whole training recording (every step, in memory; the
+   cached path adds writing ~2.7 GB of .npy files). Goal: under 2 minutes for the 6 h
+   recording on 2 cores.
+2. Training: optimizer steps of each model at the paper scale's batch size on exemplars of
+   that recording, after a warm-up. Goal: above 3,000 exemplars/s on 2 cores.
+3. Inference: all 25 modes (validation and open-loop evaluation) and the closed loop's call,
+   the most likely mode of 40 actors at once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from inttrajsim.dataset import recording_exemplars
+from inttrajsim.evaluate import exemplar_tensors, gather
+from inttrajsim.intersection_map import IntersectionMap
+from inttrajsim.models import MODELS, build_model
+from inttrajsim.recording import read_recording
+from inttrajsim.train import default_config, resolve_device
+
+#: Actors per call in the closed-loop timing: about the vehicles a model drives at once.
+LOOP_ACTORS = 40
+
+
+def bench_features(data: str) -> dict[str, np.ndarray]:
+    frame, meta = read_recording(data)
+    imap = IntersectionMap()
+    start = time.perf_counter()
+    ex = recording_exemplars(frame, meta, imap)
+    wall = time.perf_counter() - start
+    print(f"features: {len(frame):,} rows -> {len(ex):,} exemplars in {wall:.1f} s | "
+          f"{len(ex) / wall:,.0f} exemplars/s")
+    return ex.arrays
+
+
+def bench_model(name: str, tensors: dict, device: torch.device, steps: int) -> None:
+    config = default_config(name, "paper")
+    torch.manual_seed(0)
+    model = build_model(config.model).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    rng = np.random.default_rng(0)
+    n = len(tensors["history"])
+    warmup = 5
+
+    def sync() -> None:
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+
+    for i in range(warmup + steps):
+        if i == warmup:
+            sync()
+            start = time.perf_counter()
+        batch = gather(tensors, rng.integers(0, n, config.batch_size), device)
+        loss, _ = model.loss(batch, beta=1.0)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+        optimizer.step()
+    sync()
+    train_rate = steps * config.batch_size / (time.perf_counter() - start)
+
+    model.eval()
+    with torch.no_grad():
+        batch = gather(tensors, rng.integers(0, n, 1024), device)
+        model.mixture(batch)
+        sync()
+        start = time.perf_counter()
+        model.mixture(batch)
+        sync()
+        modes_rate = 1024 / (time.perf_counter() - start)
+        loop = gather(tensors, rng.integers(0, n, LOOP_ACTORS), device)
+        model.most_likely(loop)
+        start = time.perf_counter()
+        for _ in range(20):
+            model.most_likely(loop)
+        sync()
+        loop_ms = (time.perf_counter() - start) / 20 * 1000
+    print(f"{name}: training {train_rate:,.0f} exemplars/s (batch {config.batch_size}, "
+          f"{steps} steps) | all 25 modes {modes_rate:,.0f} exemplars/s | closed-loop call "
+          f"({LOOP_ACTORS} actors, most likely mode) {loop_ms:.1f} ms")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", default="data/paper/train", help="training recording")
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--steps", type=int, default=40, help="timed optimizer steps per model")
+    args = parser.parse_args()
+    device = resolve_device(args.device)
+    print(f"device {device}, {torch.get_num_threads()} threads, torch {torch.__version__}")
+    tensors = exemplar_tensors(bench_features(args.data))
+    for name in MODELS:
+        bench_model(name, tensors, device, args.steps)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,219 @@
+"""The two models, their checkpoints, training (resume, determinism) and the two commands."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from inttrajsim.cli import main
+from inttrajsim.dataset import recording_exemplars
+from inttrajsim.errors import InputError
+from inttrajsim.evaluate import exemplar_tensors, gather
+from inttrajsim.models import MODELS, IntTrajSim, ModelConfig, build_model, to_batch
+from inttrajsim.recording import write_recording
+from inttrajsim.train import (LAST_NAME, default_config, load_checkpoint, read_checkpoint,
+                              save_checkpoint, train)
+
+#: A small model for the tests that train: the architecture of DESIGN.md at width 32.
+TINY = dict(hidden=32, future_hidden=16)
+
+
+@pytest.fixture(scope="module")
+def tensors(short_recording, imap):
+    frame, meta = short_recording
+    return exemplar_tensors(recording_exemplars(frame, meta, imap).arrays)
+
+
+@pytest.fixture(scope="module")
+def batch(tensors):
+    """64 exemplars spread over the recording, some with neighbours, some without."""
+    n = len(tensors["history"])
+    return gather(tensors, np.linspace(0, n - 1, 64).astype(int), torch.device("cpu"))
+
+
+@pytest.fixture(scope="module")
+def recordings(short_recording, tmp_path_factory):
+    """The short recording as a training folder, and its first 100 s as an evaluation one."""
+    frame, meta = short_recording
+    root = tmp_path_factory.mktemp("recordings")
+    write_recording(frame, meta, root / "train")
+    early = frame[frame["step"] < frame["step"].min() + 1000]
+    write_recording(early, meta, root / "eval")
+    return root
+
+
+def make(name, seed=0, **kw):
+    torch.manual_seed(seed)
+    return build_model(ModelConfig(model=name, **kw)).eval()
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_forward_shapes_and_mixture_weights(name, batch):
+    model = make(name)
+    b = len(batch["history"])
+    with torch.no_grad():
+        mix = model.mixture(batch)
+        assert mix.log_pi.shape == (b, 25)
+        assert mix.mean.shape == mix.log_sigma.shape == (b, 25, 20, 2)
+        assert mix.rho.shape == (b, 25, 20)
+        torch.testing.assert_close(mix.log_pi.exp().sum(-1), torch.ones(b))
+        assert (mix.rho.abs() < 1).all() and torch.isfinite(mix.log_prob(batch["future"])).all()
+        most = model.most_likely(batch)
+        assert most.shape == (b, 20, 2)
+        torch.testing.assert_close(most, mix.most_likely(), atol=1e-5, rtol=0)
+        assert model.sample(batch, torch.Generator().manual_seed(0)).shape == (b, 20, 2)
+    loss, stats = model.train().loss(batch, beta=0.5, generator=torch.Generator().manual_seed(0))
+    assert loss.shape == () and torch.isfinite(loss) and stats["kl"] >= 0
+
+
+def test_masked_keys_get_no_attention_weight(batch):
+    model = make("inttrajsim")
+    with torch.no_grad():
+        _, weights = model.encode_with_attention(batch)
+    mask = torch.cat([batch["neighbour_mask"], batch["lane_mask"],
+                      batch["signal_mask"][:, None]], 1)
+    assert weights.shape == (len(mask), 4, 5)
+    assert (~mask).any() and mask.any()
+    assert (weights.permute(0, 2, 1)[~mask] == 0).all()
+    torch.testing.assert_close(weights.sum(-1), torch.ones(len(mask), 4))
+    none = {**batch, **{k: torch.zeros_like(batch[k]) for k in
+                        ("neighbour_mask", "lane_mask", "signal_mask")}}
+    with torch.no_grad():
+        assert (model.encode_with_attention(none)[1] == 0).all()
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_masked_neighbours_are_no_vehicles(name, batch):
+    """Whatever a masked neighbour slot holds, the prediction is the same."""
+    model = make(name)
+    garbage = torch.randn_like(batch["neighbours"]) * 50
+    absent = ~batch["neighbour_mask"]
+    assert absent.any()
+    noisy = {**batch, "neighbours": torch.where(absent[..., None, None], garbage,
+                                                batch["neighbours"])}
+    with torch.no_grad():
+        torch.testing.assert_close(model.most_likely(noisy), model.most_likely(batch))
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_overfits_one_small_batch(name, batch):
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(model=name, **TINY))
+    small = {k: v[:16] for k, v in batch.items()}
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    noise = torch.Generator().manual_seed(0)
+    losses = []
+    for _ in range(300):
+        loss, _ = model.loss(small, beta=1.0, generator=noise)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+    start, end = losses[0], np.mean(losses[-10:])
+    assert end < start - 0.5 * abs(start) and end < start - 100, (start, end)
+
+
+def test_checkpoint_roundtrip_and_clear_errors(batch, tmp_path):
+    model = make("inttrajsim")
+    config = default_config("inttrajsim", "ci", seed=0)
+    path = tmp_path / "best.pt"
+    save_checkpoint(path, model, config, "sha", 1, [{"epoch": 1, "val_nll": 0.0}], None)
+    loaded, ckpt = load_checkpoint(path, expected_model="inttrajsim")
+    assert ckpt["epoch"] == 1 and ckpt["data_sha256"] == "sha" and ckpt["model"] == "inttrajsim"
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.most_likely(batch), model.most_likely(batch),
+                                   atol=0, rtol=0)
+        a, b = loaded.mixture(batch), model.mixture(batch)
+        torch.testing.assert_close(a.mean, b.mean, atol=0, rtol=0)
+
+    with pytest.raises(InputError, match="of model 'inttrajsim', not 'earlier'"):
+        load_checkpoint(path, expected_model="earlier")
+    with pytest.raises(InputError, match="no checkpoint at"):
+        load_checkpoint(tmp_path / "missing.pt")
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(InputError, match="truncated, corrupted"):
+        load_checkpoint(truncated)
+    old = torch.load(path, weights_only=True)
+    old["feature_version"] = -1
+    torch.save(old, tmp_path / "old.pt")
+    with pytest.raises(InputError, match="feature version -1"):
+        load_checkpoint(tmp_path / "old.pt")
+
+
+def test_training_is_seeded_and_resumes_exactly(recordings, tmp_path, monkeypatch):
+    monkeypatch.setenv("INTTRAJSIM_CACHE", str(tmp_path / "cache"))
+    config = default_config("earlier", "ci", seed=3, epochs=2, exemplars_per_epoch=1024,
+                            batch_size=128, val_exemplars=256,
+                            model_config=ModelConfig(model="earlier", **TINY))
+    straight = train(config, recordings / "train", tmp_path / "straight", "cpu", progress=False)
+    assert straight["epoch"] == 2 and np.isfinite(straight["val_nll"])
+    for name in ("best.pt", "last.pt", "metrics.csv", "config.json"):
+        assert (tmp_path / "straight" / name).exists()
+
+    train(dataclasses.replace(config, epochs=1), recordings / "train", tmp_path / "split", "cpu",
+          progress=False)
+    with pytest.raises(InputError, match="already holds a training run"):
+        train(config, recordings / "train", tmp_path / "split", "cpu", progress=False)
+    resumed = train(config, recordings / "train", tmp_path / "split", "cpu",
+                    resume=tmp_path / "split" / LAST_NAME, progress=False)
+    assert resumed["val_nll"] == straight["val_nll"]
+    a = read_checkpoint(tmp_path / "straight" / LAST_NAME)["state_dict"]
+    b = read_checkpoint(tmp_path / "split" / LAST_NAME)["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(InputError, match="not 'inttrajsim'"):
+        train(dataclasses.replace(config, model=ModelConfig(model="inttrajsim")),
+              recordings / "train", tmp_path / "split", "cpu",
+              resume=tmp_path / "split" / LAST_NAME, progress=False)
+
+
+def test_train_and_evaluate_commands(recordings, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("INTTRAJSIM_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "run"
+    code = main(["train", "--model", "inttrajsim", "--scale", "ci", "--data",
+                 str(recordings / "train"), "--epochs", "1", "--exemplars-per-epoch", "256",
+                 "--device", "cpu", "--out", str(out), "--quiet"])
+    assert code == 0 and (out / "best.pt").exists()
+    assert "trained for 1 epochs" in capsys.readouterr().out
+    model, _ = load_checkpoint(out / "best.pt", "inttrajsim")
+    assert isinstance(model, IntTrajSim)
+
+    code = main(["evaluate-open-loop", "--checkpoint", str(out / "best.pt"), "--data",
+                 str(recordings / "eval"), "--out", str(tmp_path / "eval"), "--quiet"])
+    assert code == 0
+    import pandas as pd
+
+    table = pd.read_csv(tmp_path / "eval" / "open_loop.csv")
+    assert table["predictor"].tolist() == ["constant_velocity", "inttrajsim"]
+    assert (table["min_ade_25"] <= table["ade"] + 1e-4).all()
+    assert (table["ade"] < table["fde"]).all() and table["nll"].isna().tolist() == [True, False]
+    capsys.readouterr()
+
+    for argv, message in [
+        (["train", "--model", "transformer", "--scale", "ci", "--data",
+          str(recordings / "train"), "--out", str(tmp_path / "x")], "unknown model"),
+        (["train", "--model", "earlier", "--scale", "ci", "--data", str(tmp_path / "nowhere"),
+          "--out", str(tmp_path / "x")], "no training recording"),
+        (["evaluate-open-loop", "--checkpoint", str(tmp_path / "nope.pt"), "--data",
+          str(recordings / "eval"), "--out", str(tmp_path / "x")], "no checkpoint at"),
+    ]:
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and message in err
+
+
+def test_to_batch_takes_the_builders_output(imap):
+    from inttrajsim.features import FeatureMap, Scene, WINDOW, build_features
+
+    fmap = FeatureMap.from_map(imap)
+    positions = np.stack([np.c_[np.linspace(-45, -40, WINDOW), np.full(WINDOW, -8.0)]])
+    scene = Scene.single(positions, np.ones((1, WINDOW), bool),
+                         imap.movement_code(["EB"], ["T"]), np.array([8]), np.array([False]),
+                         "G" * imap.n_links)
+    model = make("inttrajsim")
+    with torch.no_grad():
+        nxt = model.most_likely(to_batch(build_features(fmap, scene)))
+    assert nxt.shape == (1, 20, 2) and torch.isfinite(nxt).all()
