@@ -80,18 +80,20 @@ class TrainConfig:
 
 #: Per-scale defaults of the training run (the CLI's --epochs and --seed override them).
 #:
-#: ``paper``: 1.34M training exemplars (6 h recording, last 10 % held out). An epoch presents a
-#: fresh random 600,000 of them (consecutive steps of one vehicle are nearly identical, so a
-#: subsample loses little and gives more frequent validation and checkpoints); 12 epochs =
-#: 7.2M exemplars, about 5.4 passes over the data. At the measured ~2,900 training
-#: exemplars/s of IntTrajSim on 2 cores (benchmarks/train.py) an epoch takes about 3.5 min
-#: plus ~25 s of validation: about 50 min per model on an unshared machine, under 90 when the
-#: two cores are shared. The earlier model is faster. On a GPU the same run takes minutes.
+#: ``paper``: 1,344,177 training exemplars (6 h recording, the last 10 % of its time held out:
+#: 151,103 validation exemplars, of which an evenly spaced 10,000 validate each epoch). An
+#: epoch presents a fresh random 700,000 training exemplars (consecutive steps of one vehicle
+#: are nearly identical, so a subsample loses little and gives more frequent validation and
+#: checkpoints); 15 epochs = 10.5M exemplars, about 7.8 passes over the data. Measured on the
+#: 2-core development machine (paper data, batch 512): IntTrajSim trains at ~3,200
+#: exemplars/s and validates in ~13 s, i.e. ~3.9 min per epoch and ~58 min per run; the
+#: earlier model at ~3,700/s, ~3.4 min per epoch, ~50 min. That leaves room for the two cores
+#: being shared (up to ~1.5x slower) within 90 minutes. On a GPU the same run takes minutes.
 SCALE_DEFAULTS: dict[str, dict] = {
     "ci": dict(epochs=2, batch_size=256, exemplars_per_epoch=None, learning_rate=1e-3,
                lr_decay=0.9, grad_clip=5.0, beta_max=1.0, anneal_epochs=1.0,
                val_fraction=0.1, val_exemplars=2_000),
-    "paper": dict(epochs=12, batch_size=512, exemplars_per_epoch=600_000, learning_rate=1e-3,
+    "paper": dict(epochs=15, batch_size=512, exemplars_per_epoch=700_000, learning_rate=1e-3,
                   lr_decay=0.85, grad_clip=5.0, beta_max=1.0, anneal_epochs=2.0,
                   val_fraction=0.1, val_exemplars=10_000),
 }
