@@ -217,3 +217,54 @@ def test_to_batch_takes_the_builders_output(imap):
     with torch.no_grad():
         nxt = model.most_likely(to_batch(build_features(fmap, scene)))
     assert nxt.shape == (1, 20, 2) and torch.isfinite(nxt).all()
+
+
+def test_model_driver_sees_what_training_saw(short_recording, imap, tmp_path):
+    """No train/serve skew: the closed loop's driver, shown the Recording step by step as the
+    loop shows it the live scene, builds exactly the training exemplars' features."""
+    from types import SimpleNamespace
+
+    from inttrajsim.features import WINDOW
+    from inttrajsim.model_driver import ModelDriver
+    from inttrajsim.recording import states_at
+
+    frame, meta = short_recording
+    path = tmp_path / "best.pt"
+    save_checkpoint(path, make("inttrajsim"), default_config("inttrajsim", "ci"), "sha", 1,
+                    [], None)
+    driver = ModelDriver(path, imap, "inttrajsim")
+    assert driver.history_steps == WINDOW and len(driver.checkpoint_sha256) == 64
+
+    steps = np.arange(frame["step"].min(), frame["step"].min() + 900)
+    ids = np.array(sorted(frame["vehicle_id"].unique()))
+    grid = np.full((len(ids), steps[-1] + 1, 2), np.nan)
+    heading = np.zeros((len(ids), steps[-1] + 1))
+    part = frame[frame["step"] <= steps[-1]]
+    v = np.searchsorted(ids, part["vehicle_id"])
+    grid[v, part["step"]] = part[["x", "y"]].to_numpy()
+    heading[v, part["step"]] = part["heading"]
+    movement = frame.groupby("vehicle_id")[["approach", "maneuver"]].first().loc[ids]
+    for step in steps:
+        present = np.flatnonzero(np.isfinite(grid[:, step, 0]))
+        window = grid[present, step - WINDOW + 1:step + 1]
+        scene = SimpleNamespace(
+            step=step, signal_state="".join(states_at(meta["signal_timeline"], [step])[0]),
+            vehicle_ids=tuple(ids[present]), approach=movement["approach"].to_numpy()[present],
+            maneuver=movement["maneuver"].to_numpy()[present], history=window,
+            heading=heading[present, step],
+            controlled=np.isfinite(window[:, -20:, 0]).all(axis=1))
+        if step < steps[-1]:
+            driver.features(scene)
+    feats, current = driver.features(scene)
+    ex = recording_exemplars(frame, meta, imap)
+    here = np.flatnonzero(ex.arrays["step"] == steps[-1])
+    names = np.asarray(ex.meta["vehicle_ids"])[ex.arrays["vehicle"][here]]
+    controlled = np.array(scene.vehicle_ids)[scene.controlled]
+    assert len(here) >= 3 and set(names) <= set(controlled)
+    rows = np.searchsorted(controlled, names)
+    for name in feats.__dataclass_fields__:
+        np.testing.assert_array_equal(getattr(feats, name)[rows], ex.arrays[name][here],
+                                      err_msg=name)
+    nxt = driver.predict(scene)  # the same step again: link tracking is idempotent
+    assert nxt.shape == (len(controlled), 2) and np.isfinite(nxt).all()
+    assert np.abs(nxt - current).max() < 5.0  # one 0.1 s step, even from untrained weights
