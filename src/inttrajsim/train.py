@@ -305,6 +305,9 @@ def train(config: TrainConfig, data_dir: str | Path, out_dir: str | Path,
             beta = beta_at(config, epoch * steps_per_epoch + i, steps_per_epoch)
             batch = gather(tensors, order[i * config.batch_size:(i + 1) * config.batch_size], dev)
             loss, stats = model.loss(batch, beta, noise)
+            if not torch.isfinite(loss):
+                raise RuntimeError(f"non-finite training loss at epoch {epoch + 1}, batch {i}: "
+                                   f"lower the learning rate or the gradient clip")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
