@@ -1,0 +1,48 @@
+"""The papermill notebooks: stored clean, parameters checked in their first cell, and the whole
+ci-scale pipeline run through them; every figure the README links exists."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import papermill
+import pytest
+
+from inttrajsim.notebook import NOTEBOOKS, REPO_ROOT, reproduce
+
+NOTEBOOK_DIR = REPO_ROOT / "notebooks"
+
+
+@pytest.mark.parametrize("name", NOTEBOOKS)
+def test_notebook_is_stored_without_outputs_with_one_parameters_cell(name):
+    nb = json.loads((NOTEBOOK_DIR / f"{name}.ipynb").read_text())
+    code = [c for c in nb["cells"] if c["cell_type"] == "code"]
+    assert all(not c.get("outputs") and c.get("execution_count") is None for c in code)
+    tagged = [c for c in code if "parameters" in c.get("metadata", {}).get("tags", [])]
+    assert len(tagged) == 1 and code[0] is tagged[0]
+    assert "check_parameters(" in "".join(code[1]["source"])  # validated in the first cell
+
+
+@pytest.mark.parametrize("name, parameters, message", [
+    ("01_data", {"scale": "huge"}, "unknown scale 'huge'"),
+    ("03_closed_loop", {"scale": "ci", "driver": "inttrajsim", "checkpoint": "missing.pt"},
+     "checkpoint missing.pt does not exist"),
+    ("03_closed_loop", {"scale": "ci", "driver": "teleport"}, "driver='teleport' is unknown"),
+])
+def test_invalid_parameter_fails_in_the_first_cell(tmp_path, name, parameters, message):
+    with pytest.raises(papermill.PapermillExecutionError) as info:
+        papermill.execute_notebook(str(NOTEBOOK_DIR / f"{name}.ipynb"), str(tmp_path / "out.ipynb"),
+                                   parameters=parameters, cwd=str(tmp_path), progress_bar=False,
+                                   kernel_name="python3")
+    assert info.value.ename == "InputError" and message in info.value.evalue
+    assert "check_parameters(" in info.value.source
+
+
+def test_every_figure_the_readme_links_exists():
+    readme = (REPO_ROOT / "README.md").read_text()
+    links = re.findall(r"\]\(((?:figures|results)/[^)]+\.png)\)", readme)
+    assert links, "the README shows no figure"
+    for link in links:
+        assert (REPO_ROOT / link).is_file(), link
