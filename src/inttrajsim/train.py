@@ -84,16 +84,16 @@ class TrainConfig:
 #: 151,103 validation exemplars, of which an evenly spaced 10,000 validate each epoch). An
 #: epoch presents a fresh random 700,000 training exemplars (consecutive steps of one vehicle
 #: are nearly identical, so a subsample loses little and gives more frequent validation and
-#: checkpoints); 15 epochs = 10.5M exemplars, about 7.8 passes over the data. Measured on the
+#: checkpoints); 10 epochs = 7M exemplars, about 5.2 passes over the data. Measured on the
 #: 2-core development machine (paper data, batch 512): IntTrajSim trains at ~3,200
-#: exemplars/s and validates in ~13 s, i.e. ~3.9 min per epoch and ~58 min per run; the
-#: earlier model at ~3,700/s, ~3.4 min per epoch, ~50 min. That leaves room for the two cores
-#: being shared (up to ~1.5x slower) within 90 minutes. On a GPU the same run takes minutes.
+#: exemplars/s and validates in ~13 s, i.e. ~3.9 min per epoch and ~40 min per run; the
+#: earlier model at ~3,700/s, ~3.4 min per epoch, ~35 min. The committed checkpoints were
+#: trained this way with the two models side by side, one core each. On a GPU: minutes.
 SCALE_DEFAULTS: dict[str, dict] = {
     "ci": dict(epochs=2, batch_size=256, exemplars_per_epoch=None, learning_rate=1e-3,
                lr_decay=0.9, grad_clip=5.0, beta_max=1.0, anneal_epochs=1.0,
                val_fraction=0.1, val_exemplars=2_000),
-    "paper": dict(epochs=15, batch_size=512, exemplars_per_epoch=700_000, learning_rate=1e-3,
+    "paper": dict(epochs=10, batch_size=512, exemplars_per_epoch=700_000, learning_rate=1e-3,
                   lr_decay=0.85, grad_clip=5.0, beta_max=1.0, anneal_epochs=2.0,
                   val_fraction=0.1, val_exemplars=10_000),
 }
