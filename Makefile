@@ -18,14 +18,14 @@ $(STAMP):
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest
 
-# The pipeline as far as it exists: the ground-truth recordings of the chosen scale, the
-# metrics of the evaluation recording (our Table III) and the TTC cross-check with SUMO's SSM.
+# Every table and figure: the notebooks run with papermill (see README). Default: the paper-scale
+# evaluation from the committed checkpoints; FROM_SCRATCH=1 also generates the training data and
+# trains both models; SCALE=ci runs everything from scratch at the small scale.
 reproduce: $(STAMP)
-	$(VENV)/bin/inttrajsim generate --scale $(SCALE) --seed $(SEED) --out data/$(SCALE)
-	$(VENV)/bin/inttrajsim evaluate data/$(SCALE)/eval --out results/$(SCALE)/ground_truth
-	$(VENV)/bin/inttrajsim evaluate data/$(SCALE)/train --out results/$(SCALE)/ground_truth_train
-	$(VENV)/bin/inttrajsim ssm-check data/$(SCALE)/eval --out results/$(SCALE)/ground_truth --quiet
+	$(VENV)/bin/inttrajsim reproduce --scale $(SCALE) --seed $(SEED) $(if $(FROM_SCRATCH),--from-scratch)
 
 benchmark: $(STAMP)
 	$(VENV)/bin/python benchmarks/generate.py --train
 	$(VENV)/bin/python benchmarks/metrics.py
+	$(VENV)/bin/python benchmarks/train.py
+	$(VENV)/bin/python benchmarks/closed_loop.py --driver inttrajsim --checkpoint results/paper/checkpoints/inttrajsim/best.pt

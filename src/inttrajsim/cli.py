@@ -100,6 +100,13 @@ def _evaluate_open_loop(args: argparse.Namespace) -> int:
     return 0
 
 
+def _reproduce(args: argparse.Namespace) -> int:
+    from .notebook import reproduce
+
+    reproduce(args.scale, args.seed, from_scratch=args.from_scratch)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="inttrajsim", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -190,6 +197,18 @@ def build_parser() -> argparse.ArgumentParser:
     ssm.add_argument("--out", required=True, help="output folder")
     ssm.add_argument("--quiet", action="store_true", help="no progress bar")
     ssm.set_defaults(func=_ssm_check)
+
+    rep = sub.add_parser(
+        "reproduce", help="run the notebooks with papermill: every table and figure",
+        description="Execute notebooks/01_data, (02_train per model,) 03_closed_loop per "
+                    "driver and 04_paper; executed copies go to results/SCALE/notebooks/, "
+                    "tables to results/SCALE/, figures to figures/ (paper scale).")
+    rep.add_argument("--scale", default="paper", help=f"one of {', '.join(SCALES)}; ci always "
+                     "runs from scratch")
+    rep.add_argument("--seed", type=int, default=DEFAULT_SEED)
+    rep.add_argument("--from-scratch", action="store_true", help="also generate the training "
+                     "recording and train both models (paper: about 2 hours on 2 cores)")
+    rep.set_defaults(func=_reproduce)
     return parser
 
 

@@ -45,7 +45,7 @@ _VARIABLES = (libsumo.constants.VAR_POSITION, libsumo.constants.VAR_ANGLE)
 
 
 @dataclass(frozen=True)
-class Scene:
+class LiveScene:
     """The live state a driver sees at one step: every vehicle inside the study area.
 
     ``history[i]`` holds vehicle i's last positions inside the study area, oldest first
@@ -74,7 +74,7 @@ class Driver(Protocol):
     history_steps: int
     moves_vehicles: bool
 
-    def predict(self, scene: Scene) -> np.ndarray | None: ...
+    def predict(self, scene: LiveScene) -> np.ndarray | None: ...
 
 
 class SumoDriver:
@@ -84,7 +84,7 @@ class SumoDriver:
     history_steps = WARMUP_STEPS
     moves_vehicles = False
 
-    def predict(self, scene: Scene) -> np.ndarray | None:
+    def predict(self, scene: LiveScene) -> np.ndarray | None:
         return None
 
 
@@ -95,7 +95,7 @@ class ConstantVelocityDriver:
     history_steps = WARMUP_STEPS
     moves_vehicles = True
 
-    def predict(self, scene: Scene) -> np.ndarray:
+    def predict(self, scene: LiveScene) -> np.ndarray:
         last = scene.history[scene.controlled, -1]
         return last + (last - scene.history[scene.controlled, -2])
 
@@ -240,7 +240,7 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
             clock = now
             continue
         movement = [run.movements[index[v]] for v in scene_ids]
-        scene = Scene(step=step, signal_state=run.signal_state,
+        scene = LiveScene(step=step, signal_state=run.signal_state,
                       vehicle_ids=tuple(scene_ids),
                       approach=np.array([m[0] for m in movement], dtype=object),
                       maneuver=np.array([m[1] for m in movement], dtype=object),

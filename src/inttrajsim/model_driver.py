@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .closed_loop import LiveScene
 from .features import (WINDOW, FeatureMap, Features, Scene, build_features, carry_links,
                        observed_links)
 from .intersection_map import IntersectionMap
@@ -46,7 +47,7 @@ class ModelDriver:
         #: Seconds spent building features and running the model (the closed-loop benchmark).
         self.timing_s = {"features": 0.0, "model": 0.0}
 
-    def features(self, scene) -> tuple[Features, np.ndarray]:
+    def features(self, scene: LiveScene) -> tuple[Features, np.ndarray]:
         """Track the links of every scene vehicle one step on; the controlled ones' features.
 
         Returns the features and the current positions (n_controlled, 2) of the controlled
@@ -70,7 +71,7 @@ class ModelDriver:
         live = Scene.single(positions, valid, movement, link, reached, scene.signal_state)
         return build_features(self.fmap, live, actors), current[actors]
 
-    def predict(self, scene) -> np.ndarray:
+    def predict(self, scene: LiveScene) -> np.ndarray:
         """Next positions (n_controlled, 2) of the controlled vehicles."""
         start = time.perf_counter()
         feats, current = self.features(scene)
