@@ -46,3 +46,26 @@ def test_every_figure_the_readme_links_exists():
     assert links, "the README shows no figure"
     for link in links:
         assert (REPO_ROOT / link).is_file(), link
+
+
+def test_ci_scale_pipeline_through_all_notebooks(tmp_path):
+    """`inttrajsim reproduce --scale ci`: data, both models trained, three closed loops, the
+    paper's tables and figures, every notebook executed by papermill."""
+    reproduce("ci", root=tmp_path)
+    results = tmp_path / "results" / "ci"
+    executed = {p.stem for p in (results / "notebooks").glob("*.ipynb")}
+    assert executed == {"01_data", "02_train_inttrajsim", "02_train_earlier",
+                        "03_closed_loop_constant-velocity", "03_closed_loop_inttrajsim",
+                        "03_closed_loop_earlier", "04_paper"}
+    for name in ("table1", "table2", "table3"):
+        for ext in ("csv", "md", "tex"):
+            assert (results / "tables" / f"{name}.{ext}").is_file()
+    claims = (results / "tables" / "claims.md").read_text()
+    assert claims.count("\n") == 8 and "for us" in claims
+    for model in ("inttrajsim", "earlier"):
+        assert (results / "checkpoints" / model / "best.pt").is_file()
+        assert (results / "checkpoints" / model / "open_loop.csv").is_file()
+    figures = {p.name for p in (results / "figures").glob("*.png")}
+    assert {"fig1_data_flow.png", "fig2_architecture.png", "fig3_map.png",
+            "metrics_comparison.png", "sample_rollouts.png",
+            "distribution_speed_mps.png"} <= figures

@@ -26,6 +26,7 @@ import numpy as np
 import pandas as pd
 
 from .errors import InputError
+from .features import HEADING_MIN_STEP
 from .groundtruth import SumoRun, to_recording
 from .intersection_map import IntersectionMap
 from .scenario import STEP_LENGTH, Scenario
@@ -38,8 +39,6 @@ OFF_MAP_DISTANCE_M = 5.0
 #: Longest time (s) a driver may control one vehicle; longer is reported as ``lifetime_cap``
 #: (a stalled model must not keep a vehicle in the junction for ever).
 LIFETIME_CAP_S = 300.0
-#: A displacement shorter than this (m) keeps the previous heading (DESIGN.md section 4).
-HEADING_MIN_STEP_M = 0.05
 
 _VARIABLES = (libsumo.constants.VAR_POSITION, libsumo.constants.VAR_ANGLE)
 
@@ -256,7 +255,7 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
                 remove(vid, "invalid_prediction")
                 continue
             d = p - own[vid]
-            if np.hypot(*d) > HEADING_MIN_STEP_M:
+            if np.hypot(*d) > HEADING_MIN_STEP:
                 own_heading[vid] = float(np.arctan2(d[1], d[0]))
             own[vid] = p
             try:

@@ -17,7 +17,6 @@ The same :func:`open_loop_metrics` validates every training epoch.
 from __future__ import annotations
 
 import csv
-import os
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +24,7 @@ import torch
 from tqdm import tqdm
 
 from .features import FUTURE_STEPS, Features
+from .fileio import atomic_write
 from .models import Batch, TrajectoryModel
 from .scenario import STEP_LENGTH
 
@@ -88,16 +88,15 @@ def constant_velocity_metrics(tensors: dict[str, torch.Tensor], index: np.ndarra
 
 def write_table(rows: list[dict], path: Path) -> Path:
     """Write the open-loop table atomically (temporary file, then rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS)
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: (f"{v:.4f}" if isinstance(v, float) and np.isfinite(v) else
-                                 "" if isinstance(v, float) else v) for k, v in row.items()})
-    os.replace(tmp, path)
-    return path
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=COLUMNS)
+            writer.writeheader()
+            for row in rows:
+                writer.writerow({k: (f"{v:.4f}" if isinstance(v, float) and np.isfinite(v) else
+                                     "" if isinstance(v, float) else v) for k, v in row.items()})
+
+    return atomic_write(path, write)
 
 
 def evaluate_open_loop(checkpoints: list[str | Path], data_dir: str | Path, out_dir: str | Path,

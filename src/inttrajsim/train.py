@@ -26,7 +26,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
 import pickle
 import time
 import zipfile
@@ -40,6 +39,7 @@ from tqdm import tqdm
 from .errors import InputError
 from .evaluate import exemplar_tensors, gather, open_loop_metrics
 from .features import FEATURE_VERSION
+from .fileio import atomic_write
 from .models import MODELS, ModelConfig, TrajectoryModel, build_model
 from .recording import code_version
 
@@ -136,14 +136,6 @@ def resolve_device(device: str | torch.device) -> torch.device:
 # --------------------------------------------------------------------------- checkpoints
 
 
-def _atomic_write(path: Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
 
 def save_checkpoint(path: Path, model: TrajectoryModel, config: TrainConfig, data_sha256: str,
                     epoch: int, metrics: list[dict], optimizer: torch.optim.Optimizer | None
@@ -158,7 +150,7 @@ def save_checkpoint(path: Path, model: TrajectoryModel, config: TrainConfig, dat
     }
     if optimizer is not None:
         payload["optimizer"] = optimizer.state_dict()
-    _atomic_write(path, lambda tmp: torch.save(payload, tmp))
+    atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
 
 def read_checkpoint(path: str | Path, expected_model: str | None = None) -> dict:
@@ -213,7 +205,7 @@ def _write_metrics(path: Path, metrics: list[dict]) -> None:
             writer.writeheader()
             writer.writerows(metrics)
 
-    _atomic_write(path, write)
+    atomic_write(path, write)
 
 
 # --------------------------------------------------------------------------- training
@@ -282,7 +274,7 @@ def train(config: TrainConfig, data_dir: str | Path, out_dir: str | Path,
         metrics = list(ckpt["metrics"])
     start = len(metrics)
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_write(out / CONFIG_NAME, lambda tmp: tmp.write_text(json.dumps({
+    atomic_write(out / CONFIG_NAME, lambda tmp: tmp.write_text(json.dumps({
         "train_config": config.to_dict(), "feature_version": FEATURE_VERSION,
         "data": str(data_dir), "data_sha256": sha, "train_exemplars": len(train_idx),
         "val_exemplars": len(val_idx), "device": str(dev), "threads": torch.get_num_threads(),
