@@ -268,3 +268,15 @@ def test_model_driver_sees_what_training_saw(short_recording, imap, tmp_path):
     nxt = driver.predict(scene)  # the same step again: link tracking is idempotent
     assert nxt.shape == (len(controlled), 2) and np.isfinite(nxt).all()
     assert np.abs(nxt - current).max() < 5.0  # one 0.1 s step, even from untrained weights
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_decoding_one_step_is_the_first_step_of_the_full_future(name, batch):
+    """The closed loop decodes only the first step; it must be the full decode's first step."""
+    model = make(name)
+    with torch.no_grad():
+        full, first = model.most_likely(batch), model.most_likely(batch, steps=1)
+        sampled = model.sample(batch, torch.Generator().manual_seed(3), steps=1)
+    assert first.shape == sampled.shape == (len(full), 1, 2)
+    torch.testing.assert_close(first[:, 0], full[:, 0])
+    assert torch.isfinite(sampled).all()

@@ -80,9 +80,9 @@ class ModelDriver:
         if len(current) == 0:
             return np.empty((0, 2))
         batch = to_batch(feats, self.device)
-        with torch.no_grad():
-            future = (self.model.sample(batch, self.generator) if self.sample
-                      else self.model.most_likely(batch))
+        with torch.inference_mode():  # the loop uses the first step only: decode just that
+            future = (self.model.sample(batch, self.generator, steps=1) if self.sample
+                      else self.model.most_likely(batch, steps=1))
         nxt = current + future[:, 0].double().cpu().numpy()
         self.timing_s["model"] += time.perf_counter() - built
         return nxt

@@ -257,9 +257,10 @@ class LatentDecoder(nn.Module):
             _, (h, _) = self.future_encoder(future / POSITION_SCALE)
         return torch.cat([h[0], h[1]], dim=-1).float()
 
-    def decode(self, h_enc: torch.Tensor, z: torch.Tensor
+    def decode(self, h_enc: torch.Tensor, z: torch.Tensor, steps: int | None = None
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Gaussians of T steps for each row: ``h_enc`` (M, E), one-hot ``z`` (M, K).
+        """Gaussians of the first ``steps`` (default: the horizon T) steps for each row:
+        ``h_enc`` (M, E), one-hot ``z`` (M, K). The closed loop needs only the first step.
 
         Returns mean, log_sigma (M, T, 2) and rho (M, T).
         """
@@ -269,7 +270,7 @@ class LatentDecoder(nn.Module):
         y = h_enc.new_zeros(len(h_enc), 2)
         means, log_sigmas, rhos = [], [], []
         hd = self.hidden
-        for _ in range(self.horizon):
+        for _ in range(self.horizon if steps is None else steps):
             gx = gx_const + self.input_y(y / POSITION_SCALE)
             gh = self.recurrent(state)
             r = torch.sigmoid(gx[:, :hd] + gh[:, :hd])
@@ -310,21 +311,22 @@ class LatentDecoder(nn.Module):
         loss = (-log_lik + beta * kl).mean()
         return loss, {"nll_q": float(-log_lik.detach().mean()), "kl": float(kl.detach().mean())}
 
-    def sample(self, h_enc: torch.Tensor, generator: torch.Generator | None = None
-               ) -> torch.Tensor:
+    def sample(self, h_enc: torch.Tensor, generator: torch.Generator | None = None,
+               steps: int | None = None) -> torch.Tensor:
         """One future per row: z ~ p(z|x), then every step ~ its Gaussian (independently)."""
         k = torch.multinomial(self.prior_log_probs(h_enc).exp(), 1, generator=generator)[:, 0]
-        mean, log_sigma, rho = self.decode(h_enc, F.one_hot(k, self.modes).to(h_enc.dtype))
+        mean, log_sigma, rho = self.decode(h_enc, F.one_hot(k, self.modes).to(h_enc.dtype),
+                                           steps)
         eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
         sigma = log_sigma.exp()
         dx = sigma[..., 0] * eps[..., 0]
         dy = sigma[..., 1] * (rho * eps[..., 0] + torch.sqrt(1.0 - rho**2) * eps[..., 1])
         return mean + torch.stack([dx, dy], dim=-1)
 
-    def most_likely(self, h_enc: torch.Tensor) -> torch.Tensor:
+    def most_likely(self, h_enc: torch.Tensor, steps: int | None = None) -> torch.Tensor:
         """Mean (B, T, 2) of the most likely mode, decoding that mode only."""
         k = self.prior_log_probs(h_enc).argmax(-1)
-        return self.decode(h_enc, F.one_hot(k, self.modes).to(h_enc.dtype))[0]
+        return self.decode(h_enc, F.one_hot(k, self.modes).to(h_enc.dtype), steps)[0]
 
 
 # --------------------------------------------------------------------------- the two models
@@ -360,13 +362,15 @@ class TrajectoryModel(nn.Module):
         """All modes: the full 25-component predicted distribution."""
         return self.latent.mixture(self.h_enc(batch))
 
-    def most_likely(self, batch: Batch) -> torch.Tensor:
-        """The most likely mode's mean (B, 20, 2), relative to each actor's current position."""
-        return self.latent.most_likely(self.h_enc(batch))
+    def most_likely(self, batch: Batch, steps: int | None = None) -> torch.Tensor:
+        """The most likely mode's mean (B, steps or 20, 2), relative to each actor's current
+        position."""
+        return self.latent.most_likely(self.h_enc(batch), steps)
 
-    def sample(self, batch: Batch, generator: torch.Generator | None = None) -> torch.Tensor:
-        """One sampled future (B, 20, 2) per actor."""
-        return self.latent.sample(self.h_enc(batch), generator)
+    def sample(self, batch: Batch, generator: torch.Generator | None = None,
+               steps: int | None = None) -> torch.Tensor:
+        """One sampled future (B, steps or 20, 2) per actor."""
+        return self.latent.sample(self.h_enc(batch), generator, steps)
 
 
 class IntTrajSim(TrajectoryModel):
