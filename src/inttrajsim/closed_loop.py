@@ -161,6 +161,19 @@ class _History:
         return out
 
 
+class _Stopwatch:
+    """Wall time per named part of the loop: each lap is charged to the part it ends."""
+
+    def __init__(self, *parts: str) -> None:
+        self.totals = dict.fromkeys(parts, 0.0)
+        self._last = time.perf_counter()
+
+    def lap(self, part: str) -> None:
+        now = time.perf_counter()
+        self.totals[part] += now - self._last
+        self._last = now
+
+
 def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = None,
              progress: bool = True) -> tuple[pd.DataFrame, dict]:
     """Run the closed loop and return the Recording table and its sidecar."""
@@ -184,12 +197,9 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
         own_heading.pop(vid)
         history.drop(vid)
 
-    timing = {"sumo": 0.0, "driver": 0.0, "bookkeeping": 0.0}
-    clock = time.perf_counter()
+    watch = _Stopwatch("sumo", "driver", "bookkeeping")
     for step, results in run.steps():
-        now = time.perf_counter()
-        timing["sumo"] += now - clock
-        clock = now
+        watch.lap("sumo")
         index = run.vehicle_index
         ids = list(results)
         xy = np.empty((len(ids), 2))
@@ -234,22 +244,18 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
             scene_ids = [v for v in scene_ids if v not in outcome]
             controlled_ids = [v for v in scene_ids if v in own]
         if not (driver_moves and scene_ids):  # drivers see every step of their scenes
-            now = time.perf_counter()
-            timing["bookkeeping"] += now - clock
-            clock = now
+            watch.lap("bookkeeping")
             continue
         movement = [run.movements[index[v]] for v in scene_ids]
         scene = LiveScene(step=step, signal_state=run.signal_state,
-                      vehicle_ids=tuple(scene_ids),
-                      approach=np.array([m[0] for m in movement], dtype=object),
-                      maneuver=np.array([m[1] for m in movement], dtype=object),
-                      history=history.window(scene_ids, step), heading=heading[scene_rows],
-                      controlled=np.array([v in own for v in scene_ids]))
-        now = time.perf_counter()
-        timing["bookkeeping"] += now - clock
+                          vehicle_ids=tuple(scene_ids),
+                          approach=np.array([m[0] for m in movement], dtype=object),
+                          maneuver=np.array([m[1] for m in movement], dtype=object),
+                          history=history.window(scene_ids, step), heading=heading[scene_rows],
+                          controlled=np.array([v in own for v in scene_ids]))
+        watch.lap("bookkeeping")
         nxt = np.asarray(driver.predict(scene), dtype=np.float64).reshape(-1, 2)
-        clock = time.perf_counter()
-        timing["driver"] += clock - now
+        watch.lap("driver")
         for vid, p in zip(controlled_ids, nxt):
             if not np.isfinite(p).all():
                 remove(vid, "invalid_prediction")
@@ -266,9 +272,7 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
         if run.bar is not None and step % 100 == 0:
             run.bar.set_postfix(active=len(own), exited=sum(
                 r == "completed" for r in outcome.values()), refresh=False)
-        now = time.perf_counter()
-        timing["bookkeeping"] += now - clock
-        clock = now
+        watch.lap("bookkeeping")
 
     frame = to_recording(rows, list(run.vehicle_index), run.movements, imap, run.timeline,
                          controllers)
@@ -285,6 +289,6 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
                         checkpoint_sha256=getattr(driver, "checkpoint_sha256", None),
                         loop={"warmup_steps": WARMUP_STEPS, "lifetime_cap_s": LIFETIME_CAP_S,
                               "off_map_distance_m": OFF_MAP_DISTANCE_M,
-                              "timing_s": {k: round(v, 3) for k, v in timing.items()}},
+                              "timing_s": {k: round(v, 3) for k, v in watch.totals.items()}},
                         vehicles=accounting)
     return frame, meta
