@@ -13,6 +13,13 @@ every lane (``off_map``), when it has been driven for :data:`LIFETIME_CAP_S`
 (``lifetime_cap``), when its prediction is NaN or infinite (``invalid_prediction``) or when
 SUMO cannot place it (``sumo_cannot_place``). Every inserted vehicle is accounted for in the
 sidecar.
+
+A predicted position off every lane (but within :data:`OFF_MAP_DISTANCE_M`) is recorded as the
+driver's, but not placed in SUMO: SUMO keeps that vehicle at its last on-lane placement, so
+the vehicles SUMO drives react to its last position on the road. SUMO 1.28's ``keepRoute=2``
+mapping of such off-road positions crashed ``simulationStep`` (a segfault in _libsumo.so,
+reproducible at step 16491 of the earlier model's paper-scale rollout); the sidecar counts the
+skipped placements.
 """
 
 from __future__ import annotations
@@ -197,6 +204,7 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
         own_heading.pop(vid)
         history.drop(vid)
 
+    skipped_placements = 0
     watch = _Stopwatch("sumo", "driver", "bookkeeping")
     for step, results in run.steps():
         watch.lap("sumo")
@@ -256,14 +264,20 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
         watch.lap("bookkeeping")
         nxt = np.asarray(driver.predict(scene), dtype=np.float64).reshape(-1, 2)
         watch.lap("driver")
-        for vid, p in zip(controlled_ids, nxt):
-            if not np.isfinite(p).all():
+        finite = np.isfinite(nxt).all(axis=1)
+        on_lane = np.zeros(len(nxt), dtype=bool)
+        on_lane[finite] = imap.match(nxt[finite]).lane_index >= 0
+        for vid, p, ok, placeable in zip(controlled_ids, nxt, finite, on_lane):
+            if not ok:
                 remove(vid, "invalid_prediction")
                 continue
             d = p - own[vid]
             if np.hypot(*d) > HEADING_MIN_STEP:
                 own_heading[vid] = float(np.arctan2(d[1], d[0]))
             own[vid] = p
+            if not placeable:  # off every lane: SUMO keeps it at its last on-lane placement
+                skipped_placements += 1
+                continue
             try:
                 libsumo.vehicle.moveToXY(vid, "", -1, float(p[0]), float(p[1]),
                                          90.0 - np.degrees(own_heading[vid]), keepRoute=2)
@@ -289,6 +303,7 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
                         checkpoint_sha256=getattr(driver, "checkpoint_sha256", None),
                         loop={"warmup_steps": WARMUP_STEPS, "lifetime_cap_s": LIFETIME_CAP_S,
                               "off_map_distance_m": OFF_MAP_DISTANCE_M,
+                              "placements_skipped_off_lane": skipped_placements,
                               "timing_s": {k: round(v, 3) for k, v in watch.totals.items()}},
                         vehicles=accounting)
     return frame, meta
