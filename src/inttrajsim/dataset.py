@@ -30,7 +30,7 @@ from .features import (EXTRA_PAST, FEATURE_VERSION, FUTURE_STEPS, WINDOW, Featur
                        Scene, build_features, feature_shapes, future_targets, observed_links)
 from .intersection_map import IntersectionMap
 from .recording import read_metadata, read_recording, states_at
-from .scenario import _build_cached, _digest, cache_dir, network_hash
+from .scenario import build_cached, digest, cache_dir, network_hash
 
 #: Recording rows per builder call: whole steps, bounding the builder's temporaries (~0.5 GB).
 CHUNK_ROWS = 100_000
@@ -172,8 +172,8 @@ def _step_chunks(sorted_steps: np.ndarray, rows: int) -> np.ndarray:
 
 
 def _cache_key(parquet_sha256: str) -> str:
-    digest = _digest(parquet_sha256, network_hash(), str(FEATURE_VERSION))
-    return f"features-v{FEATURE_VERSION}-{digest}"
+    key = digest(parquet_sha256, network_hash(), str(FEATURE_VERSION))
+    return f"features-v{FEATURE_VERSION}-{key}"
 
 
 def _load_cached(folder: Path) -> ExemplarSet:
@@ -215,7 +215,7 @@ def load_exemplars(rec_dir: str | Path, imap: IntersectionMap | None = None,
 
     if len(frame) == 0:
         raise InputError(f"recording {rec_dir} has no rows: regenerate it")
-    return _load_cached(_build_cached(key, build))
+    return _load_cached(build_cached(key, build))
 
 
 def time_split(steps: np.ndarray, val_fraction: float = VAL_FRACTION

@@ -76,7 +76,7 @@ def cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "inttrajsim"
 
 
-def _digest(*parts: bytes | str) -> str:
+def digest(*parts: bytes | str) -> str:
     h = hashlib.sha256()
     for part in parts:
         h.update(part.encode() if isinstance(part, str) else part)
@@ -91,11 +91,11 @@ def _network_source_dir() -> Path:
 def network_hash() -> str:
     """Hash of the network sources, netconvert options and SUMO version."""
     src = _network_source_dir()
-    return _digest(*(src.joinpath(n).read_bytes() for n in _NETWORK_SOURCES),
+    return digest(*(src.joinpath(n).read_bytes() for n in _NETWORK_SOURCES),
                    *NETCONVERT_OPTIONS, sumo_version())
 
 
-def _build_cached(key: str, build) -> Path:
+def build_cached(key: str, build) -> Path:
     """The cache folder ``key``, built by ``build(tmpdir)`` into a temporary folder if missing."""
     final = cache_dir() / key
     if final.exists():
@@ -126,7 +126,7 @@ def compile_network() -> Path:
                *NETCONVERT_OPTIONS, "--output-file", str(tmp / "intersection.net.xml")]
         _run_tool(cmd, "netconvert")
 
-    return _build_cached(f"net-{network_hash()}", build) / "intersection.net.xml"
+    return build_cached(f"net-{network_hash()}", build) / "intersection.net.xml"
 
 
 def _run_tool(cmd: list[str], name: str, cwd: Path | None = None) -> None:
@@ -266,8 +266,8 @@ def generate_demand(seed: int, duration: float) -> Path:
         _run_tool(cmd, "randomTrips.py", cwd=tmp)
         (tmp / "demand.json").write_text(json.dumps({"options": options}, indent=1))
 
-    key = f"demand-{_digest(network_hash(), *options)}"
-    return _build_cached(key, build) / "routes.rou.xml"
+    key = f"demand-{digest(network_hash(), *options)}"
+    return build_cached(key, build) / "routes.rou.xml"
 
 
 @dataclass(frozen=True)

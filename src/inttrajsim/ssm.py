@@ -18,7 +18,7 @@ import pandas as pd
 
 from .groundtruth import record_ground_truth
 from .intersection_map import IntersectionMap
-from .metrics import TTC_THRESHOLD_S, ttc_events
+from .metrics import TTC_THRESHOLD_S, rows_of, ttc_events
 from .recording import COLUMNS
 from .scenario import scenario_from_metadata
 
@@ -70,8 +70,6 @@ def ttc_cross_check(frame: pd.DataFrame, meta: dict, imap: IntersectionMap,
     recorded = frame[list(COLUMNS)].sort_values(["step", "vehicle_id"]).reset_index(drop=True)
     if not recorded.equals(rerun[list(COLUMNS)].reset_index(drop=True)):
         raise RuntimeError("the SSM rerun drove different trajectories than the recording")
-
-    from .metrics import rows_of
 
     rows = rows_of(frame, imap)
     ours = ttc_events(rows.frame, rows.link, rows.reached_exit, imap)
