@@ -227,8 +227,10 @@ def plot_metric_comparison(totals: dict[str, pd.Series]) -> plt.Figure:
     for k, name in enumerate(names):
         total = totals[name]
         share = [100.0 * total[c] / total["Total Count"] for c in METRIC_COLUMNS]
+        paper = name.startswith("paper ")  # the paper's numbers: the driver's colour, hatched
         ax.bar(x + (k - (len(names) - 1) / 2) * width, share, width, label=name,
-               color=DRIVER_COLOURS.get(name.split(" ")[0]))
+               color=DRIVER_COLOURS.get(name.removeprefix("paper ")), alpha=0.45 if paper else 1.0,
+               hatch="//" if paper else None, edgecolor="white" if paper else None)
     ax.set_xticks(x, [c.replace(" ", "\n", 1) for c in METRIC_COLUMNS], fontsize=8)
     ax.set_ylabel("vehicles (%)")
     ax.legend(fontsize=8)
