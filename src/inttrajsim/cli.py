@@ -58,12 +58,12 @@ def _ssm_check(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
+    from .pipeline import check_run_arguments
     from .train import default_config, resume_config, train
 
     if args.epochs is not None and args.epochs < 1:
         raise InputError(f"--epochs {args.epochs} is not positive: pass at least 1")
-    if args.seed < 0:
-        raise InputError(f"--seed {args.seed} is negative: pass a seed >= 0")
+    check_run_arguments(args.seed)
     get_scale(args.scale)
     data = Path(args.data) if args.data else Path("data") / args.scale / "train"
     if not (data / "recording.json").exists():

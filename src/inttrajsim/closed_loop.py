@@ -190,6 +190,7 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
     history = _History(max(driver.history_steps, 2))
     own: dict[str, np.ndarray] = {}  # driver-controlled: position placed in SUMO this step
     own_heading: dict[str, float] = {}
+    own_distance: dict[str, float] = {}  # distance of own[vid] to its nearest lane centre line
     controlled_from: dict[str, int] = {}
     outcome: dict[str, str] = {}
     rows: list[tuple] = []
@@ -202,6 +203,7 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
         outcome[vid] = reason
         own.pop(vid)
         own_heading.pop(vid)
+        own_distance.pop(vid, None)
         history.drop(vid)
 
     skipped_placements = 0
@@ -241,8 +243,10 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
                     controlled_from[vid] = step
         controlled_ids = [v for v in scene_ids if v in own]
         if controlled_ids:
-            here = np.array([own[v] for v in controlled_ids])
-            far = imap.match(here).distance > OFF_MAP_DISTANCE_M
+            new = [v for v in controlled_ids if v not in own_distance]  # just handed over
+            if new:
+                own_distance.update(zip(new, imap.match(np.array([own[v] for v in new])).distance))
+            far = [own_distance[v] > OFF_MAP_DISTANCE_M for v in controlled_ids]
             for vid, off in zip(controlled_ids, far):
                 if off:
                     remove(vid, "off_map")
@@ -266,15 +270,17 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
         watch.lap("driver")
         finite = np.isfinite(nxt).all(axis=1)
         on_lane = np.zeros(len(nxt), dtype=bool)
-        on_lane[finite] = imap.match(nxt[finite]).lane_index >= 0
-        for vid, p, ok, placeable in zip(controlled_ids, nxt, finite, on_lane):
+        distance = np.full(len(nxt), np.inf)
+        placed = imap.match(nxt[finite])  # also the next step's off-map check of these positions
+        on_lane[finite], distance[finite] = placed.lane_index >= 0, placed.distance
+        for vid, p, ok, placeable, dist in zip(controlled_ids, nxt, finite, on_lane, distance):
             if not ok:
                 remove(vid, "invalid_prediction")
                 continue
             d = p - own[vid]
             if np.hypot(*d) > HEADING_MIN_STEP:
                 own_heading[vid] = float(np.arctan2(d[1], d[0]))
-            own[vid] = p
+            own[vid], own_distance[vid] = p, float(dist)
             if not placeable:  # off every lane: SUMO keeps it at its last on-lane placement
                 skipped_placements += 1
                 continue
