@@ -244,13 +244,13 @@ def test_model_driver_sees_what_training_saw(short_recording, imap, tmp_path):
     grid[v, part["step"]] = part[["x", "y"]].to_numpy()
     heading[v, part["step"]] = part["heading"]
     movement = frame.groupby("vehicle_id")[["approach", "maneuver"]].first().loc[ids]
+    codes = imap.movement_code(movement["approach"].to_numpy(), movement["maneuver"].to_numpy())
     for step in steps:
         present = np.flatnonzero(np.isfinite(grid[:, step, 0]))
         window = grid[present, step - WINDOW + 1:step + 1]
         scene = SimpleNamespace(
             step=step, signal_state="".join(states_at(meta["signal_timeline"], [step])[0]),
-            vehicle_ids=tuple(ids[present]), approach=movement["approach"].to_numpy()[present],
-            maneuver=movement["maneuver"].to_numpy()[present], history=window,
+            vehicle_ids=tuple(ids[present]), movement=codes[present], history=window,
             heading=heading[present, step],
             controlled=np.isfinite(window[:, -20:, 0]).all(axis=1))
         if step < steps[-1]:

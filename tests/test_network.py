@@ -7,7 +7,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from inttrajsim.intersection_map import STUDY_HALF_WIDTH
+from inttrajsim.intersection_map import STUDY_HALF_WIDTH, Polyline, PolylineSet
 from inttrajsim.scenario import compile_network
 
 EXPECTED_LABELS = {
@@ -114,6 +114,21 @@ def test_projection_onto_a_route(imap):
     np.testing.assert_allclose(proj.s, [10.0, 240.0, 400.0], atol=1e-9)
     np.testing.assert_allclose(proj.offset, -1.0, atol=1e-9)  # east of a northbound line = right
     np.testing.assert_allclose(proj.tangent, [[0.0, 1.0]] * 3, atol=1e-9)
+
+
+def test_projection_onto_several_polylines_at_once():
+    """Padding the shorter polylines' segments changes nothing: each column is the projection
+    onto that polyline alone (a straight line and an L of two segments, known answers; past an end the offset is the lateral part of the gap)."""
+    straight = Polyline(np.array([[0.0, 0.0], [10.0, 0.0]]))
+    corner = Polyline(np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]]))
+    points = np.array([[5.0, 2.0], [12.0, 5.0], [-3.0, -1.0]])
+    s, offset, tangent = PolylineSet((straight, corner)).project(points)
+    np.testing.assert_allclose(s, [[5.0, 5.0], [10.0, 15.0], [0.0, 0.0]])
+    np.testing.assert_allclose(offset, [[2.0, 2.0], [5.0, -2.0], [-1.0, -1.0]])
+    np.testing.assert_allclose(tangent[1], [[1.0, 0.0], [0.0, 1.0]])
+    for k, line in enumerate((straight, corner)):
+        alone = line.project(points)
+        assert np.array_equal(alone.s, s[:, k]) and np.array_equal(alone.offset, offset[:, k])
 
 
 def _requests(net_file):

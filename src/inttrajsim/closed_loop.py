@@ -62,8 +62,7 @@ class LiveScene:
     step: int
     signal_state: str
     vehicle_ids: tuple[str, ...]
-    approach: np.ndarray
-    maneuver: np.ndarray
+    movement: np.ndarray  # (n,) int: imap.movement_code of each vehicle's approach, maneuver
     history: np.ndarray  # (n, history_steps, 2)
     heading: np.ndarray  # (n,) radians
     controlled: np.ndarray  # (n,) bool
@@ -258,11 +257,9 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
         if not (driver_moves and scene_ids):  # drivers see every step of their scenes
             watch.lap("bookkeeping")
             continue
-        movement = [run.movements[index[v]] for v in scene_ids]
         scene = LiveScene(step=step, signal_state=run.signal_state,
                           vehicle_ids=tuple(scene_ids),
-                          approach=np.array([m[0] for m in movement], dtype=object),
-                          maneuver=np.array([m[1] for m in movement], dtype=object),
+                          movement=np.array([run.movement_codes[index[v]] for v in scene_ids]),
                           history=history.window(scene_ids, step), heading=heading[scene_rows],
                           controlled=np.array([v in own for v in scene_ids]))
         watch.lap("bookkeeping")

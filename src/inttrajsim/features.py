@@ -40,11 +40,11 @@ Training targets (:func:`future_targets`): the next 20 positions relative to the
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from .intersection_map import MANEUVERS, IntersectionMap, Polyline
+from .intersection_map import MANEUVERS, IntersectionMap, Polyline, PolylineSet
 from .scenario import STEP_LENGTH
 
 #: Bumped whenever the meaning, order or computation of any feature changes; caches and
@@ -106,6 +106,10 @@ class FeatureMap:
     lane_kind: np.ndarray  # (n_lanes + 1,) int: approach 0, internal 1, exit 2, off-lane 3
     link_table: np.ndarray  # (n_lanes + 1, n_maneuvers): IntersectionMap.approach_link_table
     movement_maneuver: np.ndarray  # (n_movements + 1,) maneuver index of each movement code
+    route_set: PolylineSet = field(init=False, repr=False)  # the routes, projected onto at once
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "route_set", PolylineSet(self.routes))
 
     @classmethod
     def from_map(cls, imap: IntersectionMap) -> FeatureMap:
@@ -259,16 +263,6 @@ def _kinematics(positions: np.ndarray, valid: np.ndarray
     return xy, v_all[:, EXTRA_PAST - 1:], a_all, mask
 
 
-def _project_routes(fmap: FeatureMap, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Arc length and signed lateral offset of every point on every link's route: (N, L) each."""
-    s = np.empty((len(xy), fmap.n_links))
-    offset = np.empty_like(s)
-    for k, route in enumerate(fmap.routes):  # a loop over the 11 links, not over vehicles
-        proj = route.project(xy)
-        s[:, k], offset[:, k] = proj.s, proj.offset
-    return s, offset
-
-
 def _neighbours(fmap: FeatureMap, scene_id: np.ndarray, actors: np.ndarray, link: np.ndarray,
                 present: np.ndarray, xy: np.ndarray, s: np.ndarray, offset: np.ndarray
                 ) -> np.ndarray:
@@ -344,7 +338,7 @@ def build_features(fmap: FeatureMap, scene: Scene, actors: np.ndarray | None = N
 
     xy_hist, vel, acc, mask = _kinematics(positions, valid)
     cur = positions[:, -1]
-    s, offset = _project_routes(fmap, cur)
+    s, offset, _ = fmap.route_set.project(cur)  # (N, n_links) each
     la = link[actors]
     known = la >= 0
     la0 = np.where(known, la, 0)  # any link for the arithmetic; masked where unknown
@@ -366,9 +360,9 @@ def build_features(fmap: FeatureMap, scene: Scene, actors: np.ndarray | None = N
     n_vec = N_POLYLINES * VECTORS_PER_POLYLINE
     arcs = s[actors, la0][:, None] + VECTOR_LENGTH * np.arange(n_vec + 1)
     points = np.zeros((b, n_vec + 1, 2))
-    for k, route in enumerate(fmap.routes):  # a loop over the links, not over vehicles
+    for k in np.unique(la0):  # a loop over the actors' links, not over vehicles
         rows = la0 == k
-        points[rows] = route.point_at(arcs[rows])
+        points[rows] = fmap.routes[k].point_at(arcs[rows])
     vec = np.diff(points, axis=1)
     length = np.hypot(vec[..., 0], vec[..., 1])
     unit = np.divide(vec, length[..., None], out=np.zeros_like(vec), where=length[..., None] > 0)

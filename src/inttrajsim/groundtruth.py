@@ -72,6 +72,8 @@ class SumoRun:
         self.progress, self.label = progress, label
         self.vehicle_index: dict[str, int] = {}
         self.movements: list[tuple[str, str]] = []
+        #: ``imap.movement_code`` of each vehicle's movement, by vehicle index.
+        self.movement_codes: list[int] = []
         self.still_running: list[str] = []
         self.step = 0
         self._timeline_steps: list[int] = []
@@ -103,8 +105,9 @@ class SumoRun:
                 for vid in libsumo.simulation.getDepartedIDList():
                     libsumo.vehicle.subscribe(vid, self.variables)
                     self.vehicle_index[vid] = len(self.movements)
-                    self.movements.append(self.imap.movement_of_route(
-                        libsumo.vehicle.getRoute(vid)))
+                    movement = self.imap.movement_of_route(libsumo.vehicle.getRoute(vid))
+                    self.movements.append(movement)
+                    self.movement_codes.append(self.imap.movement_keys.index(movement))
                 state = libsumo.trafficlight.getRedYellowGreenState(TLS_ID)
                 if not self._timeline_states or self._timeline_states[-1] != state:
                     self._timeline_steps.append(self.step)

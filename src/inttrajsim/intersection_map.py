@@ -75,24 +75,52 @@ class Polyline:
 
     def project(self, xy: np.ndarray) -> Projection:
         """Nearest point on the polyline of each row of ``xy`` (n, 2)."""
+        s, offset, tangent = PolylineSet((self,)).project(xy)
+        return Projection(s[:, 0], offset[:, 0], tangent[:, 0])
+
+
+class PolylineSet:
+    """Several polylines, onto all of which points are projected at once (vectorized).
+
+    The segments of every polyline are padded to the longest one; padding segments are never
+    nearest. Each point-polyline pair is computed with the same arithmetic as one polyline alone.
+    """
+
+    def __init__(self, polylines: tuple[Polyline, ...]) -> None:
+        n_seg = max(len(p._seg_len) for p in polylines)
+        shape = (len(polylines), n_seg)
+        self._start, self._delta = np.zeros((*shape, 2)), np.zeros((*shape, 2))
+        self._seg_len, self._cumulative = np.ones(shape), np.zeros(shape)
+        self._padding = np.ones(shape, dtype=bool)
+        for k, p in enumerate(polylines):
+            m = len(p._seg_len)
+            self._start[k, :m], self._delta[k, :m] = p.points[:-1], p._delta
+            self._seg_len[k, :m], self._cumulative[k, :m] = p._seg_len, p.cumulative[:-1]
+            self._padding[k, :m] = False
+
+    def project(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Arc length, signed offset (left > 0), each (n, L), and unit tangent (n, L, 2) of the
+        nearest point on each of the L polylines of every row of ``xy`` (n, 2)."""
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        out_s = np.empty(len(xy))
-        out_off = np.empty(len(xy))
-        out_tan = np.empty((len(xy), 2))
-        a, d, seg = self.points[:-1], self._delta, self._seg_len
-        for lo in range(0, len(xy), _MATCH_CHUNK):
-            p = xy[lo:lo + _MATCH_CHUNK]
-            rel = p[:, None, :] - a[None]
+        n_lines = len(self._seg_len)
+        out_s, out_off = np.empty((len(xy), n_lines)), np.empty((len(xy), n_lines))
+        out_tan = np.empty((len(xy), n_lines, 2))
+        a, d, seg = self._start, self._delta, self._seg_len
+        chunk = max(1, _MATCH_CHUNK // n_lines)
+        line = np.arange(n_lines)
+        for lo in range(0, len(xy), chunk):
+            p = xy[lo:lo + chunk]
+            rel = p[:, None, None, :] - a[None]  # (n, L, segments, 2)
             t = np.clip((rel * d).sum(-1) / seg**2, 0.0, 1.0)
             diff = rel - t[..., None] * d
-            j = np.argmin((diff**2).sum(-1), axis=1)
-            rows = np.arange(len(p))
-            tan = d[j] / seg[j, None]
-            dj = diff[rows, j]
-            out_s[lo:lo + len(p)] = self.cumulative[j] + t[rows, j] * seg[j]
-            out_off[lo:lo + len(p)] = tan[:, 0] * dj[:, 1] - tan[:, 1] * dj[:, 0]
+            j = np.argmin(np.where(self._padding, np.inf, (diff**2).sum(-1)), axis=2)  # (n, L)
+            rows = np.arange(len(p))[:, None]
+            tan = d[line, j] / seg[line, j][..., None]
+            dj = diff[rows, line, j]
+            out_s[lo:lo + len(p)] = self._cumulative[line, j] + t[rows, line, j] * seg[line, j]
+            out_off[lo:lo + len(p)] = tan[..., 0] * dj[..., 1] - tan[..., 1] * dj[..., 0]
             out_tan[lo:lo + len(p)] = tan
-        return Projection(out_s, out_off, out_tan)
+        return out_s, out_off, out_tan
 
 
 @dataclass(frozen=True)

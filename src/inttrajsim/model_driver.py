@@ -3,7 +3,7 @@
 The closed loop (:mod:`.closed_loop`) calls :meth:`ModelDriver.predict` every step with the
 live scene: every vehicle inside the study area with its last :attr:`history_steps` positions
 there (NaN before it entered, i.e. exactly the Recording's view that training saw), its heading,
-approach and maneuver, the signal state string, and which vehicles the driver moves. The driver
+movement code, the signal state string, and which vehicles the driver moves. The driver
 map-matches the current positions (as the Recording's annotation does), tracks each vehicle's
 signal link from step to step (:func:`.features.carry_links`: the loop shows it every step of
 every scene, from each vehicle's entry), builds the features of the controlled vehicles with the
@@ -56,7 +56,7 @@ class ModelDriver:
         history = np.asarray(scene.history, dtype=np.float64)
         valid = np.isfinite(history).all(axis=-1)
         positions = np.where(valid[..., None], history, 0.0)
-        movement = self.imap.movement_code(scene.approach, scene.maneuver)
+        movement = scene.movement
         current = positions[:, -1]
         match = self.imap.match(current, scene.heading, movement)
         observed, on_exit = observed_links(self.fmap, match.lane_index, match.in_junction,
