@@ -280,3 +280,49 @@ def test_decoding_one_step_is_the_first_step_of_the_full_future(name, batch):
     assert first.shape == sampled.shape == (len(full), 1, 2)
     torch.testing.assert_close(first[:, 0], full[:, 0])
     assert torch.isfinite(sampled).all()
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+@pytest.mark.parametrize("sample", [False, True], ids=["most-likely", "sample"])
+def test_the_loops_onnx_graph_computes_what_the_pytorch_model_does(name, sample, batch):
+    """The closed loop runs the model's first step in ONNX Runtime: the same numbers as the
+    PyTorch methods, for every batch size, with or without any neighbour in the batch."""
+    from inttrajsim.model_driver import OnnxFirstStep
+
+    model = make(name)
+    graph = OnnxFirstStep(model, sample, threads=1)
+    rng = np.random.default_rng(0)
+    no_neighbours = np.flatnonzero(~batch["neighbour_mask"].any(1).numpy())
+    assert len(no_neighbours) >= 2
+    for rows in (np.arange(1), np.arange(37), np.arange(64), no_neighbours):
+        part = {k: v[rows] for k, v in batch.items() if k != "future"}
+        arrays = {k: v.numpy() for k, v in part.items()}
+        with torch.no_grad():
+            if sample:
+                arrays["uniform"] = rng.random(len(rows), dtype=np.float32)
+                arrays["normal"] = rng.standard_normal((len(rows), 1, 2), dtype=np.float32)
+                expected = model.latent.sample_from_noise(
+                    model.h_enc(part), torch.from_numpy(arrays["uniform"]),
+                    torch.from_numpy(arrays["normal"]))
+            else:
+                expected = model.most_likely(part, steps=1)
+        np.testing.assert_allclose(graph(arrays), expected[:, 0].numpy(), atol=1e-5, rtol=0)
+
+
+def test_sampled_modes_follow_the_prior(batch):
+    """Inverse-CDF mode choice: over evenly spread uniforms, each mode is drawn as often as
+    p(z|x) says; with zero Gaussian noise a sample is its mode's mean."""
+    model = make("inttrajsim")
+    with torch.no_grad():
+        h_enc = model.h_enc(batch)[:3]
+        prior = model.latent.prior_log_probs(h_enc).exp()
+        means = model.mixture(batch).mean[:3, :, :1]  # (3, K, 1, 2) the modes' first steps
+        draws = 4000
+        uniform = (torch.arange(draws) + 0.5) / draws
+        rows = h_enc.repeat_interleave(draws, 0)
+        got = model.latent.sample_from_noise(rows, uniform.repeat(3), torch.zeros(3 * draws, 1, 2))
+    got = got.view(3, draws, 1, 2)
+    mode = (got[:, :, None] - means[:, None]).abs().sum((-1, -2)).argmin(-1)  # (3, draws)
+    assert ((got - means[torch.arange(3)[:, None], mode]).abs() < 1e-6).all()
+    freq = torch.stack([torch.bincount(m, minlength=25) for m in mode]).double() / draws
+    torch.testing.assert_close(freq, prior.double(), atol=1.0 / draws + 1e-6, rtol=0)

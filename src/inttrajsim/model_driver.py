@@ -9,23 +9,84 @@ signal link from step to step (:func:`.features.carry_links`: the loop shows it 
 every scene, from each vehicle's entry), builds the features of the controlled vehicles with the
 same builder as training, and returns the first step of the predicted future: the most likely
 mode's mean, or with ``sample`` a draw from the mixture.
+
+The whole inference step (scene encoder, prior, mode choice, one GRU step) runs in ONNX Runtime
+(:class:`OnnxFirstStep`): the checkpoint's own PyTorch methods, exported once when the driver
+is made, in float32 like all inference. A loop step predicts about ten vehicles; at such batch
+sizes PyTorch's per-call costs (oneDNN LSTM set-up, module dispatch) outweigh the arithmetic,
+and ONNX Runtime runs the same graph about twice as fast. Sampling takes its random numbers as
+inputs (:meth:`.models.LatentDecoder.sample_from_noise`), drawn from the driver's seeded
+generator.
 """
 
 from __future__ import annotations
 
 import hashlib
+import io
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
+import onnxruntime
 import torch
 
 from .closed_loop import LiveScene
 from .features import (WINDOW, FeatureMap, Features, Scene, build_features, carry_links,
-                       observed_links)
+                       feature_shapes, observed_links)
 from .intersection_map import IntersectionMap
-from .models import to_batch
+from .models import TrajectoryModel
 from .train import load_checkpoint
+
+
+class _FirstStep(torch.nn.Module):
+    """Features (and, to sample, the noise) -> the first predicted step (B, 2), for the export."""
+
+    def __init__(self, model: TrajectoryModel, sample: bool) -> None:
+        super().__init__()
+        self.model, self.sample = model, sample
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        n = len(Features.names())
+        h_enc = self.model.h_enc(dict(zip(Features.names(), inputs[:n])))
+        latent = self.model.latent
+        if self.sample:
+            uniform, normal = inputs[n:]
+            return latent.sample_from_noise(h_enc, uniform, normal)[:, 0]
+        return latent.most_likely(h_enc, steps=1)[:, 0]
+
+
+class OnnxFirstStep:
+    """A model's first predicted step, most likely mode or sampled, exported to ONNX and run by
+    ONNX Runtime with ``threads`` intra-op threads (float32, the batch dimension dynamic)."""
+
+    def __init__(self, model: TrajectoryModel, sample: bool, threads: int) -> None:
+        names = [*Features.names(), *(("uniform", "normal") if sample else ())]
+        shapes = [*feature_shapes().values(), *((((), np.float32), ((1, 2), np.float32))
+                                                 if sample else ())]
+        example = tuple(torch.from_numpy(np.zeros((2, *shape), dtype)) for shape, dtype in shapes)
+        graph = io.BytesIO()
+        was_training = model.training
+        model.eval()
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
+            torch.onnx.export(_FirstStep(model, sample), example, graph, dynamo=False,
+                              input_names=names, output_names=["step"],
+                              dynamic_axes={name: {0: "batch"} for name in names})
+        model.train(was_training)
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        self.session = onnxruntime.InferenceSession(graph.getvalue(), options,
+                                                    providers=["CPUExecutionProvider"])
+        # The exporter drops the inputs a model does not use (the earlier model: the lanes).
+        self.inputs = tuple(i.name for i in self.session.get_inputs())
+
+    def __call__(self, arrays: dict[str, np.ndarray]) -> np.ndarray:
+        """The first step (B, 2) float32 relative to each actor's position, from the feature
+        arrays (and ``uniform`` (B,), ``normal`` (B, 1, 2) to sample)."""
+        feed = {name: np.ascontiguousarray(arrays[name]) for name in self.inputs}
+        return self.session.run(None, feed)[0]
 
 
 class ModelDriver:
@@ -35,14 +96,14 @@ class ModelDriver:
     moves_vehicles = True
 
     def __init__(self, checkpoint: str | Path, imap: IntersectionMap, name: str,
-                 sample: bool = False, seed: int = 0, device: str = "cpu") -> None:
-        self.model, ckpt = load_checkpoint(checkpoint, expected_model=name, device=device)
+                 sample: bool = False, seed: int = 0) -> None:
+        self.model, ckpt = load_checkpoint(checkpoint, expected_model=name)
+        self.first_step = OnnxFirstStep(self.model, sample, threads=torch.get_num_threads())
         self.name = name
         self.checkpoint_sha256 = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()
         self.imap, self.fmap = imap, FeatureMap.from_map(imap)
         self.sample = sample
-        self.device = self.model.latent.head.weight.device
-        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
         self._links: dict[str, tuple[int, bool]] = {}
         #: Seconds spent building features and running the model (the closed-loop benchmark).
         self.timing_s = {"features": 0.0, "model": 0.0}
@@ -79,10 +140,10 @@ class ModelDriver:
         self.timing_s["features"] += built - start
         if len(current) == 0:
             return np.empty((0, 2))
-        batch = to_batch(feats, self.device)
-        with torch.inference_mode():  # the loop uses the first step only: decode just that
-            future = (self.model.sample(batch, self.generator, steps=1) if self.sample
-                      else self.model.most_likely(batch, steps=1))
-        nxt = current + future[:, 0].double().cpu().numpy()
+        arrays = {name: getattr(feats, name) for name in Features.names()}
+        if self.sample:
+            arrays["uniform"] = self.rng.random(len(current), dtype=np.float32)
+            arrays["normal"] = self.rng.standard_normal((len(current), 1, 2), dtype=np.float32)
+        nxt = current + self.first_step(arrays).astype(np.float64)
         self.timing_s["model"] += time.perf_counter() - built
         return nxt

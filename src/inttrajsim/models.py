@@ -60,7 +60,7 @@ LOG_SIGMA_MAX = math.log(20.0)
 RHO_LIMIT = 0.95
 #: Temperature of the Gumbel-softmax relaxation behind the straight-through gradient.
 GUMBEL_TEMPERATURE = 1.0
-#: Precisions the encoders may run in (:attr:`ModelConfig.encoder_precision`).
+#: Precisions the encoders may be trained in (:attr:`ModelConfig.encoder_precision`).
 ENCODER_PRECISIONS = ("bfloat16", "float32")
 
 Batch = dict[str, torch.Tensor]
@@ -76,19 +76,24 @@ class ModelConfig:
     modes: int = 25
     future_hidden: int = 64  # per direction: h_fut = [forward, backward] is 128 wide
     horizon: int = FUTURE_STEPS
-    # The LSTM encoders (scene and future) run under bfloat16 autocast by default: on CPUs
-    # with native bfloat16 (AMX, AVX512-BF16; this project's machines) training is ~1.4x
-    # faster, and the recurrences stay numerically harmless. The decoder, whose means
-    # accumulate over 20 steps with centimetre standard deviations, and the likelihood always
-    # run in float32. Part of the architecture so that inference uses what training used.
+    # In training the LSTM encoders (scene and future) run under bfloat16 autocast by
+    # default: on CPUs with native bfloat16 (AMX, AVX512-BF16; this project's machines) it is
+    # ~1.4x faster at training batch sizes, and the recurrences stay numerically harmless. The
+    # decoder, whose means accumulate over 20 steps with centimetre standard deviations, and the
+    # likelihood always run in float32. Inference (eval mode: open loop, closed loop) runs
+    # everything in float32, the precision of the weights themselves: on small batches it is
+    # the faster path, and the paper-scale checkpoints score the same or marginally better
+    # (IntTrajSim ADE 0.1300 m vs 0.1302 m on 20,000 evaluation exemplars).
     encoder_precision: str = "bfloat16"
 
 
-def _encoder_autocast(precision: str, device: torch.device) -> torch.autocast:
-    """Autocast context of the encoders (see :attr:`ModelConfig.encoder_precision`)."""
+def _encoder_autocast(precision: str, device: torch.device, training: bool) -> torch.autocast:
+    """Autocast context of the encoders (see :attr:`ModelConfig.encoder_precision`): bfloat16
+    only in training."""
     if precision not in ENCODER_PRECISIONS:
         raise ValueError(f"encoder precision {precision!r}: one of {ENCODER_PRECISIONS}")
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bfloat16")
+    return torch.autocast(device.type, dtype=torch.bfloat16,
+                          enabled=training and precision == "bfloat16")
 
 
 def to_batch(features: Features | dict[str, np.ndarray], device: torch.device | str = "cpu",
@@ -154,10 +159,15 @@ class NeighbourEncoder(nn.Module):
                 mask: torch.Tensor) -> torch.Tensor:
         b, k = mask.shape
         flat = _scale_steps(neighbours, step_mask).reshape(b * k, *neighbours.shape[2:3], -1)
-        out = flat.new_zeros(b * k, self.hidden)
-        present = mask.reshape(-1).nonzero(as_tuple=True)[0]
-        if len(present):
-            out = out.index_copy(0, present, self.encoder(flat[present]))
+        if torch.onnx.is_in_onnx_export():
+            # The exported graph has no data-dependent shapes (ONNX Runtime aborts on an LSTM
+            # of batch 0): every slot is encoded, absent ones zeroed; the same output.
+            out = self.encoder(flat) * mask.reshape(-1, 1).to(flat.dtype)
+        else:
+            out = flat.new_zeros(b * k, self.hidden)
+            present = mask.reshape(-1).nonzero(as_tuple=True)[0]
+            if len(present):
+                out = out.index_copy(0, present, self.encoder(flat[present]))
         return out.reshape(b, k, self.hidden)
 
 
@@ -253,7 +263,7 @@ class LatentDecoder(nn.Module):
         self.head = nn.Linear(h, 5)  # displacement x, y; log sigma x, y; correlation
 
     def encode_future(self, future: torch.Tensor) -> torch.Tensor:
-        with _encoder_autocast(self.precision, future.device):
+        with _encoder_autocast(self.precision, future.device, self.training):
             _, (h, _) = self.future_encoder(future / POSITION_SCALE)
         return torch.cat([h[0], h[1]], dim=-1).float()
 
@@ -267,7 +277,7 @@ class LatentDecoder(nn.Module):
         c = torch.cat([z, h_enc], dim=-1)
         gx_const = self.input_const(c)
         state = torch.tanh(self.init_state(c))
-        y = h_enc.new_zeros(len(h_enc), 2)
+        y = torch.zeros_like(h_enc[:, :2])  # not len(h_enc): the exported batch size varies
         means, log_sigmas, rhos = [], [], []
         hd = self.hidden
         for _ in range(self.horizon if steps is None else steps):
@@ -314,13 +324,25 @@ class LatentDecoder(nn.Module):
     def sample(self, h_enc: torch.Tensor, generator: torch.Generator | None = None,
                steps: int | None = None) -> torch.Tensor:
         """One future per row: z ~ p(z|x), then every step ~ its Gaussian (independently)."""
-        k = torch.multinomial(self.prior_log_probs(h_enc).exp(), 1, generator=generator)[:, 0]
+        n = self.horizon if steps is None else steps
+        uniform = torch.rand(len(h_enc), generator=generator, device=h_enc.device,
+                             dtype=h_enc.dtype)
+        normal = torch.randn((len(h_enc), n, 2), generator=generator, device=h_enc.device,
+                             dtype=h_enc.dtype)
+        return self.sample_from_noise(h_enc, uniform, normal)
+
+    def sample_from_noise(self, h_enc: torch.Tensor, uniform: torch.Tensor,
+                          normal: torch.Tensor) -> torch.Tensor:
+        """:meth:`sample` given its random numbers: ``uniform`` (B,) in [0, 1) picks z by the
+        inverse of p(z|x)'s cumulative distribution, ``normal`` (B, T, 2) are standard normal
+        draws of the first T steps, the steps decoded."""
+        cdf = self.prior_log_probs(h_enc).exp().cumsum(-1)
+        k = (cdf < uniform[:, None] * cdf[:, -1:]).sum(-1).clamp(max=self.modes - 1)
         mean, log_sigma, rho = self.decode(h_enc, F.one_hot(k, self.modes).to(h_enc.dtype),
-                                           steps)
-        eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+                                           normal.shape[1])
         sigma = log_sigma.exp()
-        dx = sigma[..., 0] * eps[..., 0]
-        dy = sigma[..., 1] * (rho * eps[..., 0] + torch.sqrt(1.0 - rho**2) * eps[..., 1])
+        dx = sigma[..., 0] * normal[..., 0]
+        dy = sigma[..., 1] * (rho * normal[..., 0] + torch.sqrt(1.0 - rho**2) * normal[..., 1])
         return mean + torch.stack([dx, dy], dim=-1)
 
     def most_likely(self, h_enc: torch.Tensor, steps: int | None = None) -> torch.Tensor:
@@ -349,8 +371,10 @@ class TrajectoryModel(nn.Module):
         raise NotImplementedError
 
     def h_enc(self, batch: Batch) -> torch.Tensor:
-        """h_enc in float32, the encoders run in :attr:`ModelConfig.encoder_precision`."""
-        with _encoder_autocast(self.config.encoder_precision, batch["history"].device):
+        """h_enc in float32; in training the encoders run in
+        :attr:`ModelConfig.encoder_precision`."""
+        with _encoder_autocast(self.config.encoder_precision, batch["history"].device,
+                               self.training):
             return self.encode(batch).float()
 
     def loss(self, batch: Batch, beta: float, generator: torch.Generator | None = None
