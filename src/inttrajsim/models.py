@@ -159,13 +159,16 @@ class NeighbourEncoder(nn.Module):
                 mask: torch.Tensor) -> torch.Tensor:
         b, k = mask.shape
         flat = _scale_steps(neighbours, step_mask).reshape(b * k, *neighbours.shape[2:3], -1)
+        present = mask.reshape(-1).nonzero(as_tuple=True)[0]
         if torch.onnx.is_in_onnx_export():
-            # The exported graph has no data-dependent shapes (ONNX Runtime aborts on an LSTM
-            # of batch 0): every slot is encoded, absent ones zeroed; the same output.
-            out = self.encoder(flat) * mask.reshape(-1, 1).to(flat.dtype)
+            # ONNX Runtime aborts on an LSTM of batch 0 and the graph cannot branch on the
+            # data: one all-zero row is always encoded too, into a slot that is dropped.
+            present = torch.cat([present, present.new_full((1,), b * k)])
+            flat = torch.cat([flat, flat.new_zeros(1, *flat.shape[1:])])
+            out = flat.new_zeros(b * k + 1, self.hidden)
+            out = out.index_copy(0, present, self.encoder(flat[present]))[:b * k]
         else:
             out = flat.new_zeros(b * k, self.hidden)
-            present = mask.reshape(-1).nonzero(as_tuple=True)[0]
             if len(present):
                 out = out.index_copy(0, present, self.encoder(flat[present]))
         return out.reshape(b, k, self.hidden)
