@@ -42,8 +42,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .features import (FUTURE_STEPS, POSITION_FEATURES, SIGNAL_CLASSES, STEP_FEATURES,
-                       VECTOR_FEATURES, VECTOR_LENGTH, Features)
+from .features import (FUTURE_STEPS, HISTORY_STEPS, N_NEIGHBOURS, N_POLYLINES,
+                       POSITION_FEATURES, SIGNAL_CLASSES, STEP_FEATURES, VECTOR_FEATURES,
+                       VECTOR_LENGTH, VECTORS_PER_POLYLINE, Features)
 from .intersection_map import STUDY_HALF_WIDTH
 
 #: Input scales: metres, m/s and m/s^2 divided by these are of order one for urban traffic.
@@ -148,7 +149,13 @@ class SequenceEncoder(nn.Module):
 
 
 class NeighbourEncoder(nn.Module):
-    """One LSTM for every neighbour slot; absent neighbours are not run and embed as zeros."""
+    """One LSTM for every neighbour slot; absent neighbours are not run and embed as zeros.
+
+    Besides the present neighbours one all-zero row is always encoded (and never used), so
+    that the LSTM's batch is never empty without a branch on the data: the closed loop runs
+    this code as an exported ONNX graph, which cannot branch, and ONNX Runtime aborts on an
+    LSTM of batch 0. Shapes use the fixed feature sizes, keeping the exported graph small.
+    """
 
     def __init__(self, hidden: int) -> None:
         super().__init__()
@@ -157,21 +164,14 @@ class NeighbourEncoder(nn.Module):
 
     def forward(self, neighbours: torch.Tensor, step_mask: torch.Tensor,
                 mask: torch.Tensor) -> torch.Tensor:
-        b, k = mask.shape
-        flat = _scale_steps(neighbours, step_mask).reshape(b * k, *neighbours.shape[2:3], -1)
-        present = mask.reshape(-1).nonzero(as_tuple=True)[0]
-        if torch.onnx.is_in_onnx_export():
-            # ONNX Runtime aborts on an LSTM of batch 0 and the graph cannot branch on the
-            # data: one all-zero row is always encoded too, into a slot that is dropped.
-            present = torch.cat([present, present.new_full((1,), b * k)])
-            flat = torch.cat([flat, flat.new_zeros(1, *flat.shape[1:])])
-            out = flat.new_zeros(b * k + 1, self.hidden)
-            out = out.index_copy(0, present, self.encoder(flat[present]))[:b * k]
-        else:
-            out = flat.new_zeros(b * k, self.hidden)
-            if len(present):
-                out = out.index_copy(0, present, self.encoder(flat[present]))
-        return out.reshape(b, k, self.hidden)
+        steps = (HISTORY_STEPS, STEP_FEATURES + 1)
+        flat = _scale_steps(neighbours, step_mask).reshape(-1, *steps)
+        slots = mask.reshape(-1)
+        rows = torch.cat([slots, slots.new_ones(1)]).nonzero()[:, 0]  # present + the zero row
+        encoded = self.encoder(torch.cat([flat, flat.new_zeros(1, *steps)])[rows])
+        position = (torch.cumsum(slots.long(), 0) - 1).clamp(min=0)  # each slot's row, if any
+        out = encoded[position] * slots.unsqueeze(1).to(encoded.dtype)
+        return out.reshape(-1, N_NEIGHBOURS, self.hidden)
 
 
 class MaskedMultiHeadAttention(nn.Module):
@@ -196,15 +196,15 @@ class MaskedMultiHeadAttention(nn.Module):
 
         Returns the output (B, D) and the weights (B, heads, N).
         """
-        b, n, _ = keys.shape
-        q = self.query(query).view(b, self.heads, 1, self.head_dim)
-        k = self.key(keys).view(b, n, self.heads, self.head_dim).transpose(1, 2)
-        v = self.value(keys).view(b, n, self.heads, self.head_dim).transpose(1, 2)
-        scores = (q @ k.transpose(-1, -2)).squeeze(2) / math.sqrt(self.head_dim)  # (B, H, N)
+        heads = (self.heads, self.head_dim)  # fixed sizes only: a small exported graph
+        q = self.query(query).view(-1, self.heads, 1, self.head_dim)
+        k = self.key(keys).unflatten(-1, heads).transpose(1, 2)
+        v = self.value(keys).unflatten(-1, heads).transpose(1, 2)
+        scores = (q @ k.transpose(-1, -2))[:, :, 0] / math.sqrt(self.head_dim)  # (B, H, N)
         keep = mask.unsqueeze(1)
         scores = scores.masked_fill(~keep, torch.finfo(scores.dtype).min)
         weights = torch.softmax(scores, dim=-1) * keep
-        out = (weights.unsqueeze(-1) * v).sum(dim=2).reshape(b, -1)
+        out = (weights.unsqueeze(-1) * v).sum(dim=2).flatten(1)
         return self.out(out), weights
 
 
@@ -420,11 +420,10 @@ class IntTrajSim(TrajectoryModel):
         h_hist = self.history_encoder(_scale_steps(batch["history"], batch["history_mask"]))
         h_nbr = self.neighbour_encoder(batch["neighbours"], batch["neighbour_step_mask"],
                                        batch["neighbour_mask"])
-        lanes = batch["lanes"]
-        b, p = lanes.shape[:2]
-        h_lane = self.lane_encoder(_scale_lanes(lanes).reshape(b * p, *lanes.shape[2:]))
+        lanes = _scale_lanes(batch["lanes"]).reshape(-1, VECTORS_PER_POLYLINE, VECTOR_FEATURES)
+        h_lane = self.lane_encoder(lanes).view(-1, N_POLYLINES, self.config.hidden)
         h_sig = self.signal_encoder(_scale_signal(batch["signal"]))
-        keys = torch.cat([h_nbr, h_lane.view(b, p, -1), h_sig.unsqueeze(1)], dim=1)
+        keys = torch.cat([h_nbr, h_lane, h_sig.unsqueeze(1)], dim=1)
         mask = torch.cat([batch["neighbour_mask"], batch["lane_mask"],
                           batch["signal_mask"].unsqueeze(1)], dim=1)
         attended, weights = self.attention(h_hist, keys, mask)
