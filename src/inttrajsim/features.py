@@ -263,10 +263,11 @@ def _kinematics(positions: np.ndarray, valid: np.ndarray
     return xy, v_all[:, EXTRA_PAST - 1:], a_all, mask
 
 
-def _neighbours(fmap: FeatureMap, scene_id: np.ndarray, actors: np.ndarray, link: np.ndarray,
-                present: np.ndarray, xy: np.ndarray, s: np.ndarray, offset: np.ndarray
-                ) -> np.ndarray:
+def _neighbours(fmap: FeatureMap, scene_id: np.ndarray | None, actors: np.ndarray,
+                link: np.ndarray, present: np.ndarray, xy: np.ndarray, s: np.ndarray,
+                offset: np.ndarray) -> np.ndarray:
     """Indices (B, 2) of each actor's two nearest vehicles ahead in its lane; -1 for none.
+    ``scene_id`` None: all vehicles are of one scene.
 
     Vehicle j is ahead of actor i in its lane along its route when, on i's route centre line,
     j's projection lies beyond i's (0 < gap) and j's lateral offset is within half a lane width
@@ -275,14 +276,18 @@ def _neighbours(fmap: FeatureMap, scene_id: np.ndarray, actors: np.ndarray, link
     radius. Among those, the smallest gaps along the route win. Vehicles of crossing movements
     count while they are in that corridor: they are in front of i.
     """
-    order = np.argsort(scene_id, kind="stable")
-    ids, start, count = np.unique(scene_id[order], return_index=True, return_counts=True)
-    group = np.searchsorted(ids, scene_id[actors])
-    n_cand = count[group]
-    pair_actor = np.repeat(np.arange(len(actors)), n_cand)
-    first = np.cumsum(n_cand) - n_cand
-    ramp = np.arange(n_cand.sum()) - np.repeat(first, n_cand)
-    pair_j = order[np.repeat(start[group], n_cand) + ramp]
+    if scene_id is None:  # one scene (the closed loop): every vehicle is a candidate
+        pair_actor = np.repeat(np.arange(len(actors)), len(xy))
+        pair_j = np.tile(np.arange(len(xy)), len(actors))
+    else:  # the candidates of each actor are the vehicles of its scene, in index order
+        order = np.argsort(scene_id, kind="stable")
+        ids, start, count = np.unique(scene_id[order], return_index=True, return_counts=True)
+        group = np.searchsorted(ids, scene_id[actors])
+        n_cand = count[group]
+        pair_actor = np.repeat(np.arange(len(actors)), n_cand)
+        first = np.cumsum(n_cand) - n_cand
+        ramp = np.arange(n_cand.sum()) - np.repeat(first, n_cand)
+        pair_j = order[np.repeat(start[group], n_cand) + ramp]
     a = actors[pair_actor]
     la = link[a]
     ok = (pair_j != a) & (la >= 0) & present[pair_j]
@@ -334,7 +339,7 @@ def build_features(fmap: FeatureMap, scene: Scene, actors: np.ndarray | None = N
     if not present[actors].all():
         raise ValueError("an actor has no position at t")
     link = np.asarray(scene.link, dtype=np.int64)
-    scene_id = np.zeros(n, dtype=np.int64) if scene.scene is None else np.asarray(scene.scene)
+    scene_id = None if scene.scene is None else np.asarray(scene.scene)
 
     xy_hist, vel, acc, mask = _kinematics(positions, valid)
     cur = positions[:, -1]

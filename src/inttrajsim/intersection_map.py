@@ -386,9 +386,13 @@ class IntersectionMap:
         lane_index = self._seg_lane[best_seg]
         off = best_dist > self._lane_half_width[lane_index]
         lane_index = np.where(off, -1, lane_index)
-        ids = np.array([*self.lane_ids, ""], dtype=object)
-        return LaneMatch(lane_index=lane_index, lane_id=ids[lane_index], distance=best_dist,
-                         in_junction=self.in_junction(xy))
+        return LaneMatch(lane_index=lane_index, lane_id=self._lane_id_or_off[lane_index],
+                         distance=best_dist, in_junction=self.in_junction(xy))
+
+    @cached_property
+    def _lane_id_or_off(self) -> np.ndarray:
+        """The lane ids as an object array, "" (off-lane) at index -1."""
+        return np.array([*self.lane_ids, ""], dtype=object)
 
     @cached_property
     def approach_link_table(self) -> np.ndarray:
