@@ -8,13 +8,15 @@
 2. Training: optimizer steps of each model at the paper scale's batch size on exemplars of
    that recording, after a warm-up. Goal: above 3,000 exemplars/s on 2 cores.
 3. Inference: all 25 modes (validation and open-loop evaluation) and the closed loop's call,
-   the most likely mode of 40 actors at once.
+   the first step of the most likely mode of 10 actors at once, in PyTorch and as the loop runs
+   it, the exported graph in ONNX Runtime.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -22,12 +24,16 @@ import torch
 from inttrajsim.dataset import recording_exemplars
 from inttrajsim.evaluate import exemplar_tensors, gather
 from inttrajsim.intersection_map import IntersectionMap
+from inttrajsim.model_driver import OnnxFirstStep
 from inttrajsim.models import MODELS, build_model
 from inttrajsim.recording import read_recording
 from inttrajsim.train import default_config, resolve_device
 
-#: Actors per call in the closed-loop timing: about the vehicles a model drives at once.
-LOOP_ACTORS = 40
+#: Actors per call in the closed-loop timing: about the vehicles a model drives at once
+#: (9 on average in the paper-scale IntTrajSim rollout).
+LOOP_ACTORS = 10
+#: Repetitions of the closed-loop call.
+LOOP_CALLS = 200
 
 
 def bench_features(data: str) -> dict[str, np.ndarray]:
@@ -77,15 +83,24 @@ def bench_model(name: str, tensors: dict, device: torch.device, steps: int) -> N
         sync()
         modes_rate = 1024 / (time.perf_counter() - start)
         loop = gather(tensors, rng.integers(0, n, LOOP_ACTORS), device)
-        model.most_likely(loop)
-        start = time.perf_counter()
-        for _ in range(20):
-            model.most_likely(loop)
-        sync()
-        loop_ms = (time.perf_counter() - start) / 20 * 1000
+        torch_ms = _per_call_ms(lambda: model.most_likely(loop, steps=1), sync)
+    graph = OnnxFirstStep(model.cpu(), sample=False, threads=torch.get_num_threads())
+    arrays = {k: v.cpu().numpy() for k, v in loop.items()}
+    onnx_ms = _per_call_ms(lambda: graph(arrays), sync)
     print(f"{name}: training {train_rate:,.0f} exemplars/s (batch {config.batch_size}, "
           f"{steps} steps) | all 25 modes {modes_rate:,.0f} exemplars/s | closed-loop call "
-          f"({LOOP_ACTORS} actors, most likely mode) {loop_ms:.1f} ms")
+          f"({LOOP_ACTORS} actors, first step of the most likely mode) PyTorch {torch_ms:.2f} ms, "
+          f"ONNX Runtime {onnx_ms:.2f} ms")
+
+
+def _per_call_ms(call: Callable[[], object], sync: Callable[[], None]) -> float:
+    """Milliseconds per call, after one warm-up call."""
+    call()
+    start = time.perf_counter()
+    for _ in range(LOOP_CALLS):
+        call()
+    sync()
+    return (time.perf_counter() - start) / LOOP_CALLS * 1000
 
 
 def main() -> None:

@@ -107,3 +107,27 @@ def test_driver_names_and_checkpoints_are_checked_before_sumo_starts():
         make_driver("magic")
     with pytest.raises(InputError, match="takes no --checkpoint"):
         make_driver("constant-velocity", "model.pt")
+
+
+@pytest.mark.parametrize("sample", [False, True], ids=["most-likely", "sample"])
+def test_a_learned_driver_in_the_loop_is_accounted_for_and_seeded(sample, imap, paper_plan,
+                                                                   tmp_path):
+    """A (small, untrained) IntTrajSim checkpoint drives through the ONNX Runtime graph: every
+    inserted vehicle is accounted for, and the same seed gives the same rollout."""
+    import torch
+
+    from inttrajsim.models import ModelConfig, build_model
+    from inttrajsim.train import default_config, save_checkpoint
+
+    torch.manual_seed(0)
+    config = default_config("inttrajsim", "ci",
+                            model_config=ModelConfig(hidden=32, future_hidden=16))
+    path = tmp_path / "best.pt"
+    save_checkpoint(path, build_model(config.model), config, "sha", 1, [], None)
+    short = Scenario(paper_plan, 11, 90.0)
+    runs = [simulate(short, make_driver("inttrajsim", str(path), sample=sample, seed=5, imap=imap),
+                     imap, progress=False) for _ in range(2)]
+    (frame, meta), (again, _) = runs
+    assert (frame["controller"] == "inttrajsim").sum() > 50
+    assert accounted(meta) == meta["vehicles"]["inserted"]
+    pd.testing.assert_frame_equal(frame, again)
