@@ -109,11 +109,9 @@ def test_driver_names_and_checkpoints_are_checked_before_sumo_starts():
         make_driver("constant-velocity", "model.pt")
 
 
-@pytest.mark.parametrize("sample", [False, True], ids=["most-likely", "sample"])
-def test_a_learned_driver_in_the_loop_is_accounted_for_and_seeded(sample, imap, paper_plan,
-                                                                   tmp_path):
-    """A (small, untrained) IntTrajSim checkpoint drives through the ONNX Runtime graph: every
-    inserted vehicle is accounted for, and the same seed gives the same rollout."""
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    """A small, untrained IntTrajSim checkpoint."""
     import torch
 
     from inttrajsim.models import ModelConfig, build_model
@@ -122,12 +120,33 @@ def test_a_learned_driver_in_the_loop_is_accounted_for_and_seeded(sample, imap, 
     torch.manual_seed(0)
     config = default_config("inttrajsim", "ci",
                             model_config=ModelConfig(hidden=32, future_hidden=16))
-    path = tmp_path / "best.pt"
+    path = tmp_path_factory.mktemp("checkpoint") / "best.pt"
     save_checkpoint(path, build_model(config.model), config, "sha", 1, [], None)
+    return str(path)
+
+
+@pytest.mark.parametrize("sample", [False, True], ids=["most-likely", "sample"])
+def test_a_learned_driver_in_the_loop_is_accounted_for_and_seeded(sample, imap, paper_plan,
+                                                                   tiny_checkpoint):
+    """The checkpoint drives through the ONNX Runtime graph: every inserted vehicle is
+    accounted for, and the same seed gives the same rollout."""
     short = Scenario(paper_plan, 11, 90.0)
-    runs = [simulate(short, make_driver("inttrajsim", str(path), sample=sample, seed=5, imap=imap),
-                     imap, progress=False) for _ in range(2)]
+    runs = [simulate(short, make_driver("inttrajsim", tiny_checkpoint, sample=sample, seed=5,
+                                        imap=imap), imap, progress=False) for _ in range(2)]
     (frame, meta), (again, _) = runs
     assert (frame["controller"] == "inttrajsim").sum() > 50
     assert accounted(meta) == meta["vehicles"]["inserted"]
+    assert meta["driver_settings"]["sample"] is sample
     pd.testing.assert_frame_equal(frame, again)
+
+
+def test_a_rollout_is_kept_only_for_the_same_driver_settings(tiny_checkpoint, tmp_path, capsys):
+    from inttrajsim.pipeline import run_rollout
+
+    out = tmp_path / "rollout"
+    run_rollout(out, "inttrajsim", tiny_checkpoint, scale="ci", duration=40.0, progress=False)
+    run_rollout(out, "inttrajsim", tiny_checkpoint, scale="ci", duration=40.0, progress=False)
+    assert "already present, kept" in capsys.readouterr().out
+    with pytest.raises(InputError, match="driver settings .*'sample': False.*--force"):
+        run_rollout(out, "inttrajsim", tiny_checkpoint, scale="ci", duration=40.0, sample=True,
+                    progress=False)

@@ -304,6 +304,7 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
     }
     meta = run.metadata("rollout" if driver_moves else "ground_truth", driver.name, frame,
                         checkpoint_sha256=getattr(driver, "checkpoint_sha256", None),
+                        driver_settings=getattr(driver, "settings", None),
                         loop={"warmup_steps": WARMUP_STEPS, "lifetime_cap_s": LIFETIME_CAP_S,
                               "off_map_distance_m": OFF_MAP_DISTANCE_M,
                               "placements_skipped_off_lane": skipped_placements,

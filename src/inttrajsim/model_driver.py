@@ -104,6 +104,10 @@ class ModelDriver:
         self.imap, self.fmap = imap, FeatureMap.from_map(imap)
         self.sample = sample
         self.rng = np.random.default_rng(seed)
+        #: What, besides the checkpoint, decides this driver's predictions (in the sidecar: a
+        #: rollout made otherwise is not kept for this one).
+        self.settings = {"sample": sample, "seed": seed,
+                         "inference": f"onnxruntime {onnxruntime.__version__} float32"}
         self._links: dict[str, tuple[int, bool]] = {}
         #: Seconds spent building features and running the model (the closed-loop benchmark).
         self.timing_s = {"features": 0.0, "model": 0.0}

@@ -40,8 +40,9 @@ def kept(folder: Path, expected: dict, force: bool) -> bool:
     old = meta.get("scenario", {})
     raise InputError(
         f"{folder} already holds a recording of another run (driver {meta.get('driver')}, seed "
-        f"{old.get('seed')}, {old.get('duration_s')} s, plan {old.get('plan', {}).get('name')}):"
-        f" pass --force to overwrite it or choose another --out")
+        f"{old.get('seed')}, {old.get('duration_s')} s, plan {old.get('plan', {}).get('name')}, "
+        f"driver settings {meta.get('driver_settings')}): pass --force to overwrite it or choose "
+        f"another --out")
 
 
 def generate_recordings(out: str | Path, scale: str = "paper", seed: int = DEFAULT_SEED,
@@ -95,7 +96,8 @@ def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
                         duration if duration is not None else sizes.eval_duration)
     out = Path(out)
     expected = {"scenario": scenario.to_json(), "driver": the_driver.name,
-                "checkpoint_sha256": getattr(the_driver, "checkpoint_sha256", None)}
+                "checkpoint_sha256": getattr(the_driver, "checkpoint_sha256", None),
+                "driver_settings": getattr(the_driver, "settings", None)}
     if kept(out, expected, force):
         return out
     frame, meta = simulate(scenario, the_driver, imap, progress=progress)
