@@ -118,7 +118,8 @@ def test_projection_onto_a_route(imap):
 
 def test_projection_onto_several_polylines_at_once():
     """Padding the shorter polylines' segments changes nothing: each column is the projection
-    onto that polyline alone (a straight line and an L of two segments, known answers; past an end the offset is the lateral part of the gap)."""
+    onto that polyline alone (a straight line and an L of two segments, known answers; past an
+    end the offset is the lateral part of the gap)."""
     straight = Polyline(np.array([[0.0, 0.0], [10.0, 0.0]]))
     corner = Polyline(np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]]))
     points = np.array([[5.0, 2.0], [12.0, 5.0], [-3.0, -1.0]])

@@ -224,6 +224,10 @@ class Features:
     def names() -> tuple[str, ...]:
         return tuple(f.name for f in fields(Features))
 
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The arrays by name."""
+        return {name: getattr(self, name) for name in self.names()}
+
 
 def feature_shapes() -> dict[str, tuple[tuple[int, ...], type]]:
     """Per-actor shape and dtype of every feature array (the cache and the tests check them)."""

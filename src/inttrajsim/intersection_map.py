@@ -75,8 +75,12 @@ class Polyline:
 
     def project(self, xy: np.ndarray) -> Projection:
         """Nearest point on the polyline of each row of ``xy`` (n, 2)."""
-        s, offset, tangent = PolylineSet((self,)).project(xy)
+        s, offset, tangent = self._as_set.project(xy)
         return Projection(s[:, 0], offset[:, 0], tangent[:, 0])
+
+    @cached_property
+    def _as_set(self) -> PolylineSet:
+        return PolylineSet((self,))
 
 
 class PolylineSet:

@@ -144,7 +144,7 @@ class ModelDriver:
         self.timing_s["features"] += built - start
         if len(current) == 0:
             return np.empty((0, 2))
-        arrays = {name: getattr(feats, name) for name in Features.names()}
+        arrays = feats.arrays()
         if self.sample:
             arrays["uniform"] = self.rng.random(len(current), dtype=np.float32)
             arrays["normal"] = self.rng.standard_normal((len(current), 1, 2), dtype=np.float32)

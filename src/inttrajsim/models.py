@@ -100,8 +100,7 @@ def _encoder_autocast(precision: str, device: torch.device, training: bool) -> t
 def to_batch(features: Features | dict[str, np.ndarray], device: torch.device | str = "cpu",
              future: np.ndarray | None = None) -> Batch:
     """Feature arrays (and optionally the training target ``future``) as tensors on ``device``."""
-    arrays = ({k: getattr(features, k) for k in Features.names()}
-              if isinstance(features, Features) else dict(features))
+    arrays = features.arrays() if isinstance(features, Features) else dict(features)
     if future is not None:
         arrays["future"] = future
     return {k: torch.as_tensor(np.asarray(v)).to(device) for k, v in arrays.items()}
