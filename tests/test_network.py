@@ -132,6 +132,26 @@ def test_projection_onto_several_polylines_at_once():
         assert np.array_equal(alone.s, s[:, k]) and np.array_equal(alone.offset, offset[:, k])
 
 
+def test_points_along_several_polylines_at_once(imap):
+    """PolylineSet.point_at gives np.interp's bits along each row's own polyline: inside, at
+    the knots and clamped past both ends (the map's routes, random rows)."""
+    routes = tuple(link.centre_line for link in imap.links)
+    rng = np.random.default_rng(3)
+    line = rng.integers(0, len(routes), 300)
+    s = rng.uniform(-20.0, 320.0, (300, 7))
+    s[:20, 0] = [routes[k].cumulative[1] for k in line[:20]]  # exactly on a knot
+    s[20:40, 1] = [routes[k].length for k in line[20:40]]  # exactly at the end
+    points = PolylineSet(routes).point_at(line, s)
+    for i in range(len(line)):
+        ref = routes[line[i]]
+        expected = np.stack([np.interp(s[i], ref.cumulative, ref.points[:, c]) for c in (0, 1)], -1)
+        assert np.array_equal(points[i], expected)
+    straight = Polyline(np.array([[0.0, 0.0], [10.0, 0.0]]))
+    np.testing.assert_array_equal(straight.point_at(np.array([-1.0, 4.0, 11.0])),
+                                  [[0.0, 0.0], [4.0, 0.0], [10.0, 0.0]])
+    np.testing.assert_array_equal(straight.point_at(2.5), [2.5, 0.0])
+
+
 def _requests(net_file):
     logic = ET.parse(net_file).getroot().find("junction[@id='C']")
     return {int(r.get("index")): r.get("response")[::-1] for r in logic.iter("request")}

@@ -280,36 +280,32 @@ def _neighbours(fmap: FeatureMap, scene_id: np.ndarray | None, actors: np.ndarra
     radius. Among those, the smallest gaps along the route win. Vehicles of crossing movements
     count while they are in that corridor: they are in front of i.
     """
+    b = len(actors)
+    rows = np.arange(b)[:, None]
     if scene_id is None:  # one scene (the closed loop): every vehicle is a candidate
-        pair_actor = np.repeat(np.arange(len(actors)), len(xy))
-        pair_j = np.tile(np.arange(len(xy)), len(actors))
+        j = np.arange(len(xy))[None]  # (1, N): candidate k of every actor is vehicle k
+        candidate = True
     else:  # the candidates of each actor are the vehicles of its scene, in index order
         order = np.argsort(scene_id, kind="stable")
         ids, start, count = np.unique(scene_id[order], return_index=True, return_counts=True)
         group = np.searchsorted(ids, scene_id[actors])
-        n_cand = count[group]
-        pair_actor = np.repeat(np.arange(len(actors)), n_cand)
-        first = np.cumsum(n_cand) - n_cand
-        ramp = np.arange(n_cand.sum()) - np.repeat(first, n_cand)
-        pair_j = order[np.repeat(start[group], n_cand) + ramp]
-    a = actors[pair_actor]
-    la = link[a]
-    ok = (pair_j != a) & (la >= 0) & present[pair_j]
-    pair_actor, pair_j, a, la = pair_actor[ok], pair_j[ok], a[ok], la[ok]
-    gap = np.round(s[pair_j, la] - s[a, la], GEOMETRY_DECIMALS)
-    lateral = np.round(np.abs(offset[pair_j, la] - offset[a, la]), GEOMETRY_DECIMALS)
-    dist = np.round(np.hypot(*(xy[pair_j] - xy[a]).T), GEOMETRY_DECIMALS)
-    ok = (gap > 0.0) & (lateral <= fmap.lane_half_width) & (dist <= ATTENTION_RADIUS)
-    pair_actor, pair_j, gap = pair_actor[ok], pair_j[ok], gap[ok]
-    sel = np.lexsort((gap, pair_actor))
-    pair_actor, pair_j = pair_actor[sel], pair_j[sel]
-    new = np.ones(len(pair_actor), dtype=bool)
-    new[1:] = pair_actor[1:] != pair_actor[:-1]
-    index = np.arange(len(pair_actor))
-    rank = index - np.maximum.accumulate(np.where(new, index, 0))
-    keep = rank < N_NEIGHBOURS
-    out = np.full((len(actors), N_NEIGHBOURS), -1, dtype=np.int64)
-    out[pair_actor[keep], rank[keep]] = pair_j[keep]
+        ramp = np.arange(count[group].max(initial=0))
+        at = np.minimum(start[group][:, None] + ramp, len(order) - 1)
+        candidate = ramp < count[group][:, None]  # (B, M): False for padding
+        j = order[at]
+    a = actors[:, None]
+    la = link[actors][:, None]
+    gap = np.round(s[j, la] - s[a, la], GEOMETRY_DECIMALS)
+    lateral = np.round(np.abs(offset[j, la] - offset[a, la]), GEOMETRY_DECIMALS)
+    dist = np.round(np.hypot(xy[j, 0] - xy[a, 0], xy[j, 1] - xy[a, 1]), GEOMETRY_DECIMALS)
+    ok = (candidate & (j != a) & (la >= 0) & present[j] & (gap > 0.0)
+          & (lateral <= fmap.lane_half_width) & (dist <= ATTENTION_RADIUS))
+    # The smallest gaps win; a stable sort keeps index order among equal gaps.
+    gap = np.where(ok, gap, np.inf)
+    nearest = np.argsort(gap, axis=1, kind="stable")[:, :N_NEIGHBOURS]
+    picked = nearest if scene_id is None else j[rows, nearest]
+    out = np.full((b, N_NEIGHBOURS), -1, dtype=np.int64)
+    out[:, :nearest.shape[1]] = np.where(np.isfinite(gap[rows, nearest]), picked, -1)
     return out
 
 
@@ -329,7 +325,7 @@ def build_features(fmap: FeatureMap, scene: Scene, actors: np.ndarray | None = N
                    ) -> Features:
     """The model inputs of ``actors`` (indices into the scene; default: every vehicle).
 
-    Vectorized over vehicles and scenes; the only Python loops run over the map's links.
+    Vectorized over vehicles and scenes: no Python loop runs over vehicles or links.
     Every vehicle of the scene may be a neighbour; actors must be present at t.
     """
     positions = np.asarray(scene.positions, dtype=np.float64)
@@ -368,10 +364,7 @@ def build_features(fmap: FeatureMap, scene: Scene, actors: np.ndarray | None = N
 
     n_vec = N_POLYLINES * VECTORS_PER_POLYLINE
     arcs = s[actors, la0][:, None] + VECTOR_LENGTH * np.arange(n_vec + 1)
-    points = np.zeros((b, n_vec + 1, 2))
-    for k in np.unique(la0):  # a loop over the actors' links, not over vehicles
-        rows = la0 == k
-        points[rows] = fmap.routes[k].point_at(arcs[rows])
+    points = fmap.route_set.point_at(la0, arcs)
     vec = np.diff(points, axis=1)
     length = np.hypot(vec[..., 0], vec[..., 1])
     unit = np.divide(vec, length[..., None], out=np.zeros_like(vec), where=length[..., None] > 0)

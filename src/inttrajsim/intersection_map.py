@@ -70,8 +70,8 @@ class Polyline:
     def point_at(self, s: np.ndarray | float) -> np.ndarray:
         """Points at arc lengths ``s`` (clamped to the ends)."""
         s = np.asarray(s, dtype=np.float64)
-        return np.stack([np.interp(s, self.cumulative, self.points[:, 0]),
-                         np.interp(s, self.cumulative, self.points[:, 1])], axis=-1)
+        flat = s.reshape(1, -1)
+        return self._as_set.point_at(np.zeros(1, dtype=np.int64), flat)[0].reshape(*s.shape, 2)
 
     def project(self, xy: np.ndarray) -> Projection:
         """Nearest point on the polyline of each row of ``xy`` (n, 2)."""
@@ -87,7 +87,8 @@ class PolylineSet:
     """Several polylines, onto all of which points are projected at once (vectorized).
 
     The segments of every polyline are padded to the longest one; padding segments are never
-    nearest. Each point-polyline pair is computed with the same arithmetic as one polyline alone.
+    nearest. Each point-polyline pair is computed with the same arithmetic as one polyline alone;
+    :meth:`point_at` interpolates with the arithmetic of ``np.interp`` (the same bits).
     """
 
     def __init__(self, polylines: tuple[Polyline, ...]) -> None:
@@ -101,30 +102,67 @@ class PolylineSet:
             self._start[k, :m], self._delta[k, :m] = p.points[:-1], p._delta
             self._seg_len[k, :m], self._cumulative[k, :m] = p._seg_len, p.cumulative[:-1]
             self._padding[k, :m] = False
+        self._seg_len2 = self._seg_len**2
+        self._padding_cost = np.where(self._padding, np.inf, 0.0)  # padding is never nearest
+        self._line_start = np.arange(len(polylines)) * n_seg
+        self._tangent = (self._delta / self._seg_len[..., None]).reshape(-1, 2)
+        self._flat_cumulative, self._flat_len = self._cumulative.ravel(), self._seg_len.ravel()
+        # Knots for point_at: arc lengths padded with +inf (never reached), then per segment
+        # the slopes np.interp computes, (next - this) / (next arc - this arc).
+        self._knot_s = np.full((len(polylines), n_seg + 1), np.inf)
+        self._knot_xy = np.zeros((len(polylines), n_seg + 1, 2))
+        self._slope = np.zeros((*shape, 2))
+        self._last = np.array([len(p._seg_len) for p in polylines])
+        for k, p in enumerate(polylines):
+            m = len(p._seg_len)
+            self._knot_s[k, :m + 1], self._knot_xy[k, :m + 1] = p.cumulative, p.points
+            self._knot_xy[k, m + 1:] = p.points[-1]
+            self._slope[k, :m] = np.diff(p.points, axis=0) / np.diff(p.cumulative)[:, None]
+
+    def point_at(self, line: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """Points (n, m, 2) at arc lengths ``s`` (n, m) along polyline ``line[i]`` of each row,
+        clamped to the polyline's ends."""
+        line = np.asarray(line, dtype=np.int64)
+        knots = self._knot_s[line][:, None]  # (n, 1, knots)
+        j = (knots <= s[..., None]).sum(-1) - 1  # the last knot at or before s; -1 before the first
+        row = line[:, None]
+        inside = (j >= 0) & (j < self._last[row])
+        jc = np.clip(j, 0, self._slope.shape[1] - 1)
+        start = self._knot_s[row, jc][..., None]
+        interpolated = self._slope[row, jc] * (s[..., None] - start) + self._knot_xy[row, jc]
+        end = self._knot_xy[row, np.where(j < 0, 0, self._last[row])]  # clamped to an end
+        return np.where(inside[..., None], interpolated, end)
 
     def project(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Arc length, signed offset (left > 0), each (n, L), and unit tangent (n, L, 2) of the
         nearest point on each of the L polylines of every row of ``xy`` (n, 2)."""
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        n_lines = len(self._seg_len)
-        out_s, out_off = np.empty((len(xy), n_lines)), np.empty((len(xy), n_lines))
-        out_tan = np.empty((len(xy), n_lines, 2))
-        a, d, seg = self._start, self._delta, self._seg_len
+        n_lines, n_seg = self._seg_len.shape
         chunk = max(1, _MATCH_CHUNK // n_lines)
-        line = np.arange(n_lines)
+        parts = []
         for lo in range(0, len(xy), chunk):
             p = xy[lo:lo + chunk]
-            rel = p[:, None, None, :] - a[None]  # (n, L, segments, 2)
-            t = np.clip((rel * d).sum(-1) / seg**2, 0.0, 1.0)
-            diff = rel - t[..., None] * d
-            j = np.argmin(np.where(self._padding, np.inf, (diff**2).sum(-1)), axis=2)  # (n, L)
+            # x and y apart: numpy sums over an axis of length 2 slowly; a + b is the same sum.
+            rel_x = p[:, 0, None, None] - self._start[..., 0]  # (n, L, segments)
+            rel_y = p[:, 1, None, None] - self._start[..., 1]
+            dot = rel_x * self._delta[..., 0] + rel_y * self._delta[..., 1]
+            t = np.clip(dot / self._seg_len2, 0.0, 1.0)
+            diff_x = rel_x - t * self._delta[..., 0]
+            diff_y = rel_y - t * self._delta[..., 1]
+            nearest = np.argmin(diff_x**2 + diff_y**2 + self._padding_cost, axis=2)  # (n, L)
+            # Index the flattened (line, segment) axes once per array.
+            flat = self._line_start + nearest
             rows = np.arange(len(p))[:, None]
-            tan = d[line, j] / seg[line, j][..., None]
-            dj = diff[rows, line, j]
-            out_s[lo:lo + len(p)] = self._cumulative[line, j] + t[rows, line, j] * seg[line, j]
-            out_off[lo:lo + len(p)] = tan[..., 0] * dj[..., 1] - tan[..., 1] * dj[..., 0]
-            out_tan[lo:lo + len(p)] = tan
-        return out_s, out_off, out_tan
+            tan = self._tangent[flat]
+            dj_x = diff_x.reshape(len(p), -1)[rows, flat]
+            dj_y = diff_y.reshape(len(p), -1)[rows, flat]
+            s = self._flat_cumulative[flat] + t.reshape(len(p), -1)[rows, flat] * self._flat_len[flat]
+            parts.append((s, tan[..., 0] * dj_y - tan[..., 1] * dj_x, tan))
+        if len(parts) == 1:
+            return parts[0]
+        if not parts:
+            return np.empty((0, n_lines)), np.empty((0, n_lines)), np.empty((0, n_lines, 2))
+        return tuple(np.concatenate(arrays) for arrays in zip(*parts))
 
 
 @dataclass(frozen=True)
@@ -315,7 +353,9 @@ class IntersectionMap:
             own = {lid for i in self.movements[key] for lid in self.links[i].via}
             own_lane = np.array([lid in own for lid in self.lane_ids])
             allowed[code] = ~self._seg_internal | own_lane[self._seg_lane]
-        self._allowed = allowed
+        # Per movement code: the segments that may match as leg lanes and as junction lanes.
+        self._leg_allowed = allowed & ~self._seg_internal
+        self._junction_allowed = allowed & self._seg_internal
 
     # ------------------------------------------------------------------ queries
 
@@ -367,22 +407,23 @@ class IntersectionMap:
         best_dist = np.empty(n)
         for lo in range(0, n, _MATCH_CHUNK):
             p = xy[lo:lo + _MATCH_CHUNK]
-            rel = p[:, None, :] - self._seg_a[None]
-            t = np.clip((rel * self._seg_d).sum(-1) / self._seg_len2, 0.0, 1.0)
-            diff = rel - t[..., None] * self._seg_d
-            dist = np.sqrt((diff**2).sum(-1))
+            rel_x = p[:, 0, None] - self._seg_a[:, 0]  # (n, segments); x and y apart, as above
+            rel_y = p[:, 1, None] - self._seg_a[:, 1]
+            dx, dy = self._seg_d[:, 0], self._seg_d[:, 1]
+            t = np.clip((rel_x * dx + rel_y * dy) / self._seg_len2, 0.0, 1.0)
+            dist = np.sqrt((rel_x - t * dx)**2 + (rel_y - t * dy)**2)
             rows = np.arange(len(p))
-            allowed = self._allowed[codes[lo:lo + _MATCH_CHUNK]]
+            block = codes[lo:lo + _MATCH_CHUNK]
             # Nearest leg lane by distance; nearest junction lane by distance plus heading
             # penalty; the junction lane wins only if it is also the nearer of the two, so the
             # penalty never moves a position off the lane it lies on.
-            leg_dist = np.where(allowed & ~self._seg_internal, dist, np.inf)
+            leg_dist = np.where(self._leg_allowed[block], dist, np.inf)
             j_leg = np.argmin(leg_dist, axis=1)
-            junction_cost = np.where(allowed & self._seg_internal, dist, np.inf)
+            junction_cost = np.where(self._junction_allowed[block], dist, np.inf)
             if heading is not None:
                 h = np.asarray(heading, dtype=np.float64)[lo:lo + _MATCH_CHUNK]
-                dh = np.abs(np.angle(np.exp(1j * (h[:, None] - self._seg_heading[None]))))
-                junction_cost = junction_cost + INTERNAL_HEADING_WEIGHT * dh
+                turn = np.remainder(h[:, None] - self._seg_heading[None] + np.pi, 2.0 * np.pi)
+                junction_cost += INTERNAL_HEADING_WEIGHT * np.abs(turn - np.pi)
             j_junction = np.argmin(junction_cost, axis=1)
             j = np.where(dist[rows, j_junction] < leg_dist[rows, j_leg], j_junction, j_leg)
             best_seg[lo:lo + len(p)] = j
