@@ -46,12 +46,6 @@ OFF_MAP_DISTANCE_M = 5.0
 #: Longest time (s) a driver may control one vehicle; longer is reported as ``lifetime_cap``
 #: (a stalled model must not keep a vehicle in the junction for ever).
 LIFETIME_CAP_S = 300.0
-#: Radius (m) in which SUMO looks for the lane of a placement (``moveToXY``'s matchThreshold).
-#: A position is placed only within half a lane width of a lane centre line; 10 m holds every
-#: lane SUMO could prefer for it and leaves SUMO's choice unchanged (the paper-scale rollouts
-#: are identical), while SUMO's default of 100 m makes each call weigh every lane of the
-#: junction, at twice the cost.
-PLACEMENT_MATCH_RADIUS_M = 10.0
 
 _VARIABLES = (libsumo.constants.VAR_POSITION, libsumo.constants.VAR_ANGLE)
 
@@ -289,8 +283,7 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
                 continue
             try:
                 libsumo.vehicle.moveToXY(vid, "", -1, float(p[0]), float(p[1]),
-                                         90.0 - np.degrees(own_heading[vid]), keepRoute=2,
-                                         matchThreshold=PLACEMENT_MATCH_RADIUS_M)
+                                         90.0 - np.degrees(own_heading[vid]), keepRoute=2)
             except libsumo.TraCIException:
                 remove(vid, "sumo_cannot_place")
         if run.bar is not None and step % 100 == 0:
