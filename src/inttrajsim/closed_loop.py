@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from collections.abc import Callable
 from typing import Protocol
 
 import libsumo
@@ -34,7 +35,7 @@ import pandas as pd
 
 from .errors import InputError
 from .features import HEADING_MIN_STEP
-from .groundtruth import SumoRun, to_recording
+from .groundtruth import RAW_COLUMNS, SumoRun, to_recording
 from .intersection_map import IntersectionMap
 from .scenario import STEP_LENGTH, Scenario
 
@@ -130,40 +131,69 @@ def make_driver(name: str, checkpoint: str | None = None, sample: bool = False,
                      f"{', '.join([*simple, *MODEL_DRIVERS])}")
 
 
-class _History:
-    """Circular buffer of the positions inside the study area of every vehicle, one slot each."""
+class _Fleet:
+    """The loop's per-vehicle state in arrays, one slot per vehicle inside the study area.
+
+    A slot holds the vehicle's positions there (a circular buffer of ``steps``), how many it
+    has, its movement code and, once the driver controls it, the position and heading the
+    driver gave it, that position's distance to the nearest lane centre line and the step
+    the driver took over.
+    """
 
     def __init__(self, steps: int) -> None:
         self.steps = steps
-        self.buffer = np.full((64, steps, 2), np.nan)
         self.slot: dict[str, int] = {}
-        self.count: dict[str, int] = {}
         self._free: list[int] = []
+        self.buffer = np.empty((0, steps, 2))
+        self.count = np.empty(0, dtype=np.int64)
+        self.movement = np.empty(0, dtype=np.int64)
+        self.driven = np.empty(0, dtype=bool)
+        self.xy = np.empty((0, 2))
+        self.heading = np.empty(0)
+        self.distance = np.empty(0)
+        self.since = np.empty(0, dtype=np.int64)
+        self._grow(64)
 
-    def push(self, vid: str, step: int, xy: np.ndarray) -> None:
-        if vid not in self.slot:
+    def _grow(self, extra: int) -> None:
+        old = len(self.count)
+        for name in ("buffer", "count", "movement", "driven", "xy", "heading", "distance",
+                     "since"):
+            array = getattr(self, name)
+            setattr(self, name, np.concatenate([array, np.zeros((extra, *array.shape[1:]),
+                                                                dtype=array.dtype)]))
+        self._free += range(old + extra - 1, old - 1, -1)
+
+    def lookup(self, vids: list[str]) -> np.ndarray:
+        """The slot of each vehicle, -1 where it has none."""
+        get = self.slot.get
+        return np.fromiter((get(v, -1) for v in vids), np.int64, len(vids))
+
+    def push(self, vids: list[str], slots: np.ndarray, step: int, xy: np.ndarray,
+             movement_of: Callable[[str], int]) -> np.ndarray:
+        """Append each vehicle's position at ``step``; a vehicle without a slot (-1) gets a
+        fresh one. Returns the slots."""
+        slots = slots.copy()
+        for k in np.flatnonzero(slots < 0):  # the vehicles entering the study area this step
             if not self._free:
-                old = len(self.buffer)
-                self.buffer = np.concatenate([self.buffer, np.full_like(self.buffer, np.nan)])
-                self._free = list(range(len(self.buffer) - 1, old - 1, -1))
-            self.slot[vid] = self._free.pop()
-            self.buffer[self.slot[vid]] = np.nan
-            self.count[vid] = 0
-        self.buffer[self.slot[vid], step % self.steps] = xy
-        self.count[vid] += 1
+                self._grow(len(self.count))
+            slot = self._free.pop()
+            self.slot[vids[k]] = slot
+            self.buffer[slot], self.count[slot], self.driven[slot] = np.nan, 0, False
+            self.movement[slot] = movement_of(vids[k])
+            slots[k] = slot
+        self.buffer[slots, step % self.steps] = xy
+        self.count[slots] += 1
+        return slots
 
     def drop(self, vid: str) -> None:
         if vid in self.slot:
             self._free.append(self.slot.pop(vid))
-            del self.count[vid]
 
-    def window(self, vids: list[str], step: int) -> np.ndarray:
+    def window(self, slots: np.ndarray, step: int) -> np.ndarray:
         """(n, steps, 2) oldest first, ending at ``step``; NaN before each vehicle's entry."""
         order = (step + 1 + np.arange(self.steps)) % self.steps
-        slots = np.array([self.slot[v] for v in vids], dtype=np.int64)
         out = self.buffer[slots][:, order]
-        counts = np.array([self.count[v] for v in vids])
-        out[np.arange(self.steps)[None] < (self.steps - counts)[:, None]] = np.nan
+        out[np.arange(self.steps)[None] < (self.steps - self.count[slots])[:, None]] = np.nan
         return out
 
 
@@ -180,19 +210,23 @@ class _Stopwatch:
         self._last = now
 
 
+def _raw_frame(steps: list[tuple[np.ndarray, ...]]) -> pd.DataFrame:
+    """The raw rows (:data:`.groundtruth.RAW_COLUMNS`) of the loop's steps, each step given as
+    its column arrays."""
+    columns = zip(*steps) if steps else [[np.empty(0)]] * len(RAW_COLUMNS)
+    return pd.DataFrame({name: np.concatenate(parts) for name, parts in zip(RAW_COLUMNS, columns)})
+
+
 def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = None,
              progress: bool = True) -> tuple[pd.DataFrame, dict]:
     """Run the closed loop and return the Recording table and its sidecar."""
     imap = imap or IntersectionMap()
     run = SumoRun(scenario, imap, _VARIABLES, progress, label=driver.name)
     controllers = ("sumo", driver.name)
-    history = _History(max(driver.history_steps, 2))
-    own: dict[str, np.ndarray] = {}  # driver-controlled: position placed in SUMO this step
-    own_heading: dict[str, float] = {}
-    own_distance: dict[str, float] = {}  # distance of own[vid] to its nearest lane centre line
+    fleet = _Fleet(max(driver.history_steps, 2))
     controlled_from: dict[str, int] = {}
     outcome: dict[str, str] = {}
-    rows: list[tuple] = []
+    raw: list[tuple[np.ndarray, ...]] = []  # per step, the columns of its raw rows
     lifetime_steps = int(round(LIFETIME_CAP_S / STEP_LENGTH))
     driver_moves = driver.moves_vehicles
 
@@ -200,99 +234,104 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
         libsumo.vehicle.unsubscribe(vid)  # a removed vehicle's subscription breaks the next step
         libsumo.vehicle.remove(vid)
         outcome[vid] = reason
-        own.pop(vid)
-        own_heading.pop(vid)
-        own_distance.pop(vid, None)
-        history.drop(vid)
+        fleet.drop(vid)
 
-    skipped_placements = 0
+    def movement_of(vid: str) -> int:
+        return run.movement_codes[run.vehicle_index[vid]]
+
+    skipped_placements = completed = 0
     watch = _Stopwatch("sumo", "driver", "bookkeeping")
     for step, results in run.steps():
         watch.lap("sumo")
-        index = run.vehicle_index
         ids = list(results)
-        xy = np.empty((len(ids), 2))
-        heading = np.empty(len(ids))
-        for k, vid in enumerate(ids):
-            if vid in own:
-                xy[k], heading[k] = own[vid], own_heading[vid]
-                angle = 90.0 - np.degrees(heading[k])
-            else:
-                xy[k], angle = results[vid][_VARIABLES[0]], results[vid][_VARIABLES[1]]
-                heading[k] = np.radians(90.0 - angle)
-            rows.append((index[vid], step, xy[k, 0], xy[k, 1], angle, 1 if vid in own else 0))
+        values = [results[v] for v in ids]
+        sumo_xy = np.array([r[_VARIABLES[0]] for r in values], dtype=np.float64).reshape(-1, 2)
+        sumo_angle = np.array([r[_VARIABLES[1]] for r in values], dtype=np.float64)
+        slots = fleet.lookup(ids)
+        driven = (slots >= 0) & fleet.driven[slots]  # the driver's vehicles: its own positions
+        xy = np.where(driven[:, None], fleet.xy[slots], sumo_xy)
+        heading = np.where(driven, fleet.heading[slots], np.radians(90.0 - sumo_angle))
+        angle = np.where(driven, 90.0 - np.degrees(fleet.heading[slots]), sumo_angle)
+        index = run.vehicle_index
+        raw.append((np.fromiter((index[v] for v in ids), np.int64, len(ids)),
+                    np.full(len(ids), step), xy[:, 0], xy[:, 1], angle, driven.astype(np.int64)))
 
         inside = imap.in_study_area(xy)
-        scene_ids, scene_rows = [], []
-        for k, vid in enumerate(ids):
-            if inside[k]:
-                history.push(vid, step, xy[k])
-                scene_ids.append(vid)
-                scene_rows.append(k)
-            elif vid in own:  # left the study area: completed on an exit lane, else left it
-                lane = imap.match(xy[k][None]).lane_id[0]
+        left = np.flatnonzero(~inside & driven)  # completed on an exit lane, else left the area
+        if len(left):
+            for k, lane in zip(left, imap.match(xy[left]).lane_id):
                 on_exit = lane and imap.lanes[lane].kind == "exit"
-                remove(vid, "completed" if on_exit else "left_study_area")
-            else:
-                history.drop(vid)  # SUMO drives it on; no longer in any scene
+                completed += bool(on_exit)
+                remove(ids[k], "completed" if on_exit else "left_study_area")
+        for k in np.flatnonzero(~inside & ~driven & (slots >= 0)):
+            fleet.drop(ids[k])  # SUMO drives it on; no longer in any scene
+        scene = np.flatnonzero(inside)
+        scene_ids = [ids[k] for k in scene]
+        scene_slots = fleet.push(scene_ids, slots[scene], step, xy[scene], movement_of)
         if driver_moves:
-            for vid, k in zip(scene_ids, scene_rows):
-                if vid not in own and history.count[vid] >= WARMUP_STEPS:
-                    own[vid], own_heading[vid] = xy[k].copy(), float(heading[k])
-                    controlled_from[vid] = step
-        controlled_ids = [v for v in scene_ids if v in own]
-        if controlled_ids:
-            new = [v for v in controlled_ids if v not in own_distance]  # just handed over
-            if new:
-                own_distance.update(zip(new, imap.match(np.array([own[v] for v in new])).distance))
-            far = [own_distance[v] > OFF_MAP_DISTANCE_M for v in controlled_ids]
-            for vid, off in zip(controlled_ids, far):
-                if off:
-                    remove(vid, "off_map")
-                elif step - controlled_from[vid] >= lifetime_steps:
-                    remove(vid, "lifetime_cap")
-            scene_rows = [k for k, v in zip(scene_rows, scene_ids) if v not in outcome]
-            scene_ids = [v for v in scene_ids if v not in outcome]
-            controlled_ids = [v for v in scene_ids if v in own]
+            new = np.flatnonzero(~fleet.driven[scene_slots]
+                                 & (fleet.count[scene_slots] >= WARMUP_STEPS))
+            if len(new):  # handed over: from now on at the position the driver gives it
+                taken = scene_slots[new]
+                fleet.driven[taken], fleet.since[taken] = True, step
+                fleet.xy[taken], fleet.heading[taken] = xy[scene[new]], heading[scene[new]]
+                fleet.distance[taken] = imap.nearest_lane(xy[scene[new]])[1]
+                controlled_from.update((scene_ids[k], step) for k in new)
+        controlled = fleet.driven[scene_slots]
+        if controlled.any():
+            off = controlled & (fleet.distance[scene_slots] > OFF_MAP_DISTANCE_M)
+            capped = controlled & ~off & (step - fleet.since[scene_slots] >= lifetime_steps)
+            gone = np.flatnonzero(off | capped)
+            for k in gone:
+                remove(scene_ids[k], "off_map" if off[k] else "lifetime_cap")
+            if len(gone):
+                stay = np.flatnonzero(~(off | capped))
+                scene, scene_slots, controlled = scene[stay], scene_slots[stay], controlled[stay]
+                scene_ids = [scene_ids[k] for k in stay]
         if not (driver_moves and scene_ids):  # drivers see every step of their scenes
             watch.lap("bookkeeping")
             continue
-        scene = LiveScene(step=step, signal_state=run.signal_state,
-                          vehicle_ids=tuple(scene_ids),
-                          movement=np.array([run.movement_codes[index[v]] for v in scene_ids]),
-                          history=history.window(scene_ids, step), heading=heading[scene_rows],
-                          controlled=np.array([v in own for v in scene_ids]))
+        live = LiveScene(step=step, signal_state=run.signal_state, vehicle_ids=tuple(scene_ids),
+                         movement=fleet.movement[scene_slots],
+                         history=fleet.window(scene_slots, step), heading=heading[scene],
+                         controlled=controlled)
         watch.lap("bookkeeping")
-        nxt = np.asarray(driver.predict(scene), dtype=np.float64).reshape(-1, 2)
+        nxt = np.asarray(driver.predict(live), dtype=np.float64).reshape(-1, 2)
         watch.lap("driver")
+        mine = np.flatnonzero(controlled)
+        own = scene_slots[mine]
         finite = np.isfinite(nxt).all(axis=1)
         on_lane = np.zeros(len(nxt), dtype=bool)
         distance = np.full(len(nxt), np.inf)
-        placed = imap.match(nxt[finite])  # also the next step's off-map check of these positions
-        on_lane[finite], distance[finite] = placed.lane_index >= 0, placed.distance
-        for vid, p, ok, placeable, dist in zip(controlled_ids, nxt, finite, on_lane, distance):
+        lane, distance[finite] = imap.nearest_lane(nxt[finite])  # also the next off-map check
+        on_lane[finite] = lane >= 0
+        moved = nxt - fleet.xy[own]
+        turned = np.hypot(moved[:, 0], moved[:, 1]) > HEADING_MIN_STEP
+        new_heading = np.where(turned, np.arctan2(moved[:, 1], moved[:, 0]), fleet.heading[own])
+        kept = own[finite]
+        fleet.xy[kept], fleet.heading[kept] = nxt[finite], new_heading[finite]
+        fleet.distance[kept] = distance[finite]
+        # Off every lane: SUMO keeps the vehicle at its last on-lane placement.
+        skipped_placements += int((finite & ~on_lane).sum())
+        sumo_angle_of = 90.0 - np.degrees(new_heading)
+        calls = np.flatnonzero(~finite | on_lane)  # the SUMO calls, in the scene's order
+        for i, ok, (x, y), a in zip(calls.tolist(), finite[calls].tolist(), nxt[calls].tolist(),
+                                    sumo_angle_of[calls].tolist()):
+            vid = scene_ids[mine[i]]
             if not ok:
                 remove(vid, "invalid_prediction")
                 continue
-            d = p - own[vid]
-            if np.hypot(*d) > HEADING_MIN_STEP:
-                own_heading[vid] = float(np.arctan2(d[1], d[0]))
-            own[vid], own_distance[vid] = p, float(dist)
-            if not placeable:  # off every lane: SUMO keeps it at its last on-lane placement
-                skipped_placements += 1
-                continue
             try:
-                libsumo.vehicle.moveToXY(vid, "", -1, float(p[0]), float(p[1]),
-                                         90.0 - np.degrees(own_heading[vid]), keepRoute=2)
+                libsumo.vehicle.moveToXY(vid, "", -1, x, y, a, keepRoute=2)
             except libsumo.TraCIException:
                 remove(vid, "sumo_cannot_place")
         if run.bar is not None and step % 100 == 0:
-            run.bar.set_postfix(active=len(own), exited=sum(
-                r == "completed" for r in outcome.values()), refresh=False)
+            run.bar.set_postfix(active=len(controlled_from) - len(outcome), exited=completed,
+                                refresh=False)
         watch.lap("bookkeeping")
 
-    frame = to_recording(rows, list(run.vehicle_index), run.movements, imap, run.timeline,
-                         controllers)
+    frame = to_recording(_raw_frame(raw), list(run.vehicle_index), run.movements, imap,
+                         run.timeline, controllers)
     reasons = sorted(set(outcome.values()) - {"completed"})
     driven = set(controlled_from)
     recorded = set(frame["vehicle_id"])

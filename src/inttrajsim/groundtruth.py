@@ -29,6 +29,8 @@ _TRACKED = (libsumo.constants.VAR_POSITION, libsumo.constants.VAR_ANGLE)
 _DIAGNOSTIC = (libsumo.constants.VAR_SPEED, libsumo.constants.VAR_ACCELERATION,
                libsumo.constants.VAR_LANE_ID, libsumo.constants.VAR_LANEPOSITION_LAT)
 DIAGNOSTIC_COLUMNS = ("sumo_speed", "sumo_accel", "sumo_lane_id", "sumo_lateral")
+#: Columns of a run's raw rows (:func:`to_recording`).
+RAW_COLUMNS = ("vidx", "step", "x", "y", "angle", "ctrl")
 
 
 def _cumany_by_group(flag: np.ndarray, group_start: np.ndarray) -> np.ndarray:
@@ -162,24 +164,24 @@ def record_ground_truth(scenario: Scenario, imap: IntersectionMap | None = None,
         for vid, values in results.items():
             rows.append((index[vid], step, *values[_TRACKED[0]], values[_TRACKED[1]], 0,
                          *(values[v] for v in variables[2:])))
-    frame = to_recording(rows, list(run.vehicle_index), run.movements, imap, run.timeline,
+    raw = pd.DataFrame.from_records(
+        rows, columns=[*RAW_COLUMNS, *(DIAGNOSTIC_COLUMNS if diagnostics else ())])
+    frame = to_recording(raw, list(run.vehicle_index), run.movements, imap, run.timeline,
                          ("sumo",), diagnostics)
     return frame, run.metadata("ground_truth", "sumo", frame, checkpoint_sha256=None)
 
 
-def to_recording(rows: list[tuple], ids: list[str], movements: list[tuple[str, str]],
+def to_recording(raw: pd.DataFrame, ids: list[str], movements: list[tuple[str, str]],
                  imap: IntersectionMap, timeline: list[list], controllers: Sequence[str],
                  diagnostics: bool = False) -> pd.DataFrame:
     """The Recording table of a SUMO run from its raw per-step rows.
 
-    A raw row is ``(vehicle index, step, x, y, SUMO angle in degrees, controller index, *SUMO
-    diagnostics)`` for every vehicle on the network at every step; ``controllers`` names the
-    controller indices. Kinematics come from the positions over the whole trajectory; rows are
-    kept from the vehicle's entry into the study area until it leaves.
+    ``raw`` has a row for every vehicle on the network at every step, columns
+    :data:`RAW_COLUMNS` (vehicle index, step, x, y, SUMO angle in degrees, controller index)
+    and, with ``diagnostics``, :data:`DIAGNOSTIC_COLUMNS`; ``controllers`` names the controller
+    indices. Kinematics come from the positions over the whole trajectory; rows are kept from
+    the vehicle's entry into the study area until it leaves.
     """
-    names = ["vidx", "step", "x", "y", "angle", "ctrl"] + (
-        list(DIAGNOSTIC_COLUMNS) if diagnostics else [])
-    raw = pd.DataFrame.from_records(rows, columns=names)
     raw = raw.sort_values(["vidx", "step"], kind="stable").reset_index(drop=True)
     vidx = raw["vidx"].to_numpy()
     start = np.r_[True, vidx[1:] != vidx[:-1]]

@@ -400,6 +400,15 @@ class IntersectionMap:
         vehicle that drifts into the next lane is matched to that lane.
         """
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        lane_index, distance = self.nearest_lane(xy, heading, movement)
+        return LaneMatch(lane_index=lane_index, lane_id=self._lane_id_or_off[lane_index],
+                         distance=distance, in_junction=self.in_junction(xy))
+
+    def nearest_lane(self, xy: np.ndarray, heading: np.ndarray | None = None,
+                     movement: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The lane index (-1 off-lane) and the distance of :meth:`match`, without the lane ids
+        and the junction test (the closed loop's placements need no more)."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         n = len(xy)
         codes = (np.full(n, -1, dtype=np.int64) if movement is None
                  else np.asarray(movement, dtype=np.int64))
@@ -430,9 +439,7 @@ class IntersectionMap:
             best_dist[lo:lo + len(p)] = dist[rows, j]
         lane_index = self._seg_lane[best_seg]
         off = best_dist > self._lane_half_width[lane_index]
-        lane_index = np.where(off, -1, lane_index)
-        return LaneMatch(lane_index=lane_index, lane_id=self._lane_id_or_off[lane_index],
-                         distance=best_dist, in_junction=self.in_junction(xy))
+        return np.where(off, -1, lane_index), best_dist
 
     @cached_property
     def _lane_id_or_off(self) -> np.ndarray:
