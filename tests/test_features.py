@@ -144,6 +144,32 @@ def test_neighbours_are_the_nearest_ahead_in_lane_and_absent_ones_masked(imap, f
                               actors=np.array([0])).neighbour_mask.any()
 
 
+def test_neighbours_are_looked_for_only_within_each_scene(imap, fmap):
+    """Stacked scenes of different sizes (the training path): a vehicle 5 m ahead in another
+    scene is no neighbour, one in the actor's own scene is (the actor is that of the vehicle
+    behind it); in one scene the vehicle ahead is the actor's neighbour."""
+    actor = (*track((-50.0, -8.0), (10.0, 0.0)), "EB", "T")
+    ahead = (*track((-45.0, -8.0), (8.0, 0.0)), "EB", "T")
+    behind = (*track((-60.0, -8.0), (8.0, 0.0)), "EB", "T")
+    one = scene_of(imap, fmap, [actor, behind])
+    other = scene_of(imap, fmap, [ahead])
+    stacked = Scene(*(np.concatenate([getattr(one, f), getattr(other, f)])
+                      for f in ("positions", "valid", "movement", "link", "reached_exit",
+                                "signal")), scene=np.array([7, 7, 3]))
+    feats = build_features(fmap, stacked)
+    assert feats.neighbour_mask.tolist() == [[False, False], [True, False], [False, False]]
+    np.testing.assert_allclose(feats.neighbours[1, 0, -1, :2], [10.0, 0.0], atol=1e-4)
+    together = dataclasses.replace(stacked, scene=np.array([7, 7, 7]))
+    assert build_features(fmap, together, np.array([0])).neighbour_mask[0].tolist() == [True,
+                                                                                        False]
+
+
+def test_an_unknown_signal_state_is_refused(imap, fmap):
+    actor = (*track((-50.0, -8.0), (10.0, 0.0)), "EB", "T")
+    with pytest.raises(ValueError, match=r"signal states \['o'\] are none of"):
+        build_features(fmap, scene_of(imap, fmap, [actor], state="o" * 11))
+
+
 def test_polylines_follow_the_route_through_the_junction(imap, fmap):
     # a westbound left turner 4.6 m before its stop line (x = 10.4) on WB_in_2 (y = 1.6)
     actor = (*track((15.0, 1.6), (-8.0, 0.0)), "WB", "L")

@@ -87,6 +87,10 @@ SIGNAL_FEATURES = 4 + len(SIGNAL_CLASSES)
 POSITION_FEATURES = 4
 
 _KIND_CODES = {"approach": 0, "internal": 1, "exit": 2}
+#: Class index of each ASCII character (-1: not a signal class; the last entry stands for every
+#: character beyond ASCII).
+_SIGNAL_CLASS_OF_CODE = np.full(129, -1, dtype=np.int64)
+_SIGNAL_CLASS_OF_CODE[[ord(c) for c in SIGNAL_CLASSES]] = np.arange(len(SIGNAL_CLASSES))
 _OFF_LANE = 3
 
 
@@ -250,21 +254,23 @@ def feature_shapes() -> dict[str, tuple[tuple[int, ...], type]]:
 
 
 def _kinematics(positions: np.ndarray, valid: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Absolute positions, causal velocities and accelerations over the history steps.
 
     Returns ``(xy, velocity, acceleration, mask)`` of shapes (N, 20, 2) x 3 and (N, 20); a
-    velocity needs the position one step earlier, an acceleration two, else it is 0.
+    velocity needs the position one step earlier, an acceleration two, else it is 0. Then the
+    displacements of every step of the window (N, WINDOW-1, 2) and whether both its ends are
+    known (N, WINDOW-1).
     """
-    v_all = np.diff(positions, axis=1) / STEP_LENGTH  # (N, WINDOW-1, 2), step k = k+1 minus k
-    v_ok = valid[:, 1:] & valid[:, :-1]
-    v_all = np.where(v_ok[..., None], v_all, 0.0)
+    step = np.diff(positions, axis=1)  # (N, WINDOW-1, 2), step k = k+1 minus k
+    step_ok = valid[:, 1:] & valid[:, :-1]
+    v_all = np.where(step_ok[..., None], step / STEP_LENGTH, 0.0)
     a_all = np.diff(v_all, axis=1) / STEP_LENGTH  # (N, WINDOW-2, 2)
-    a_ok = v_ok[:, 1:] & v_ok[:, :-1]
+    a_ok = step_ok[:, 1:] & step_ok[:, :-1]
     a_all = np.where(a_ok[..., None], a_all, 0.0)
     mask = valid[:, EXTRA_PAST:]
     xy = np.where(mask[..., None], positions[:, EXTRA_PAST:], 0.0)
-    return xy, v_all[:, EXTRA_PAST - 1:], a_all, mask
+    return xy, v_all[:, EXTRA_PAST - 1:], a_all, mask, step, step_ok
 
 
 def _neighbours(fmap: FeatureMap, scene_id: np.ndarray | None, actors: np.ndarray,
@@ -311,9 +317,11 @@ def _neighbours(fmap: FeatureMap, scene_id: np.ndarray | None, actors: np.ndarra
 
 def _signal_class(chars: np.ndarray) -> np.ndarray:
     """Index into :data:`SIGNAL_CLASSES` of each state character; ValueError for any other."""
-    cls = np.full(chars.shape, -1, dtype=np.int64)
-    for k, c in enumerate(SIGNAL_CLASSES):
-        cls[chars == c] = k
+    chars = np.asarray(chars)
+    if chars.dtype != np.dtype("<U1"):
+        raise ValueError(f"signal states of dtype {chars.dtype}: expected single characters")
+    code = chars.view(np.uint32)  # the characters' code points
+    cls = _SIGNAL_CLASS_OF_CODE[np.minimum(code, len(_SIGNAL_CLASS_OF_CODE) - 1)]
     if (cls < 0).any():
         bad = sorted(set(chars[cls < 0].tolist()))
         raise ValueError(f"signal states {bad} are none of {SIGNAL_CLASSES}: the features know "
@@ -341,7 +349,7 @@ def build_features(fmap: FeatureMap, scene: Scene, actors: np.ndarray | None = N
     link = np.asarray(scene.link, dtype=np.int64)
     scene_id = None if scene.scene is None else np.asarray(scene.scene)
 
-    xy_hist, vel, acc, mask = _kinematics(positions, valid)
+    xy_hist, vel, acc, mask, steps, step_ok = _kinematics(positions, valid)
     cur = positions[:, -1]
     s, offset, _ = fmap.route_set.project(cur)  # (N, n_links) each
     la = link[actors]
@@ -367,7 +375,7 @@ def build_features(fmap: FeatureMap, scene: Scene, actors: np.ndarray | None = N
     points = fmap.route_set.point_at(la0, arcs)
     vec = np.diff(points, axis=1)
     length = np.hypot(vec[..., 0], vec[..., 1])
-    unit = np.divide(vec, length[..., None], out=np.zeros_like(vec), where=length[..., None] > 0)
+    unit = vec / np.where(length > 0, length, 1.0)[..., None]  # a zero vector stays zero
     lanes = np.concatenate([points[:, :-1] - ca[:, None], length[..., None],
                             unit[..., 1:2], unit[..., 0:1]], axis=-1)
     lanes = lanes.reshape(b, N_POLYLINES, VECTORS_PER_POLYLINE, VECTOR_FEATURES)
@@ -381,18 +389,16 @@ def build_features(fmap: FeatureMap, scene: Scene, actors: np.ndarray | None = N
         onehot[np.flatnonzero(shown), _signal_class(chars)] = 1.0
     signal = np.concatenate([stop * known[:, None], onehot], axis=-1)
 
-    step = np.diff(positions[actors], axis=1)
-    moved = (valid[actors, 1:] & valid[actors, :-1]
-             & (np.round(np.hypot(step[..., 0], step[..., 1]), GEOMETRY_DECIMALS)
-                > HEADING_MIN_STEP))
+    step = steps[actors]
+    moved = step_ok[actors] & (np.round(np.hypot(step[..., 0], step[..., 1]), GEOMETRY_DECIMALS)
+                               > HEADING_MIN_STEP)
     last = WINDOW - 2 - np.argmax(moved[:, ::-1], axis=1)
     direction = step[np.arange(b), last]
     route_dir = (points[:, 1] - points[:, 0])  # the route's direction at the actor
     direction = np.where(moved.any(axis=1)[:, None], direction,
                          np.where(known[:, None], route_dir, 0.0))
     norm = np.hypot(direction[:, 0], direction[:, 1])
-    heading = np.divide(direction, norm[:, None], out=np.zeros_like(direction),
-                        where=norm[:, None] > 0)
+    heading = direction / np.where(norm > 0, norm, 1.0)[:, None]
     position = np.concatenate([ca - fmap.origin, heading], axis=-1)
 
     f32 = np.float32
