@@ -9,7 +9,7 @@ import pytest
 
 from inttrajsim.metrics import (TTC_THRESHOLD_S, UNSAFE_DECEL, VEHICLE_LENGTH, VEHICLE_WIDTH,
                                 _boxes_overlap, cluster_table, rows_of, vehicle_metrics)
-from synthetic import (ALL_RED, braking, constant_speed, link_of, recording, stop_line_s,
+from synthetic import (braking, constant_speed, link_of, recording, stop_line_s,
                        vehicle)
 
 

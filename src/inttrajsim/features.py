@@ -42,9 +42,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
 
+import numba
 import numpy as np
 
-from .intersection_map import MANEUVERS, IntersectionMap, Polyline, PolylineSet
+from .intersection_map import (MANEUVERS, IntersectionMap, Polyline, PolylineSet,
+                               point_along, project_point)
 from .scenario import STEP_LENGTH
 
 #: Bumped whenever the meaning, order or computation of any feature changes; caches and
@@ -253,31 +255,45 @@ def feature_shapes() -> dict[str, tuple[tuple[int, ...], type]]:
 # --------------------------------------------------------------------------- the builder
 
 
+@numba.njit(cache=True)
+def _rounded(x: float) -> float:
+    """``np.round(x, GEOMETRY_DECIMALS)``, numpy's arithmetic: rint(x * 10^d) / 10^d."""
+    scale = 10.0**GEOMETRY_DECIMALS
+    return np.rint(x * scale) / scale
+
+
+@numba.njit(cache=True)
 def _kinematics(positions: np.ndarray, valid: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Absolute positions, causal velocities and accelerations over the history steps.
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Absolute positions, causal velocities and accelerations over the history steps of every
+    vehicle, (N, 20, 2) each: a velocity needs the position one step earlier, an acceleration
+    two, else it is 0; a position not known is 0."""
+    n = len(positions)
+    xy = np.zeros((n, HISTORY_STEPS, 2))
+    velocity = np.zeros((n, WINDOW - 1, 2))  # step k: from position k to k + 1
+    acceleration = np.zeros((n, HISTORY_STEPS, 2))
+    for i in range(n):
+        for k in range(WINDOW - 1):
+            if valid[i, k + 1] and valid[i, k]:
+                for c in range(2):
+                    velocity[i, k, c] = (positions[i, k + 1, c] - positions[i, k, c]) / STEP_LENGTH
+        for k in range(WINDOW - 2):
+            if valid[i, k + 2] and valid[i, k + 1] and valid[i, k]:
+                for c in range(2):
+                    acceleration[i, k, c] = (velocity[i, k + 1, c] - velocity[i, k, c]) / STEP_LENGTH
+        for t in range(HISTORY_STEPS):
+            if valid[i, t + EXTRA_PAST]:
+                xy[i, t, 0] = positions[i, t + EXTRA_PAST, 0]
+                xy[i, t, 1] = positions[i, t + EXTRA_PAST, 1]
+    return xy, velocity[:, EXTRA_PAST - 1:], acceleration
 
-    Returns ``(xy, velocity, acceleration, mask)`` of shapes (N, 20, 2) x 3 and (N, 20); a
-    velocity needs the position one step earlier, an acceleration two, else it is 0. Then the
-    displacements of every step of the window (N, WINDOW-1, 2) and whether both its ends are
-    known (N, WINDOW-1).
-    """
-    step = np.diff(positions, axis=1)  # (N, WINDOW-1, 2), step k = k+1 minus k
-    step_ok = valid[:, 1:] & valid[:, :-1]
-    v_all = np.where(step_ok[..., None], step / STEP_LENGTH, 0.0)
-    a_all = np.diff(v_all, axis=1) / STEP_LENGTH  # (N, WINDOW-2, 2)
-    a_ok = step_ok[:, 1:] & step_ok[:, :-1]
-    a_all = np.where(a_ok[..., None], a_all, 0.0)
-    mask = valid[:, EXTRA_PAST:]
-    xy = np.where(mask[..., None], positions[:, EXTRA_PAST:], 0.0)
-    return xy, v_all[:, EXTRA_PAST - 1:], a_all, mask, step, step_ok
 
-
-def _neighbours(fmap: FeatureMap, scene_id: np.ndarray | None, actors: np.ndarray,
-                link: np.ndarray, present: np.ndarray, xy: np.ndarray, s: np.ndarray,
-                offset: np.ndarray) -> np.ndarray:
-    """Indices (B, 2) of each actor's two nearest vehicles ahead in its lane; -1 for none.
-    ``scene_id`` None: all vehicles are of one scene.
+@numba.njit(cache=True)
+def _neighbours(a: int, candidates: np.ndarray, link: int, present: np.ndarray,
+                current: np.ndarray, s: np.ndarray, offset: np.ndarray,
+                half_width: float) -> tuple[int, int]:
+    """The two nearest vehicles ahead of actor ``a`` in its lane (-1 for none), among
+    ``candidates`` (vehicle indices in order; ties go to the earlier one).
 
     Vehicle j is ahead of actor i in its lane along its route when, on i's route centre line,
     j's projection lies beyond i's (0 < gap) and j's lateral offset is within half a lane width
@@ -286,33 +302,115 @@ def _neighbours(fmap: FeatureMap, scene_id: np.ndarray | None, actors: np.ndarra
     radius. Among those, the smallest gaps along the route win. Vehicles of crossing movements
     count while they are in that corridor: they are in front of i.
     """
-    b = len(actors)
-    rows = np.arange(b)[:, None]
-    if scene_id is None:  # one scene (the closed loop): every vehicle is a candidate
-        j = np.arange(len(xy))[None]  # (1, N): candidate k of every actor is vehicle k
-        candidate = True
-    else:  # the candidates of each actor are the vehicles of its scene, in index order
-        order = np.argsort(scene_id, kind="stable")
-        ids, start, count = np.unique(scene_id[order], return_index=True, return_counts=True)
-        group = np.searchsorted(ids, scene_id[actors])
-        ramp = np.arange(count[group].max(initial=0))
-        at = np.minimum(start[group][:, None] + ramp, len(order) - 1)
-        candidate = ramp < count[group][:, None]  # (B, M): False for padding
-        j = order[at]
-    a = actors[:, None]
-    la = link[actors][:, None]
-    gap = np.round(s[j, la] - s[a, la], GEOMETRY_DECIMALS)
-    lateral = np.round(np.abs(offset[j, la] - offset[a, la]), GEOMETRY_DECIMALS)
-    dist = np.round(np.hypot(xy[j, 0] - xy[a, 0], xy[j, 1] - xy[a, 1]), GEOMETRY_DECIMALS)
-    ok = (candidate & (j != a) & (la >= 0) & present[j] & (gap > 0.0)
-          & (lateral <= fmap.lane_half_width) & (dist <= ATTENTION_RADIUS))
-    # The smallest gaps win; a stable sort keeps index order among equal gaps.
-    gap = np.where(ok, gap, np.inf)
-    nearest = np.argsort(gap, axis=1, kind="stable")[:, :N_NEIGHBOURS]
-    picked = nearest if scene_id is None else j[rows, nearest]
-    out = np.full((b, N_NEIGHBOURS), -1, dtype=np.int64)
-    out[:, :nearest.shape[1]] = np.where(np.isfinite(gap[rows, nearest]), picked, -1)
-    return out
+    first, second, gap_first, gap_second = -1, -1, np.inf, np.inf
+    for j in candidates:
+        if j == a or not present[j]:
+            continue
+        gap = _rounded(s[j, link] - s[a, link])
+        lateral = _rounded(abs(offset[j, link] - offset[a, link]))
+        dist = _rounded(np.hypot(current[j, 0] - current[a, 0], current[j, 1] - current[a, 1]))
+        if not (gap > 0.0 and lateral <= half_width and dist <= ATTENTION_RADIUS):
+            continue
+        if gap < gap_first:
+            first, second, gap_first, gap_second = j, first, gap, gap_first
+        elif gap < gap_second:
+            second, gap_second = j, gap
+    return first, second
+
+
+@numba.njit(cache=True)
+def _build(positions: np.ndarray, valid: np.ndarray, link: np.ndarray, actors: np.ndarray,
+           signal_class: np.ndarray, candidate_order: np.ndarray, candidate_start: np.ndarray,
+           candidate_count: np.ndarray, routes: tuple, stop_lines: np.ndarray,
+           origin: np.ndarray, half_width: float, out: tuple) -> None:
+    """Fill the feature arrays ``out`` (in :class:`Features` order) of every actor; actor b's
+    neighbour candidates are ``candidate_order[candidate_start[b]:][:candidate_count[b]]``
+    and ``signal_class[b]`` its link's state class, -1 where none is shown."""
+    (history, history_mask, neighbours, neighbour_mask, neighbour_step_mask, lanes, lane_mask,
+     signal, signal_mask, position) = out
+    n_links = len(routes[-1])
+    xy, velocity, acceleration = _kinematics(positions, valid)
+    mask = valid[:, EXTRA_PAST:]
+    present = valid[:, -1]
+    current = positions[:, -1]
+    s = np.empty((len(positions), n_links))
+    offset = np.empty((len(positions), n_links))
+    for i in range(len(positions)):
+        for line in range(n_links):
+            s[i, line], offset[i, line], _, _ = project_point(current[i, 0], current[i, 1], line,
+                                                              routes)
+    points = np.empty((N_POLYLINES * VECTORS_PER_POLYLINE + 1, 2))
+    for b in range(len(actors)):
+        a = actors[b]
+        la = link[a]
+        known = la >= 0
+        la0 = la if known else 0  # any link for the arithmetic; masked where unknown
+        kf = 1.0 if known else 0.0
+        cx, cy = current[a, 0], current[a, 1]
+        for t in range(HISTORY_STEPS):
+            f = 1.0 if mask[a, t] else 0.0
+            history_mask[b, t] = mask[a, t]
+            history[b, t, 0] = (xy[a, t, 0] - cx) * f
+            history[b, t, 1] = (xy[a, t, 1] - cy) * f
+            for c in range(2):
+                history[b, t, 2 + c] = velocity[a, t, c] * f
+                history[b, t, 4 + c] = acceleration[a, t, c] * f
+
+        nearest = (-1, -1)
+        if known:
+            lo = candidate_start[b]
+            nearest = _neighbours(a, candidate_order[lo:lo + candidate_count[b]], la, present,
+                                  current, s, offset, half_width)
+        for slot in range(N_NEIGHBOURS):
+            j = nearest[slot]
+            has = j >= 0
+            jj = j if has else 0  # absent: all zero and masked
+            neighbour_mask[b, slot] = has
+            for t in range(HISTORY_STEPS):
+                m = mask[jj, t] and has
+                f = 1.0 if m else 0.0
+                neighbour_step_mask[b, slot, t] = m
+                neighbours[b, slot, t, 0] = (xy[jj, t, 0] - cx) * f
+                neighbours[b, slot, t, 1] = (xy[jj, t, 1] - cy) * f
+                for c in range(2):
+                    neighbours[b, slot, t, 2 + c] = (velocity[jj, t, c] - velocity[a, t, c]) * f
+                    neighbours[b, slot, t, 4 + c] = (
+                        acceleration[jj, t, c] - acceleration[a, t, c]) * f
+
+        base = s[a, la0]
+        for k in range(len(points)):
+            points[k, 0], points[k, 1] = point_along(la0, base + VECTOR_LENGTH * k, routes)
+        for k in range(len(points) - 1):
+            vx, vy = points[k + 1, 0] - points[k, 0], points[k + 1, 1] - points[k, 1]
+            length = np.hypot(vx, vy)
+            norm = length if length > 0 else 1.0  # a zero vector stays zero
+            row = lanes[b, k // VECTORS_PER_POLYLINE, k % VECTORS_PER_POLYLINE]
+            row[0], row[1] = (points[k, 0] - cx) * kf, (points[k, 1] - cy) * kf
+            row[2], row[3], row[4] = length * kf, vy / norm * kf, vx / norm * kf
+        lane_mask[b, :] = known
+
+        signal[b, 0], signal[b, 1] = (stop_lines[la0, 0, 0] - cx) * kf, (stop_lines[la0, 0, 1] - cy) * kf
+        signal[b, 2], signal[b, 3] = (stop_lines[la0, 1, 0] - cx) * kf, (stop_lines[la0, 1, 1] - cy) * kf
+        for c in range(len(SIGNAL_CLASSES)):
+            signal[b, 4 + c] = 1.0 if signal_class[b] == c else 0.0
+        signal_mask[b] = known
+
+        # Heading: the last step longer than HEADING_MIN_STEP, else the route's direction.
+        dx, dy = 0.0, 0.0
+        moved = False
+        for k in range(WINDOW - 2, -1, -1):
+            if valid[a, k + 1] and valid[a, k]:
+                sx = positions[a, k + 1, 0] - positions[a, k, 0]
+                sy = positions[a, k + 1, 1] - positions[a, k, 1]
+                if _rounded(np.hypot(sx, sy)) > HEADING_MIN_STEP:
+                    dx, dy, moved = sx, sy, True
+                    break
+        if not moved and known:
+            dx, dy = points[1, 0] - points[0, 0], points[1, 1] - points[0, 1]
+        norm = np.hypot(dx, dy)
+        norm = norm if norm > 0 else 1.0
+        position[b, 0], position[b, 1] = cx - origin[0], cy - origin[1]
+        position[b, 2], position[b, 3] = dx / norm, dy / norm
 
 
 def _signal_class(chars: np.ndarray) -> np.ndarray:
@@ -333,82 +431,41 @@ def build_features(fmap: FeatureMap, scene: Scene, actors: np.ndarray | None = N
                    ) -> Features:
     """The model inputs of ``actors`` (indices into the scene; default: every vehicle).
 
-    Vectorized over vehicles and scenes: no Python loop runs over vehicles or links.
-    Every vehicle of the scene may be a neighbour; actors must be present at t.
+    One compiled pass over the actors (numba; the scene's every vehicle is projected onto every
+    route first), the same arithmetic for one live scene and for the stacked scenes of a
+    Recording. Every vehicle of the scene may be a neighbour; actors must be present at t.
     """
-    positions = np.asarray(scene.positions, dtype=np.float64)
-    valid = np.asarray(scene.valid, dtype=bool)
+    positions = np.ascontiguousarray(scene.positions, dtype=np.float64)
+    valid = np.ascontiguousarray(scene.valid, dtype=bool)
     n = len(positions)
     if positions.shape != (n, WINDOW, 2) or valid.shape != (n, WINDOW):
         raise ValueError(f"scene positions {positions.shape} / valid {valid.shape}: expected "
                          f"({n}, {WINDOW}, 2) / ({n}, {WINDOW})")
     actors = np.arange(n) if actors is None else np.asarray(actors, dtype=np.int64)
-    present = valid[:, -1]
-    if not present[actors].all():
+    if not valid[actors, -1].all():
         raise ValueError("an actor has no position at t")
-    link = np.asarray(scene.link, dtype=np.int64)
-    scene_id = None if scene.scene is None else np.asarray(scene.scene)
-
-    xy_hist, vel, acc, mask, steps, step_ok = _kinematics(positions, valid)
-    cur = positions[:, -1]
-    s, offset, _ = fmap.route_set.project(cur)  # (N, n_links) each
+    link = np.ascontiguousarray(scene.link, dtype=np.int64)
     la = link[actors]
-    known = la >= 0
-    la0 = np.where(known, la, 0)  # any link for the arithmetic; masked where unknown
-    ca = cur[actors]
     b = len(actors)
-
-    history = np.concatenate([xy_hist[actors] - ca[:, None], vel[actors], acc[actors]], axis=-1)
-    history *= mask[actors][..., None]
-
-    nbr = _neighbours(fmap, scene_id, actors, link, present, cur, s, offset)
-    has_nbr = nbr >= 0
-    j = np.where(has_nbr, nbr, 0)
-    nbr_mask = mask[j] & has_nbr[..., None]
-    neighbours = np.concatenate([
-        xy_hist[j] - ca[:, None, None],
-        vel[j] - vel[actors][:, None],
-        acc[j] - acc[actors][:, None]], axis=-1) * nbr_mask[..., None]
-
-    n_vec = N_POLYLINES * VECTORS_PER_POLYLINE
-    arcs = s[actors, la0][:, None] + VECTOR_LENGTH * np.arange(n_vec + 1)
-    points = fmap.route_set.point_at(la0, arcs)
-    vec = np.diff(points, axis=1)
-    length = np.hypot(vec[..., 0], vec[..., 1])
-    unit = vec / np.where(length > 0, length, 1.0)[..., None]  # a zero vector stays zero
-    lanes = np.concatenate([points[:, :-1] - ca[:, None], length[..., None],
-                            unit[..., 1:2], unit[..., 0:1]], axis=-1)
-    lanes = lanes.reshape(b, N_POLYLINES, VECTORS_PER_POLYLINE, VECTOR_FEATURES)
-    lanes *= known[:, None, None, None]
-
-    stop = (fmap.stop_lines[la0] - ca[:, None]).reshape(b, 4)
-    shown = known & ~np.asarray(scene.reached_exit, dtype=bool)[actors]
-    onehot = np.zeros((b, len(SIGNAL_CLASSES)))
+    shown = (la >= 0) & ~np.asarray(scene.reached_exit, dtype=bool)[actors]
+    signal_class = np.full(b, -1, dtype=np.int64)
     if shown.any():
-        chars = np.asarray(scene.signal)[actors[shown], la[shown]]
-        onehot[np.flatnonzero(shown), _signal_class(chars)] = 1.0
-    signal = np.concatenate([stop * known[:, None], onehot], axis=-1)
-
-    step = steps[actors]
-    moved = step_ok[actors] & (np.round(np.hypot(step[..., 0], step[..., 1]), GEOMETRY_DECIMALS)
-                               > HEADING_MIN_STEP)
-    last = WINDOW - 2 - np.argmax(moved[:, ::-1], axis=1)
-    direction = step[np.arange(b), last]
-    route_dir = (points[:, 1] - points[:, 0])  # the route's direction at the actor
-    direction = np.where(moved.any(axis=1)[:, None], direction,
-                         np.where(known[:, None], route_dir, 0.0))
-    norm = np.hypot(direction[:, 0], direction[:, 1])
-    heading = direction / np.where(norm > 0, norm, 1.0)[:, None]
-    position = np.concatenate([ca - fmap.origin, heading], axis=-1)
-
-    f32 = np.float32
-    return Features(
-        history=history.astype(f32), history_mask=mask[actors].copy(),
-        neighbours=neighbours.astype(f32), neighbour_mask=has_nbr,
-        neighbour_step_mask=nbr_mask,
-        lanes=lanes.astype(f32), lane_mask=np.repeat(known[:, None], N_POLYLINES, axis=1),
-        signal=signal.astype(f32), signal_mask=known,
-        position=position.astype(f32))
+        signal_class[shown] = _signal_class(np.asarray(scene.signal)[actors[shown], la[shown]])
+    if scene.scene is None:  # one scene (the closed loop): every vehicle is a candidate
+        order = np.arange(n)
+        start, count = np.zeros(b, dtype=np.int64), np.full(b, n, dtype=np.int64)
+    else:  # the candidates of each actor are the vehicles of its scene, in index order
+        scene_id = np.asarray(scene.scene)
+        order = np.argsort(scene_id, kind="stable")
+        ids, first, counts = np.unique(scene_id[order], return_index=True, return_counts=True)
+        group = np.searchsorted(ids, scene_id[actors])
+        start, count = first[group].astype(np.int64), counts[group].astype(np.int64)
+    out = Features(**{name: np.zeros((b, *shape), dtype)
+                      for name, (shape, dtype) in feature_shapes().items()})
+    _build(positions, valid, link, actors, signal_class, order, start, count,
+           fmap.route_set.arrays, fmap.stop_lines, fmap.origin, fmap.lane_half_width,
+           tuple(out.arrays().values()))
+    return out
 
 
 def future_targets(current: np.ndarray, future: np.ndarray) -> np.ndarray:

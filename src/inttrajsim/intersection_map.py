@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
+import numba
 import numpy as np
 import pandas as pd
 import sumolib
@@ -84,85 +85,152 @@ class Polyline:
 
 
 class PolylineSet:
-    """Several polylines, onto all of which points are projected at once (vectorized).
+    """Several polylines, onto all of which points are projected at once (compiled loops).
 
     The segments of every polyline are padded to the longest one; padding segments are never
-    nearest. Each point-polyline pair is computed with the same arithmetic as one polyline alone;
-    :meth:`point_at` interpolates with the arithmetic of ``np.interp`` (the same bits).
+    nearest. :meth:`point_at` interpolates with the arithmetic of ``np.interp`` (the same bits).
+    The kernels :func:`project_point` and :func:`point_along` work on :attr:`arrays`, so that
+    other compiled code (the feature builder) runs the very same arithmetic.
     """
 
     def __init__(self, polylines: tuple[Polyline, ...]) -> None:
         n_seg = max(len(p._seg_len) for p in polylines)
         shape = (len(polylines), n_seg)
-        self._start, self._delta = np.zeros((*shape, 2)), np.zeros((*shape, 2))
-        self._seg_len, self._cumulative = np.ones(shape), np.zeros(shape)
-        self._padding = np.ones(shape, dtype=bool)
-        for k, p in enumerate(polylines):
-            m = len(p._seg_len)
-            self._start[k, :m], self._delta[k, :m] = p.points[:-1], p._delta
-            self._seg_len[k, :m], self._cumulative[k, :m] = p._seg_len, p.cumulative[:-1]
-            self._padding[k, :m] = False
-        self._seg_len2 = self._seg_len**2
-        self._padding_cost = np.where(self._padding, np.inf, 0.0)  # padding is never nearest
-        self._line_start = np.arange(len(polylines)) * n_seg
-        self._tangent = (self._delta / self._seg_len[..., None]).reshape(-1, 2)
-        self._flat_cumulative, self._flat_len = self._cumulative.ravel(), self._seg_len.ravel()
+        start, delta = np.zeros((*shape, 2)), np.zeros((*shape, 2))
+        seg_len, cumulative = np.ones(shape), np.zeros(shape)
+        padding_cost = np.zeros(shape)
         # Knots for point_at: arc lengths padded with +inf (never reached), then per segment
         # the slopes np.interp computes, (next - this) / (next arc - this arc).
-        self._knot_s = np.full((len(polylines), n_seg + 1), np.inf)
-        self._knot_xy = np.zeros((len(polylines), n_seg + 1, 2))
-        self._slope = np.zeros((*shape, 2))
-        self._last = np.array([len(p._seg_len) for p in polylines])
+        knot_s = np.full((len(polylines), n_seg + 1), np.inf)
+        knot_xy = np.zeros((len(polylines), n_seg + 1, 2))
+        slope = np.zeros((*shape, 2))
+        last = np.array([len(p._seg_len) for p in polylines], dtype=np.int64)
         for k, p in enumerate(polylines):
             m = len(p._seg_len)
-            self._knot_s[k, :m + 1], self._knot_xy[k, :m + 1] = p.cumulative, p.points
-            self._knot_xy[k, m + 1:] = p.points[-1]
-            self._slope[k, :m] = np.diff(p.points, axis=0) / np.diff(p.cumulative)[:, None]
+            start[k, :m], delta[k, :m] = p.points[:-1], p._delta
+            seg_len[k, :m], cumulative[k, :m] = p._seg_len, p.cumulative[:-1]
+            padding_cost[k, m:] = np.inf  # padding is never nearest
+            knot_s[k, :m + 1], knot_xy[k, :m + 1] = p.cumulative, p.points
+            knot_xy[k, m + 1:] = p.points[-1]
+            slope[k, :m] = np.diff(p.points, axis=0) / np.diff(p.cumulative)[:, None]
+        #: The kernels' view of the polylines (see :func:`project_point`, :func:`point_along`).
+        self.arrays = (start, delta, seg_len**2, padding_cost, cumulative, seg_len, knot_s,
+                       knot_xy, slope, last)
+
+    def __len__(self) -> int:
+        return len(self.arrays[-1])
 
     def point_at(self, line: np.ndarray, s: np.ndarray) -> np.ndarray:
         """Points (n, m, 2) at arc lengths ``s`` (n, m) along polyline ``line[i]`` of each row,
         clamped to the polyline's ends."""
-        line = np.asarray(line, dtype=np.int64)
-        knots = self._knot_s[line][:, None]  # (n, 1, knots)
-        j = (knots <= s[..., None]).sum(-1) - 1  # the last knot at or before s; -1 before the first
-        row = line[:, None]
-        inside = (j >= 0) & (j < self._last[row])
-        jc = np.clip(j, 0, self._slope.shape[1] - 1)
-        start = self._knot_s[row, jc][..., None]
-        interpolated = self._slope[row, jc] * (s[..., None] - start) + self._knot_xy[row, jc]
-        end = self._knot_xy[row, np.where(j < 0, 0, self._last[row])]  # clamped to an end
-        return np.where(inside[..., None], interpolated, end)
+        return _points_along(np.asarray(line, dtype=np.int64),
+                             np.ascontiguousarray(s, dtype=np.float64), self.arrays)
 
     def project(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Arc length, signed offset (left > 0), each (n, L), and unit tangent (n, L, 2) of the
         nearest point on each of the L polylines of every row of ``xy`` (n, 2)."""
-        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        n_lines, n_seg = self._seg_len.shape
-        chunk = max(1, _MATCH_CHUNK // n_lines)
-        parts = []
-        for lo in range(0, len(xy), chunk):
-            p = xy[lo:lo + chunk]
-            # x and y apart: numpy sums over an axis of length 2 slowly; a + b is the same sum.
-            rel_x = p[:, 0, None, None] - self._start[..., 0]  # (n, L, segments)
-            rel_y = p[:, 1, None, None] - self._start[..., 1]
-            dot = rel_x * self._delta[..., 0] + rel_y * self._delta[..., 1]
-            t = np.clip(dot / self._seg_len2, 0.0, 1.0)
-            diff_x = rel_x - t * self._delta[..., 0]
-            diff_y = rel_y - t * self._delta[..., 1]
-            nearest = np.argmin(diff_x**2 + diff_y**2 + self._padding_cost, axis=2)  # (n, L)
-            # Index the flattened (line, segment) axes once per array.
-            flat = self._line_start + nearest
-            rows = np.arange(len(p))[:, None]
-            tan = self._tangent[flat]
-            dj_x = diff_x.reshape(len(p), -1)[rows, flat]
-            dj_y = diff_y.reshape(len(p), -1)[rows, flat]
-            s = self._flat_cumulative[flat] + t.reshape(len(p), -1)[rows, flat] * self._flat_len[flat]
-            parts.append((s, tan[..., 0] * dj_y - tan[..., 1] * dj_x, tan))
-        if len(parts) == 1:
-            return parts[0]
-        if not parts:
-            return np.empty((0, n_lines)), np.empty((0, n_lines)), np.empty((0, n_lines, 2))
-        return tuple(np.concatenate(arrays) for arrays in zip(*parts))
+        return _project_points(np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2),
+                               self.arrays)
+
+
+@numba.njit(cache=True)
+def project_point(x: float, y: float, line: int, arrays: tuple) -> tuple[float, float, float,
+                                                                        float]:
+    """Arc length, signed offset (left > 0) and unit tangent (x, y) of the point of polyline
+    ``line`` nearest to (x, y): the first nearest segment, the point clamped to its ends."""
+    start, delta, seg_len2, padding_cost, cumulative, seg_len = arrays[:6]
+    best, nearest, t_best, gap_x, gap_y = np.inf, 0, 0.0, 0.0, 0.0
+    for k in range(start.shape[1]):
+        dx, dy = delta[line, k, 0], delta[line, k, 1]
+        rel_x, rel_y = x - start[line, k, 0], y - start[line, k, 1]
+        t = min(max((rel_x * dx + rel_y * dy) / seg_len2[line, k], 0.0), 1.0)
+        diff_x, diff_y = rel_x - t * dx, rel_y - t * dy
+        d2 = diff_x * diff_x + diff_y * diff_y + padding_cost[line, k]
+        if d2 < best:
+            best, nearest, t_best, gap_x, gap_y = d2, k, t, diff_x, diff_y
+    tan_x = delta[line, nearest, 0] / seg_len[line, nearest]
+    tan_y = delta[line, nearest, 1] / seg_len[line, nearest]
+    s = cumulative[line, nearest] + t_best * seg_len[line, nearest]
+    return s, tan_x * gap_y - tan_y * gap_x, tan_x, tan_y
+
+
+@numba.njit(cache=True)
+def point_along(line: int, s: float, arrays: tuple) -> tuple[float, float]:
+    """The point of polyline ``line`` at arc length ``s``, clamped to its ends (np.interp)."""
+    knot_s, knot_xy, slope, last = arrays[6:]
+    j = -1
+    for k in range(knot_s.shape[1]):  # the last knot at or before s (padding knots are +inf)
+        if knot_s[line, k] <= s:
+            j = k
+    if j < 0:
+        return knot_xy[line, 0, 0], knot_xy[line, 0, 1]
+    if j >= last[line]:
+        return knot_xy[line, last[line], 0], knot_xy[line, last[line], 1]
+    along = s - knot_s[line, j]
+    return (slope[line, j, 0] * along + knot_xy[line, j, 0],
+            slope[line, j, 1] * along + knot_xy[line, j, 1])
+
+
+@numba.njit(cache=True)
+def _nearest_lanes(xy: np.ndarray, heading: np.ndarray, use_heading: bool, codes: np.ndarray,
+                   matcher: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`IntersectionMap.nearest_lane` of every row: numpy's arithmetic, first minima."""
+    seg_a, seg_d, seg_len2, seg_lane, seg_heading, leg_allowed, junction_allowed, half = matcher
+    lane = np.empty(len(xy), dtype=np.int64)
+    distance = np.empty(len(xy))
+    for i in range(len(xy)):
+        code = codes[i]  # -1 (unknown) is the tables' last row
+        leg_best, j_leg, junction_best, j_junction = np.inf, 0, np.inf, 0
+        first = dist_junction = dist_leg = 0.0
+        for k in range(len(seg_a)):
+            dx, dy = seg_d[k, 0], seg_d[k, 1]
+            rel_x, rel_y = xy[i, 0] - seg_a[k, 0], xy[i, 1] - seg_a[k, 1]
+            t = min(max((rel_x * dx + rel_y * dy) / seg_len2[k], 0.0), 1.0)
+            d = np.sqrt((rel_x - t * dx)**2 + (rel_y - t * dy)**2)
+            if k == 0:
+                first = dist_junction = dist_leg = d  # argmin's answer when nothing is allowed
+            if leg_allowed[code, k] and d < leg_best:
+                leg_best, j_leg, dist_leg = d, k, d
+            cost = d if junction_allowed[code, k] else np.inf
+            if use_heading:  # np.remainder's arithmetic: fmod, then into [0, 2 pi)
+                turn = np.fmod(heading[i] - seg_heading[k] + np.pi, 2.0 * np.pi)
+                if turn < 0.0:
+                    turn += 2.0 * np.pi
+                elif turn == 0.0:
+                    turn = 0.0
+                cost += INTERNAL_HEADING_WEIGHT * abs(turn - np.pi)
+            if cost < junction_best:
+                junction_best, j_junction, dist_junction = cost, k, d
+        if leg_best == np.inf:
+            dist_leg = first
+        if dist_junction < leg_best:
+            j, distance[i] = j_junction, dist_junction
+        else:
+            j, distance[i] = j_leg, dist_leg
+        lane[i] = -1 if distance[i] > half[seg_lane[j]] else seg_lane[j]
+    return lane, distance
+
+
+@numba.njit(cache=True)
+def _project_points(xy: np.ndarray, arrays: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    n_lines = len(arrays[-1])
+    s = np.empty((len(xy), n_lines))
+    offset = np.empty((len(xy), n_lines))
+    tangent = np.empty((len(xy), n_lines, 2))
+    for i in range(len(xy)):
+        for line in range(n_lines):
+            s[i, line], offset[i, line], tangent[i, line, 0], tangent[i, line, 1] = \
+                project_point(xy[i, 0], xy[i, 1], line, arrays)
+    return s, offset, tangent
+
+
+@numba.njit(cache=True)
+def _points_along(line: np.ndarray, s: np.ndarray, arrays: tuple) -> np.ndarray:
+    out = np.empty((*s.shape, 2))
+    for i in range(s.shape[0]):
+        for k in range(s.shape[1]):
+            out[i, k, 0], out[i, k, 1] = point_along(line[i], s[i, k], arrays)
+    return out
 
 
 @dataclass(frozen=True)
@@ -354,8 +422,9 @@ class IntersectionMap:
             own_lane = np.array([lid in own for lid in self.lane_ids])
             allowed[code] = ~self._seg_internal | own_lane[self._seg_lane]
         # Per movement code: the segments that may match as leg lanes and as junction lanes.
-        self._leg_allowed = allowed & ~self._seg_internal
-        self._junction_allowed = allowed & self._seg_internal
+        self._matcher = (self._seg_a, self._seg_d, self._seg_len2, self._seg_lane,
+                         self._seg_heading, allowed & ~self._seg_internal,
+                         allowed & self._seg_internal, self._lane_half_width)
 
     # ------------------------------------------------------------------ queries
 
@@ -408,38 +477,12 @@ class IntersectionMap:
                      movement: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The lane index (-1 off-lane) and the distance of :meth:`match`, without the lane ids
         and the junction test (the closed loop's placements need no more)."""
-        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        n = len(xy)
-        codes = (np.full(n, -1, dtype=np.int64) if movement is None
-                 else np.asarray(movement, dtype=np.int64))
-        best_seg = np.empty(n, dtype=np.int64)
-        best_dist = np.empty(n)
-        for lo in range(0, n, _MATCH_CHUNK):
-            p = xy[lo:lo + _MATCH_CHUNK]
-            rel_x = p[:, 0, None] - self._seg_a[:, 0]  # (n, segments); x and y apart, as above
-            rel_y = p[:, 1, None] - self._seg_a[:, 1]
-            dx, dy = self._seg_d[:, 0], self._seg_d[:, 1]
-            t = np.clip((rel_x * dx + rel_y * dy) / self._seg_len2, 0.0, 1.0)
-            dist = np.sqrt((rel_x - t * dx)**2 + (rel_y - t * dy)**2)
-            rows = np.arange(len(p))
-            block = codes[lo:lo + _MATCH_CHUNK]
-            # Nearest leg lane by distance; nearest junction lane by distance plus heading
-            # penalty; the junction lane wins only if it is also the nearer of the two, so the
-            # penalty never moves a position off the lane it lies on.
-            leg_dist = np.where(self._leg_allowed[block], dist, np.inf)
-            j_leg = np.argmin(leg_dist, axis=1)
-            junction_cost = np.where(self._junction_allowed[block], dist, np.inf)
-            if heading is not None:
-                h = np.asarray(heading, dtype=np.float64)[lo:lo + _MATCH_CHUNK]
-                turn = np.remainder(h[:, None] - self._seg_heading[None] + np.pi, 2.0 * np.pi)
-                junction_cost += INTERNAL_HEADING_WEIGHT * np.abs(turn - np.pi)
-            j_junction = np.argmin(junction_cost, axis=1)
-            j = np.where(dist[rows, j_junction] < leg_dist[rows, j_leg], j_junction, j_leg)
-            best_seg[lo:lo + len(p)] = j
-            best_dist[lo:lo + len(p)] = dist[rows, j]
-        lane_index = self._seg_lane[best_seg]
-        off = best_dist > self._lane_half_width[lane_index]
-        return np.where(off, -1, lane_index), best_dist
+        xy = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
+        codes = (np.full(len(xy), -1, dtype=np.int64) if movement is None
+                 else np.ascontiguousarray(movement, dtype=np.int64))
+        headings = (np.zeros(len(xy)) if heading is None
+                    else np.ascontiguousarray(heading, dtype=np.float64))
+        return _nearest_lanes(xy, headings, heading is not None, codes, self._matcher)
 
     @cached_property
     def _lane_id_or_off(self) -> np.ndarray:
