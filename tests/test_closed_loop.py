@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from inttrajsim.closed_loop import (WARMUP_STEPS, ConstantVelocityDriver, SumoDriver,
+from inttrajsim.closed_loop import (WARMUP_STEPS, ConstantVelocityDriver, SumoDriver, _Fleet,
                                     make_driver, simulate)
 from inttrajsim.errors import InputError
 from inttrajsim.evaluation import evaluate
@@ -54,6 +54,28 @@ def accounted(meta) -> int:
     return (len(v["completed"]) + len(v["completed_by_sumo"])
             + sum(len(ids) for ids in v["removed"].values()) + len(v["never_in_study_area"])
             + len(v["still_in_network_at_end"]))
+
+
+def test_fleet_slots_grow_keep_windows_and_are_reset_on_reuse():
+    """The loop's slot arrays: more vehicles than the first allocation, a window with NaN before
+    the entry, and a freed slot handed to a newcomer starts empty and not driven."""
+    fleet = _Fleet(steps=4)
+    ids = [f"v{k}" for k in range(100)]
+    slots = fleet.push(ids, fleet.lookup(ids), 0, np.arange(200.0).reshape(100, 2),
+                       lambda vid: int(vid[1:]) % 9)
+    assert len(set(slots.tolist())) == 100 and (fleet.lookup(ids) == slots).all()
+    assert fleet.movement[slots].tolist() == [k % 9 for k in range(100)]
+    for step in (1, 2):
+        fleet.push(ids[:1], fleet.lookup(ids[:1]), step, np.array([[step, -step]], float),
+                   lambda vid: 0)
+    window = fleet.window(fleet.lookup(ids[:1]), 2)[0]
+    np.testing.assert_array_equal(window, [[np.nan, np.nan], [0, 1], [1, -1], [2, -2]])
+    fleet.driven[slots[0]] = True
+    fleet.drop("v0")
+    assert fleet.lookup(["v0"]).tolist() == [-1]
+    new = fleet.push(["w"], fleet.lookup(["w"]), 3, np.array([[5.0, 5.0]]), lambda vid: 4)
+    assert new[0] == slots[0] and not fleet.driven[new[0]] and fleet.count[new[0]] == 1
+    assert fleet.movement[new[0]] == 4
 
 
 def test_sumo_driver_through_the_loop_is_the_ground_truth(scenario, imap):
