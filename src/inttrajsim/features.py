@@ -280,7 +280,8 @@ def _kinematics(positions: np.ndarray, valid: np.ndarray
         for k in range(WINDOW - 2):
             if valid[i, k + 2] and valid[i, k + 1] and valid[i, k]:
                 for c in range(2):
-                    acceleration[i, k, c] = (velocity[i, k + 1, c] - velocity[i, k, c]) / STEP_LENGTH
+                    change = velocity[i, k + 1, c] - velocity[i, k, c]
+                    acceleration[i, k, c] = change / STEP_LENGTH
         for t in range(HISTORY_STEPS):
             if valid[i, t + EXTRA_PAST]:
                 xy[i, t, 0] = positions[i, t + EXTRA_PAST, 0]
@@ -389,8 +390,9 @@ def _build(positions: np.ndarray, valid: np.ndarray, link: np.ndarray, actors: n
             row[2], row[3], row[4] = length * kf, vy / norm * kf, vx / norm * kf
         lane_mask[b, :] = known
 
-        signal[b, 0], signal[b, 1] = (stop_lines[la0, 0, 0] - cx) * kf, (stop_lines[la0, 0, 1] - cy) * kf
-        signal[b, 2], signal[b, 3] = (stop_lines[la0, 1, 0] - cx) * kf, (stop_lines[la0, 1, 1] - cy) * kf
+        for end in range(2):  # left, right end of the stop line
+            signal[b, 2 * end] = (stop_lines[la0, end, 0] - cx) * kf
+            signal[b, 2 * end + 1] = (stop_lines[la0, end, 1] - cy) * kf
         for c in range(len(SIGNAL_CLASSES)):
             signal[b, 4 + c] = 1.0 if signal_class[b] == c else 0.0
         signal_mask[b] = known

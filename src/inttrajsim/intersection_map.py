@@ -3,7 +3,7 @@
 Built from the compiled SUMO network with sumolib (DESIGN.md section 2): lane centre lines,
 approach-lane labels (EBL, EBT, ...), stop lines, the junction polygon, the exit boundaries of
 the study area, the signal link of every lane-to-exit connection and the centre line of every
-movement's route. Map matching is pure geometry on these shapes, vectorized, so it works the
+movement's route. Map matching is pure geometry on these shapes (compiled loops), so it works the
 same for SUMO's positions and for positions a model invents.
 """
 
@@ -30,8 +30,6 @@ STUDY_HALF_WIDTH = 60.0
 #: never overlap and the nearest centre line decides, so a reversing vehicle (whose heading flips)
 #: stays on its lane.
 INTERNAL_HEADING_WEIGHT = 2.0
-#: Rows per block in vectorized map matching (bounds the point x segment temporaries).
-_MATCH_CHUNK = 16384
 
 APPROACHES = ("EB", "WB", "NB", "SB")
 MANEUVERS = ("L", "T", "R")
@@ -461,7 +459,7 @@ class IntersectionMap:
 
     def match(self, xy: np.ndarray, heading: np.ndarray | None = None,
               movement: np.ndarray | None = None) -> LaneMatch:
-        """Map-match positions (n, 2) to lanes, vectorized.
+        """Map-match positions (n, 2) to lanes.
 
         ``heading`` (radians, math convention) breaks ties between overlapping junction lanes;
         ``movement`` (codes from :meth:`movement_code`, -1 unknown) restricts junction lanes to
