@@ -253,16 +253,19 @@ def feature_shapes() -> dict[str, tuple[tuple[int, ...], type]]:
 
 
 # --------------------------------------------------------------------------- the builder
+# The kernels compile when first called in a process (about 2 s for these and the map's). They
+# are not cached on disk: numba's cache would not notice a change in the other modules they
+# use (the map's projections, STEP_LENGTH) and would run stale code.
 
 
-@numba.njit(cache=True)
+@numba.njit
 def _rounded(x: float) -> float:
     """``np.round(x, GEOMETRY_DECIMALS)``, numpy's arithmetic: rint(x * 10^d) / 10^d."""
     scale = 10.0**GEOMETRY_DECIMALS
     return np.rint(x * scale) / scale
 
 
-@numba.njit(cache=True)
+@numba.njit
 def _kinematics(positions: np.ndarray, valid: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Absolute positions, causal velocities and accelerations over the history steps of every
@@ -289,7 +292,7 @@ def _kinematics(positions: np.ndarray, valid: np.ndarray
     return xy, velocity[:, EXTRA_PAST - 1:], acceleration
 
 
-@numba.njit(cache=True)
+@numba.njit
 def _neighbours(a: int, candidates: np.ndarray, link: int, present: np.ndarray,
                 current: np.ndarray, s: np.ndarray, offset: np.ndarray,
                 half_width: float) -> tuple[int, int]:
@@ -319,7 +322,7 @@ def _neighbours(a: int, candidates: np.ndarray, link: int, present: np.ndarray,
     return first, second
 
 
-@numba.njit(cache=True)
+@numba.njit
 def _build(positions: np.ndarray, valid: np.ndarray, link: np.ndarray, actors: np.ndarray,
            signal_class: np.ndarray, candidate_order: np.ndarray, candidate_start: np.ndarray,
            candidate_count: np.ndarray, routes: tuple, stop_lines: np.ndarray,

@@ -88,7 +88,9 @@ class PolylineSet:
     The segments of every polyline are padded to the longest one; padding segments are never
     nearest. :meth:`point_at` interpolates with the arithmetic of ``np.interp`` (the same bits).
     The kernels :func:`project_point` and :func:`point_along` work on :attr:`arrays`, so that
-    other compiled code (the feature builder) runs the very same arithmetic.
+    other compiled code (the feature builder) runs the very same arithmetic. Like all kernels
+    here they compile when first called in a process and are not cached on disk (see
+    :mod:`.features`).
     """
 
     def __init__(self, polylines: tuple[Polyline, ...]) -> None:
@@ -131,7 +133,7 @@ class PolylineSet:
                                self.arrays)
 
 
-@numba.njit(cache=True)
+@numba.njit
 def project_point(x: float, y: float, line: int, arrays: tuple) -> tuple[float, float, float,
                                                                         float]:
     """Arc length, signed offset (left > 0) and unit tangent (x, y) of the point of polyline
@@ -152,7 +154,7 @@ def project_point(x: float, y: float, line: int, arrays: tuple) -> tuple[float, 
     return s, tan_x * gap_y - tan_y * gap_x, tan_x, tan_y
 
 
-@numba.njit(cache=True)
+@numba.njit
 def point_along(line: int, s: float, arrays: tuple) -> tuple[float, float]:
     """The point of polyline ``line`` at arc length ``s``, clamped to its ends (np.interp)."""
     knot_s, knot_xy, slope, last = arrays[6:]
@@ -169,7 +171,7 @@ def point_along(line: int, s: float, arrays: tuple) -> tuple[float, float]:
             slope[line, j, 1] * along + knot_xy[line, j, 1])
 
 
-@numba.njit(cache=True)
+@numba.njit
 def _nearest_lanes(xy: np.ndarray, heading: np.ndarray, use_heading: bool, codes: np.ndarray,
                    matcher: tuple) -> tuple[np.ndarray, np.ndarray]:
     """:meth:`IntersectionMap.nearest_lane` of every row: numpy's arithmetic, first minima."""
@@ -209,7 +211,7 @@ def _nearest_lanes(xy: np.ndarray, heading: np.ndarray, use_heading: bool, codes
     return lane, distance
 
 
-@numba.njit(cache=True)
+@numba.njit
 def _project_points(xy: np.ndarray, arrays: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     n_lines = len(arrays[-1])
     s = np.empty((len(xy), n_lines))
@@ -222,7 +224,7 @@ def _project_points(xy: np.ndarray, arrays: tuple) -> tuple[np.ndarray, np.ndarr
     return s, offset, tangent
 
 
-@numba.njit(cache=True)
+@numba.njit
 def _points_along(line: np.ndarray, s: np.ndarray, arrays: tuple) -> np.ndarray:
     out = np.empty((*s.shape, 2))
     for i in range(s.shape[0]):
