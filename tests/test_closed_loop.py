@@ -124,6 +124,17 @@ def test_recording_holds_exactly_what_the_driver_returned(scenario, imap):
     assert accounted(meta) == meta["vehicles"]["inserted"]
 
 
+def test_a_driver_that_returns_too_few_positions_is_named(scenario, imap):
+    class Short(ConstantVelocityDriver):
+        name = "short"
+
+        def predict(self, scene):
+            return super().predict(scene)[1:]
+
+    with pytest.raises(ValueError, match="driver short returned .* positions for .* controlled"):
+        simulate(scenario, Short(), imap, progress=False)
+
+
 def test_driver_names_and_checkpoints_are_checked_before_sumo_starts():
     with pytest.raises(InputError, match="unknown driver 'magic'"):
         make_driver("magic")

@@ -170,6 +170,20 @@ def test_an_unknown_signal_state_is_refused(imap, fmap):
         build_features(fmap, scene_of(imap, fmap, [actor], state="o" * 11))
 
 
+def test_bad_scene_input_is_refused_with_the_reason(imap, fmap):
+    actor = (*track((-50.0, -8.0), (10.0, 0.0)), "EB", "T")
+    scene = scene_of(imap, fmap, [actor])
+    with pytest.raises(ValueError, match="scene links must be one per vehicle"):
+        build_features(fmap, dataclasses.replace(scene, link=np.array([fmap.n_links])))
+    broken = scene.positions.copy()
+    broken[0, -3] = np.nan
+    with pytest.raises(ValueError, match="a position marked valid is not finite"):
+        build_features(fmap, dataclasses.replace(scene, positions=broken))
+    as_objects = dataclasses.replace(scene, signal=np.asarray(scene.signal, dtype=object))
+    assert np.array_equal(build_features(fmap, as_objects).signal,
+                          build_features(fmap, scene).signal)
+
+
 def test_polylines_follow_the_route_through_the_junction(imap, fmap):
     # a westbound left turner 4.6 m before its stop line (x = 10.4) on WB_in_2 (y = 1.6)
     actor = (*track((15.0, 1.6), (-8.0, 0.0)), "WB", "L")

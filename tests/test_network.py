@@ -152,6 +152,18 @@ def test_points_along_several_polylines_at_once(imap):
     np.testing.assert_array_equal(straight.point_at(2.5), [2.5, 0.0])
 
 
+def test_map_queries_refuse_what_has_no_answer(imap):
+    with pytest.raises(ValueError, match="positions must be finite"):
+        imap.match(np.array([[0.0, np.nan]]))
+    with pytest.raises(ValueError, match="movement codes"):
+        imap.match(np.zeros((1, 2)), movement=np.array([len(imap.movement_keys)]))
+    with pytest.raises(ValueError, match="two distinct points"):
+        Polyline(np.array([[1.0, 2.0], [1.0, 2.0]]))
+    routes = PolylineSet(tuple(link.centre_line for link in imap.links))
+    with pytest.raises(ValueError, match="polyline indices"):
+        routes.point_at(np.array([len(imap.links)]), np.zeros((1, 3)))
+
+
 def _requests(net_file):
     logic = ET.parse(net_file).getroot().find("junction[@id='C']")
     return {int(r.get("index")): r.get("response")[::-1] for r in logic.iter("request")}

@@ -25,8 +25,8 @@ skipped placements.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Protocol
 
 import libsumo
@@ -224,7 +224,7 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
     run = SumoRun(scenario, imap, _VARIABLES, progress, label=driver.name)
     controllers = ("sumo", driver.name)
     fleet = _Fleet(max(driver.history_steps, 2))
-    controlled_from: dict[str, int] = {}
+    handed_over: set[str] = set()  # every vehicle the driver ever controlled
     outcome: dict[str, str] = {}
     raw: list[tuple[np.ndarray, ...]] = []  # per step, the columns of its raw rows
     lifetime_steps = int(round(LIFETIME_CAP_S / STEP_LENGTH))
@@ -276,7 +276,7 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
                 fleet.driven[taken], fleet.since[taken] = True, step
                 fleet.xy[taken], fleet.heading[taken] = xy[scene[new]], heading[scene[new]]
                 fleet.distance[taken] = imap.nearest_lane(xy[scene[new]])[1]
-                controlled_from.update((scene_ids[k], step) for k in new)
+                handed_over.update(scene_ids[k] for k in new)
         controlled = fleet.driven[scene_slots]
         if controlled.any():
             off = controlled & (fleet.distance[scene_slots] > OFF_MAP_DISTANCE_M)
@@ -299,6 +299,9 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
         nxt = np.asarray(driver.predict(live), dtype=np.float64).reshape(-1, 2)
         watch.lap("driver")
         mine = np.flatnonzero(controlled)
+        if len(nxt) != len(mine):
+            raise ValueError(f"driver {driver.name} returned {len(nxt)} positions for "
+                             f"{len(mine)} controlled vehicles at step {step}")
         own = scene_slots[mine]
         finite = np.isfinite(nxt).all(axis=1)
         on_lane = np.zeros(len(nxt), dtype=bool)
@@ -326,14 +329,14 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
             except libsumo.TraCIException:
                 remove(vid, "sumo_cannot_place")
         if run.bar is not None and step % 100 == 0:
-            run.bar.set_postfix(active=len(controlled_from) - len(outcome), exited=completed,
+            run.bar.set_postfix(active=len(handed_over) - len(outcome), exited=completed,
                                 refresh=False)
         watch.lap("bookkeeping")
 
     frame = to_recording(_raw_frame(raw), list(run.vehicle_index), run.movements, imap,
                          run.timeline, controllers)
     reasons = sorted(set(outcome.values()) - {"completed"})
-    driven = set(controlled_from)
+    driven = handed_over
     recorded = set(frame["vehicle_id"])
     accounting = {
         "completed": sorted(v for v, r in outcome.items() if r == "completed"),

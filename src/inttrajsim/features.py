@@ -274,7 +274,7 @@ def _kinematics(positions: np.ndarray, valid: np.ndarray
     n = len(positions)
     xy = np.zeros((n, HISTORY_STEPS, 2))
     velocity = np.zeros((n, WINDOW - 1, 2))  # step k: from position k to k + 1
-    acceleration = np.zeros((n, HISTORY_STEPS, 2))
+    acceleration = np.zeros((n, WINDOW - 2, 2))  # step k: from velocity k to k + 1
     for i in range(n):
         for k in range(WINDOW - 1):
             if valid[i, k + 1] and valid[i, k]:
@@ -289,7 +289,7 @@ def _kinematics(positions: np.ndarray, valid: np.ndarray
             if valid[i, t + EXTRA_PAST]:
                 xy[i, t, 0] = positions[i, t + EXTRA_PAST, 0]
                 xy[i, t, 1] = positions[i, t + EXTRA_PAST, 1]
-    return xy, velocity[:, EXTRA_PAST - 1:], acceleration
+    return xy, velocity[:, EXTRA_PAST - 1:], acceleration[:, EXTRA_PAST - 2:]
 
 
 @numba.njit
@@ -422,7 +422,10 @@ def _signal_class(chars: np.ndarray) -> np.ndarray:
     """Index into :data:`SIGNAL_CLASSES` of each state character; ValueError for any other."""
     chars = np.asarray(chars)
     if chars.dtype != np.dtype("<U1"):
-        raise ValueError(f"signal states of dtype {chars.dtype}: expected single characters")
+        text = chars.astype(str)
+        if (np.char.str_len(text) != 1).any():
+            raise ValueError("signal states must be single characters, one per link")
+        chars = text.astype("<U1")
     code = chars.view(np.uint32)  # the characters' code points
     cls = _SIGNAL_CLASS_OF_CODE[np.minimum(code, len(_SIGNAL_CLASS_OF_CODE) - 1)]
     if (cls < 0).any():
@@ -449,7 +452,12 @@ def build_features(fmap: FeatureMap, scene: Scene, actors: np.ndarray | None = N
     actors = np.arange(n) if actors is None else np.asarray(actors, dtype=np.int64)
     if not valid[actors, -1].all():
         raise ValueError("an actor has no position at t")
+    if not np.isfinite(positions[valid]).all():
+        raise ValueError("a position marked valid is not finite")
     link = np.ascontiguousarray(scene.link, dtype=np.int64)
+    if link.shape != (n,) or ((link < -1) | (link >= fmap.n_links)).any():
+        raise ValueError(f"scene links must be one per vehicle, -1 (unknown) or below "
+                         f"{fmap.n_links}")
     la = link[actors]
     b = len(actors)
     shown = (la >= 0) & ~np.asarray(scene.reached_exit, dtype=bool)[actors]

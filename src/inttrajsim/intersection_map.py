@@ -58,6 +58,8 @@ class Polyline:
         pts = np.asarray(points, dtype=np.float64)
         keep = np.r_[True, np.any(np.diff(pts, axis=0) != 0.0, axis=1)]  # drop repeated points
         self.points = pts[keep]
+        if len(self.points) < 2:
+            raise ValueError("a polyline needs at least two distinct points")
         self._delta = np.diff(self.points, axis=0)
         self._seg_len = np.hypot(self._delta[:, 0], self._delta[:, 1])
         self.cumulative = np.r_[0.0, np.cumsum(self._seg_len)]
@@ -117,20 +119,28 @@ class PolylineSet:
         self.arrays = (start, delta, seg_len**2, padding_cost, cumulative, seg_len, knot_s,
                        knot_xy, slope, last)
 
-    def __len__(self) -> int:
-        return len(self.arrays[-1])
-
     def point_at(self, line: np.ndarray, s: np.ndarray) -> np.ndarray:
         """Points (n, m, 2) at arc lengths ``s`` (n, m) along polyline ``line[i]`` of each row,
         clamped to the polyline's ends."""
-        return _points_along(np.asarray(line, dtype=np.int64),
-                             np.ascontiguousarray(s, dtype=np.float64), self.arrays)
+        line = np.asarray(line, dtype=np.int64)
+        s = np.ascontiguousarray(s, dtype=np.float64)
+        if ((line < 0) | (line >= len(self.arrays[-1]))).any() or not np.isfinite(s).all():
+            raise ValueError("point_at needs polyline indices of this set and finite arc lengths")
+        return _points_along(line, s, self.arrays)
 
     def project(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Arc length, signed offset (left > 0), each (n, L), and unit tangent (n, L, 2) of the
         nearest point on each of the L polylines of every row of ``xy`` (n, 2)."""
-        return _project_points(np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2),
-                               self.arrays)
+        return _project_points(_finite_points(xy), self.arrays)
+
+
+def _finite_points(xy: np.ndarray) -> np.ndarray:
+    """``xy`` as a contiguous (n, 2) float array; ValueError if any coordinate is not finite
+    (the compiled kernels would give a lane or a projection for it, not NaN)."""
+    xy = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
+    if not np.isfinite(xy).all():
+        raise ValueError("positions must be finite (a NaN or infinite coordinate has no lane)")
+    return xy
 
 
 @numba.njit
@@ -196,8 +206,6 @@ def _nearest_lanes(xy: np.ndarray, heading: np.ndarray, use_heading: bool, codes
                 turn = np.fmod(heading[i] - seg_heading[k] + np.pi, 2.0 * np.pi)
                 if turn < 0.0:
                     turn += 2.0 * np.pi
-                elif turn == 0.0:
-                    turn = 0.0
                 cost += INTERNAL_HEADING_WEIGHT * abs(turn - np.pi)
             if cost < junction_best:
                 junction_best, j_junction, dist_junction = cost, k, d
@@ -477,9 +485,12 @@ class IntersectionMap:
                      movement: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The lane index (-1 off-lane) and the distance of :meth:`match`, without the lane ids
         and the junction test (the closed loop's placements need no more)."""
-        xy = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
+        xy = _finite_points(xy)
         codes = (np.full(len(xy), -1, dtype=np.int64) if movement is None
                  else np.ascontiguousarray(movement, dtype=np.int64))
+        if codes.shape != (len(xy),) or ((codes < -1) | (codes >= len(self.movement_keys))).any():
+            raise ValueError(f"movement codes must be one per position, -1 or below "
+                             f"{len(self.movement_keys)} (IntersectionMap.movement_code)")
         headings = (np.zeros(len(xy)) if heading is None
                     else np.ascontiguousarray(heading, dtype=np.float64))
         return _nearest_lanes(xy, headings, heading is not None, codes, self._matcher)
