@@ -239,7 +239,7 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
     def movement_of(vid: str) -> int:
         return run.movement_codes[run.vehicle_index[vid]]
 
-    skipped_placements = completed = 0
+    skipped_placements = 0
     watch = _Stopwatch("sumo", "driver", "bookkeeping")
     for step, results in run.steps():
         watch.lap("sumo")
@@ -261,7 +261,6 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
         if len(left):
             for k, lane in zip(left, imap.match(xy[left]).lane_id):
                 on_exit = lane and imap.lanes[lane].kind == "exit"
-                completed += bool(on_exit)
                 remove(ids[k], "completed" if on_exit else "left_study_area")
         for k in np.flatnonzero(~inside & ~driven & (slots >= 0)):
             fleet.drop(ids[k])  # SUMO drives it on; no longer in any scene
@@ -329,20 +328,19 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
             except libsumo.TraCIException:
                 remove(vid, "sumo_cannot_place")
         if run.bar is not None and step % 100 == 0:
-            run.bar.set_postfix(active=len(handed_over) - len(outcome), exited=completed,
-                                refresh=False)
+            run.bar.set_postfix(active=len(handed_over) - len(outcome), exited=sum(
+                r == "completed" for r in outcome.values()), refresh=False)
         watch.lap("bookkeeping")
 
     frame = to_recording(_raw_frame(raw), list(run.vehicle_index), run.movements, imap,
                          run.timeline, controllers)
     reasons = sorted(set(outcome.values()) - {"completed"})
-    driven = handed_over
     recorded = set(frame["vehicle_id"])
     accounting = {
         "completed": sorted(v for v, r in outcome.items() if r == "completed"),
-        "completed_by_sumo": sorted(recorded - driven - set(run.still_running)),
+        "completed_by_sumo": sorted(recorded - handed_over - set(run.still_running)),
         "removed": {r: sorted(v for v, why in outcome.items() if why == r) for r in reasons},
-        "driven_by_driver": len(driven),
+        "driven_by_driver": len(handed_over),
     }
     meta = run.metadata("rollout" if driver_moves else "ground_truth", driver.name, frame,
                         checkpoint_sha256=getattr(driver, "checkpoint_sha256", None),

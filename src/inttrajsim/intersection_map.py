@@ -190,15 +190,18 @@ def _nearest_lanes(xy: np.ndarray, heading: np.ndarray, use_heading: bool, codes
     distance = np.empty(len(xy))
     for i in range(len(xy)):
         code = codes[i]  # -1 (unknown) is the tables' last row
+        # Nearest leg lane by distance; nearest junction lane by distance plus heading
+        # penalty; the junction lane wins only if it is also the nearer of the two, so the
+        # penalty never moves a position off the lane it lies on.
         leg_best, j_leg, junction_best, j_junction = np.inf, 0, np.inf, 0
-        first = dist_junction = dist_leg = 0.0
+        dist_junction = dist_leg = 0.0
         for k in range(len(seg_a)):
             dx, dy = seg_d[k, 0], seg_d[k, 1]
             rel_x, rel_y = xy[i, 0] - seg_a[k, 0], xy[i, 1] - seg_a[k, 1]
             t = min(max((rel_x * dx + rel_y * dy) / seg_len2[k], 0.0), 1.0)
             d = np.sqrt((rel_x - t * dx)**2 + (rel_y - t * dy)**2)
             if k == 0:
-                first = dist_junction = dist_leg = d  # argmin's answer when nothing is allowed
+                dist_junction = dist_leg = d  # argmin's answer when nothing is allowed
             if leg_allowed[code, k] and d < leg_best:
                 leg_best, j_leg, dist_leg = d, k, d
             cost = d if junction_allowed[code, k] else np.inf
@@ -209,8 +212,6 @@ def _nearest_lanes(xy: np.ndarray, heading: np.ndarray, use_heading: bool, codes
                 cost += INTERNAL_HEADING_WEIGHT * abs(turn - np.pi)
             if cost < junction_best:
                 junction_best, j_junction, dist_junction = cost, k, d
-        if leg_best == np.inf:
-            dist_leg = first
         if dist_junction < leg_best:
             j, distance[i] = j_junction, dist_junction
         else:
