@@ -59,9 +59,11 @@ def test_scale_without_duration_writes_train_and_eval(tmp_path, capsys):
 
 @pytest.mark.parametrize("args, message", [
     (["--scale", "huge"], "unknown scale 'huge': use one of ci, paper"),
-    (["--duration", "0"], "--duration 0.0 is not positive"),
-    (["--duration", "-5"], "--duration -5.0 is not positive"),
-    (["--seed", "-1", "--duration", "10"], "--seed -1 is negative"),
+    (["--duration", "0"], "--duration 0.0 is not a positive, finite number"),
+    (["--duration", "-5"], "--duration -5.0 is not a positive, finite number"),
+    (["--duration", "inf"], "--duration inf is not a positive, finite number"),
+    (["--seed", "-1", "--duration", "10"], "--seed -1 is out of range"),
+    (["--seed", str(2**31 - 1000), "--duration", "10"], "is out of range: pass an integer"),
     (["--plan", "nosuchplan", "--duration", "10"], "unknown signal plan 'nosuchplan'"),
 ])
 def test_bad_input_one_line_exit_2_nothing_written(tmp_path, capsys, args, message):

@@ -179,7 +179,7 @@ def test_a_rollout_is_kept_only_for_the_same_driver_settings(tiny_checkpoint, tm
     out = tmp_path / "rollout"
     run_rollout(out, "inttrajsim", tiny_checkpoint, scale="ci", duration=40.0, progress=False)
     run_rollout(out, "inttrajsim", tiny_checkpoint, scale="ci", duration=40.0, progress=False)
-    assert "already present, kept" in capsys.readouterr().out
+    assert "already present and verified, kept" in capsys.readouterr().out
     with pytest.raises(InputError, match="driver settings .*'sample': False.*--force"):
         run_rollout(out, "inttrajsim", tiny_checkpoint, scale="ci", duration=40.0, sample=True,
                     progress=False)

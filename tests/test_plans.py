@@ -33,8 +33,8 @@ def test_shipped_plan_names():
     ("<additional><tlLogic id='C'", "not well-formed XML"),
     ("<additional/>", "0 <tlLogic id=\"C\">"),
     ("<additional><tlLogic id='C'/></additional>", "no <phase>"),
-    (TWO_PHASE.format(d2="0", s2="rrrrGGGrrrr"), "positive number"),
-    (TWO_PHASE.format(d2="abc", s2="rrrrGGGrrrr"), "positive number"),
+    (TWO_PHASE.format(d2="0", s2="rrrrGGGrrrr"), "positive, finite number"),
+    (TWO_PHASE.format(d2="abc", s2="rrrrGGGrrrr"), "positive, finite number"),
     (TWO_PHASE.format(d2="20", s2="rrrrGGG"), "7 characters but the network has 11"),
     (TWO_PHASE.format(d2="20", s2="rrrrGGGrrrX"), "invalid characters ['X']"),
 ])
@@ -65,3 +65,17 @@ def test_a_user_plan_file_drives_sumo(tmp_path, imap):
     states = states_at(timeline, rows["step"].to_numpy())
     assert set(np.unique(states)) <= set("Ggr")
     assert set(rows["signal"]) <= {"G", "g", "r"}
+
+
+@pytest.mark.parametrize("name", ["long_cycle", "paper", "permissive_lefts"])
+def test_every_shipped_plan_loads_and_sumo_runs_it(name, imap):
+    """Each plan beside paper.add.xml is valid for the network, and SUMO's signal timeline
+    follows its phases."""
+    from inttrajsim.scenario import plan_names
+
+    assert name in plan_names()
+    plan = load_plan(name, n_links=imap.n_links)
+    assert plan.program_id == name and plan.type == "static"
+    _, meta = record_ground_truth(Scenario(plan, 5, plan.cycle + 10.0), imap, progress=False)
+    states = [state for _, state in meta["signal_timeline"]]
+    assert states[:len(plan.phases)] == [p.state for p in plan.phases]

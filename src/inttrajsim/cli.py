@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .errors import InputError
+from .errors import InputError, SimulationCrashed
 from .scales import DEFAULT_SEED, SCALES, get_scale
 
 
@@ -81,7 +81,7 @@ def _train(args: argparse.Namespace) -> int:
         config = default_config(args.model, args.scale, seed=args.seed, epochs=args.epochs,
                                 **overrides)
     last = train(config, data, args.out, device=args.device, resume=args.resume,
-                 progress=not args.quiet)
+                 progress=not args.quiet, threads=args.threads)
     print(f"{args.out}: {config.model.model} trained for {last.get('epoch', 0)} epochs, "
           f"last validation NLL {last.get('val_nll', float('nan')):.2f}, best checkpoint "
           f"{Path(args.out) / 'best.pt'}")
@@ -141,6 +141,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--exemplars-per-epoch", type=int, help="random training exemplars per "
                     "epoch (default: the scale's)")
     tr.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
+    tr.add_argument("--threads", type=int, help="torch CPU threads (default: torch's, or with "
+                    "--resume the checkpoint's); results depend on it and it is recorded")
     tr.add_argument("--resume", help="OUT/last.pt of an interrupted run: go on from there "
                     "with its configuration")
     tr.add_argument("--out", required=True, help="output folder")
@@ -219,6 +221,9 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as exc:
         print(f"inttrajsim: error: {exc}", file=sys.stderr)
         return 2
+    except SimulationCrashed as exc:
+        print(f"inttrajsim: error: {exc}", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":

@@ -2,24 +2,33 @@
 
 SUMO inserts the demand and runs the signal plan. Each vehicle is driven by SUMO upstream and
 for its first :data:`WARMUP_STEPS` steps inside the study area, then by a :class:`Driver`:
-every step all driver-controlled vehicles are predicted in one batch, each next position is
-appended to the vehicle's own history and placed in SUMO with ``vehicle.moveToXY(...,
-keepRoute=2)`` so that SUMO-driven newcomers react to it. The Recording of the run holds the
-driver's own positions (never SUMO's snapped ones) in the same schema as the ground truth.
+every step all driver-controlled vehicles are predicted in one batch and each next position
+is appended to the vehicle's own history. The Recording of the run holds the driver's own
+positions (never SUMO's) in the same schema as the ground truth.
+
+How SUMO learns where the driver put a vehicle (so that the vehicles SUMO drives react to
+it): SUMO keeps its own copy of the vehicle on the vehicle's route, and every step the loop
+sets that copy's speed (``vehicle.setSpeed``, speed mode 0: no safe-speed, acceleration or
+right-of-way checks) to the one that brings it to the driver's position along the route
+(:meth:`.IntersectionMap.route_position`), never below 0. SUMO's copy thus follows the
+driver exactly while it goes forward, runs a red light or closes on its leader when the
+driver does, and waits where it is while the driver's vehicle goes backwards, until that
+vehicle is ahead of it again; lateral offsets are SUMO's own (its lane-change model keeps
+the copy on lanes of its route). The loop never teleports a vehicle: an earlier version
+placed every vehicle with ``vehicle.moveToXY`` each step, and SUMO 1.28 crashed inside
+``simulationStep`` (a segmentation fault) on demands the project had not run before, with
+``keepRoute=2`` and the displacement's angle, and still with ``keepRoute=1`` and the lane's
+own angle; a replay of the logged positions of such a run crashed at the same step even with
+the positions snapped to lane centre lines, and ran to its end with speed control
+(docs/robustness.md).
 
 A driver-controlled vehicle leaves when its position leaves the study area (``completed``
 when it does so on an exit lane), when it is farther than :data:`OFF_MAP_DISTANCE_M` from
 every lane (``off_map``), when it has been driven for :data:`LIFETIME_CAP_S`
-(``lifetime_cap``), when its prediction is NaN or infinite (``invalid_prediction``) or when
-SUMO cannot place it (``sumo_cannot_place``). Every inserted vehicle is accounted for in the
-sidecar.
-
-A predicted position off every lane (but within :data:`OFF_MAP_DISTANCE_M`) is recorded as the
-driver's, but not placed in SUMO: SUMO keeps that vehicle at its last on-lane placement, so
-the vehicles SUMO drives react to its last position on the road. SUMO 1.28's ``keepRoute=2``
-mapping of such off-road positions crashed ``simulationStep`` (a segfault in _libsumo.so,
-reproducible at step 16491 of the earlier model's paper-scale rollout); the sidecar counts the
-skipped placements.
+(``lifetime_cap``) or when its prediction is NaN or infinite (``invalid_prediction``).
+Every inserted vehicle is accounted for in the sidecar. With a :class:`PlacementLog`, every
+step's positions are written to a memory-mapped file before SUMO steps, so a watcher can say
+what preceded a crash of the process (:func:`.pipeline.run_rollout`).
 """
 
 from __future__ import annotations
@@ -27,6 +36,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol
 
 import libsumo
@@ -48,7 +58,54 @@ OFF_MAP_DISTANCE_M = 5.0
 #: (a stalled model must not keep a vehicle in the junction for ever).
 LIFETIME_CAP_S = 300.0
 
-_VARIABLES = (libsumo.constants.VAR_POSITION, libsumo.constants.VAR_ANGLE)
+_VARIABLES = (libsumo.constants.VAR_POSITION, libsumo.constants.VAR_ANGLE,
+              libsumo.constants.VAR_DISTANCE)
+#: SUMO's speed mode for a vehicle the driver controls: every check off (safe speed,
+#: acceleration and deceleration limits, right of way, red lights), so that SUMO's copy moves
+#: exactly as commanded and runs a red or hits a leader when the driver does.
+_DRIVER_SPEED_MODE = 0
+
+
+class PlacementLog:
+    """The last placements of a run in a memory-mapped file that outlives a crash of the process.
+
+    A ring of :data:`CAPACITY` rows (step, vehicle id, x, y) and a header with the last step
+    placed. The file is mapped shared, so what a step wrote is in the file even if SUMO then
+    kills the process (a segmentation fault): the process that watches the run reads it
+    (:meth:`read`) and reports the crash with the placements that preceded it.
+    """
+
+    CAPACITY = 1 << 20
+    ROW = np.dtype([("step", np.int64), ("vehicle_id", "S32"), ("x", np.float64),
+                    ("y", np.float64)])
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._header = np.memmap(self.path, dtype=np.int64, mode="w+", shape=(2,))
+        self._header[:] = (0, -1)  # rows written, last step placed
+        self._rows = np.memmap(self.path, dtype=self.ROW, mode="r+", offset=16,
+                               shape=(self.CAPACITY,))
+
+    def record(self, step: int, vehicle_ids: list[str], xy: np.ndarray) -> None:
+        """The positions the driver gave the vehicles at ``step``, before SUMO is asked."""
+        start = int(self._header[0])
+        at = (start + np.arange(len(vehicle_ids))) % self.CAPACITY
+        self._rows["step"][at] = step
+        self._rows["vehicle_id"][at] = [v.encode()[:32] for v in vehicle_ids]
+        self._rows["x"][at], self._rows["y"][at] = xy[:, 0], xy[:, 1]
+        self._header[:] = (start + len(vehicle_ids), step)
+
+    @classmethod
+    def read(cls, path: str | Path) -> tuple[int, pd.DataFrame]:
+        """The last step placed (-1 if none) and the rows still in the ring, oldest first."""
+        header = np.fromfile(path, dtype=np.int64, count=2)
+        rows = np.fromfile(path, dtype=cls.ROW, offset=16)
+        written = int(header[0])
+        order = (np.arange(max(0, written - cls.CAPACITY), written)) % cls.CAPACITY
+        kept = rows[order]
+        return int(header[1]), pd.DataFrame({
+            "step": kept["step"], "vehicle_id": [v.decode() for v in kept["vehicle_id"]],
+            "x": kept["x"], "y": kept["y"]})
 
 
 @dataclass(frozen=True)
@@ -152,12 +209,13 @@ class _Fleet:
         self.heading = np.empty(0)
         self.distance = np.empty(0)
         self.since = np.empty(0, dtype=np.int64)
+        self.route_offset = np.empty(0)
         self._grow(64)
 
     def _grow(self, extra: int) -> None:
         old = len(self.count)
         for name in ("buffer", "count", "movement", "driven", "xy", "heading", "distance",
-                     "since"):
+                     "since", "route_offset"):
             array = getattr(self, name)
             setattr(self, name, np.concatenate([array, np.zeros((extra, *array.shape[1:]),
                                                                 dtype=array.dtype)]))
@@ -218,8 +276,10 @@ def _raw_frame(steps: list[tuple[np.ndarray, ...]]) -> pd.DataFrame:
 
 
 def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = None,
-             progress: bool = True) -> tuple[pd.DataFrame, dict]:
-    """Run the closed loop and return the Recording table and its sidecar."""
+             progress: bool = True, log: PlacementLog | None = None
+             ) -> tuple[pd.DataFrame, dict]:
+    """Run the closed loop and return the Recording table and its sidecar; with ``log``, every
+    step's driver positions are written there before SUMO steps."""
     imap = imap or IntersectionMap()
     run = SumoRun(scenario, imap, _VARIABLES, progress, label=driver.name)
     controllers = ("sumo", driver.name)
@@ -239,7 +299,6 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
     def movement_of(vid: str) -> int:
         return run.movement_codes[run.vehicle_index[vid]]
 
-    skipped_placements = 0
     watch = _Stopwatch("sumo", "driver", "bookkeeping")
     for step, results in run.steps():
         watch.lap("sumo")
@@ -247,6 +306,7 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
         values = [results[v] for v in ids]
         sumo_xy = np.array([r[_VARIABLES[0]] for r in values], dtype=np.float64).reshape(-1, 2)
         sumo_angle = np.array([r[_VARIABLES[1]] for r in values], dtype=np.float64)
+        route_distance = np.array([r[_VARIABLES[2]] for r in values], dtype=np.float64)
         slots = fleet.lookup(ids)
         driven = (slots >= 0) & fleet.driven[slots]  # the driver's vehicles: its own positions
         xy = np.where(driven[:, None], fleet.xy[slots], sumo_xy)
@@ -275,6 +335,10 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
                 fleet.driven[taken], fleet.since[taken] = True, step
                 fleet.xy[taken], fleet.heading[taken] = xy[scene[new]], heading[scene[new]]
                 fleet.distance[taken] = imap.nearest_lane(xy[scene[new]])[1]
+                fleet.route_offset[taken] = route_distance[scene[new]] - imap.route_position(
+                    xy[scene[new]], fleet.movement[taken])
+                for k in new:  # no safe speed, no limits on acceleration, no right of way
+                    libsumo.vehicle.setSpeedMode(scene_ids[k], _DRIVER_SPEED_MODE)
                 handed_over.update(scene_ids[k] for k in new)
         controlled = fleet.driven[scene_slots]
         if controlled.any():
@@ -303,30 +367,27 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
                              f"{len(mine)} controlled vehicles at step {step}")
         own = scene_slots[mine]
         finite = np.isfinite(nxt).all(axis=1)
-        on_lane = np.zeros(len(nxt), dtype=bool)
         distance = np.full(len(nxt), np.inf)
-        lane, distance[finite] = imap.nearest_lane(nxt[finite])  # also the next off-map check
-        on_lane[finite] = lane >= 0
+        distance[finite] = imap.nearest_lane(nxt[finite])[1]  # the next step's off-map check
         moved = nxt - fleet.xy[own]
         turned = np.hypot(moved[:, 0], moved[:, 1]) > HEADING_MIN_STEP
         new_heading = np.where(turned, np.arctan2(moved[:, 1], moved[:, 0]), fleet.heading[own])
         kept = own[finite]
         fleet.xy[kept], fleet.heading[kept] = nxt[finite], new_heading[finite]
         fleet.distance[kept] = distance[finite]
-        # Off every lane: SUMO keeps the vehicle at its last on-lane placement.
-        skipped_placements += int((finite & ~on_lane).sum())
-        sumo_angle_of = 90.0 - np.degrees(new_heading)
-        calls = np.flatnonzero(~finite | on_lane)  # the SUMO calls, in the scene's order
-        for i, ok, (x, y), a in zip(calls.tolist(), finite[calls].tolist(), nxt[calls].tolist(),
-                                    sumo_angle_of[calls].tolist()):
-            vid = scene_ids[mine[i]]
-            if not ok:
+        if log is not None:
+            log.record(step, [scene_ids[k] for k in mine], nxt)
+        # SUMO's copy of each vehicle goes on along its route at the speed that brings it to
+        # the driver's position along the route (never backwards; see the module docstring).
+        along = np.full(len(nxt), np.nan)
+        along[finite] = imap.route_position(nxt[finite], fleet.movement[kept])
+        speed = np.clip((along - (route_distance[scene[mine]] - fleet.route_offset[own]))
+                        / STEP_LENGTH, 0.0, None)
+        for vid, ok, v in zip([scene_ids[k] for k in mine], finite.tolist(), speed.tolist()):
+            if ok:
+                libsumo.vehicle.setSpeed(vid, v)
+            else:
                 remove(vid, "invalid_prediction")
-                continue
-            try:
-                libsumo.vehicle.moveToXY(vid, "", -1, x, y, a, keepRoute=2)
-            except libsumo.TraCIException:
-                remove(vid, "sumo_cannot_place")
         if run.bar is not None and step % 100 == 0:
             run.bar.set_postfix(active=len(handed_over) - len(outcome), exited=sum(
                 r == "completed" for r in outcome.values()), refresh=False)
@@ -347,7 +408,7 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
                         driver_settings=getattr(driver, "settings", None),
                         loop={"warmup_steps": WARMUP_STEPS, "lifetime_cap_s": LIFETIME_CAP_S,
                               "off_map_distance_m": OFF_MAP_DISTANCE_M,
-                              "placements_skipped_off_lane": skipped_placements,
+                              "placement": "speed along the route, speed mode 0",
                               "timing_s": {k: round(v, 3) for k, v in watch.totals.items()}},
                         vehicles=accounting)
     return frame, meta

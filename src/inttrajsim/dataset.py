@@ -29,7 +29,7 @@ from .errors import InputError
 from .features import (EXTRA_PAST, FEATURE_VERSION, FUTURE_STEPS, WINDOW, FeatureMap, Features,
                        Scene, build_features, feature_shapes, future_targets, observed_links)
 from .intersection_map import IntersectionMap
-from .recording import read_metadata, read_recording, states_at
+from .recording import check_data, read_metadata, read_recording, states_at
 from .scenario import build_cached, digest, cache_dir, network_hash
 
 #: Recording rows per builder call: whole steps, bounding the builder's temporaries (~0.5 GB).
@@ -192,6 +192,7 @@ def load_exemplars(rec_dir: str | Path, imap: IntersectionMap | None = None,
                    progress: bool = True) -> ExemplarSet:
     """The exemplars of the Recording in ``rec_dir``, from the cache or built (and cached) now."""
     meta = read_metadata(rec_dir)
+    check_data(rec_dir, meta)  # cached features must never stand in for a damaged recording
     key = _cache_key(meta["parquet_sha256"])
     folder = cache_dir() / key
     if folder.exists():

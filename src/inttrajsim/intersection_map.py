@@ -497,6 +497,29 @@ class IntersectionMap:
         return _nearest_lanes(xy, headings, heading is not None, codes, self._matcher)
 
     @cached_property
+    def _movement_links(self) -> tuple[PolylineSet, np.ndarray]:
+        """Every link's centre line (approach lane, junction lanes, exit lane), and
+        ``of_movement[code, link]``: the link belongs to movement ``code``."""
+        lines = PolylineSet(tuple(link.centre_line for link in self.links))
+        of_movement = np.zeros((len(self.movement_keys), len(self.links)), dtype=bool)
+        for code, key in enumerate(self.movement_keys):
+            of_movement[code, list(self.movements[key])] = True
+        return lines, of_movement
+
+    def route_position(self, xy: np.ndarray, movement: np.ndarray) -> np.ndarray:
+        """Arc length (m) of each position (n, 2) along its own route: along the nearest
+        centre line of the links of its movement (``movement``: known codes of
+        :meth:`movement_code`), from the start of that link's approach lane."""
+        xy = _finite_points(xy)
+        codes = np.asarray(movement, dtype=np.int64)
+        if codes.shape != (len(xy),) or ((codes < 0) | (codes >= len(self.movement_keys))).any():
+            raise ValueError("route_position needs one known movement code per position")
+        lines, of_movement = self._movement_links
+        s, offset, _ = lines.project(xy)
+        distance = np.where(of_movement[codes], np.abs(offset), np.inf)
+        return s[np.arange(len(xy)), distance.argmin(axis=1)]
+
+    @cached_property
     def _lane_id_or_off(self) -> np.ndarray:
         """The lane ids as an object array, "" (off-lane) at index -1."""
         return np.array([*self.lane_ids, ""], dtype=object)

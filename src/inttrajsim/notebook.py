@@ -17,14 +17,22 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 NOTEBOOKS = ("01_data", "02_train", "03_closed_loop", "04_paper")
 MODELS = ("inttrajsim", "earlier")
 DRIVERS = ("sumo", "constant-velocity", *MODELS)
+#: The recordings notebook 01_data can make.
+RECORDING_PARTS = ("train", "eval")
 
 
 def check_parameters(scale: str, seed: int = 0, model: str | None = None,
-                     driver: str | None = None, checkpoint: str | None = None) -> Scale:
+                     driver: str | None = None, checkpoint: str | None = None,
+                     parts: list[str] | tuple[str, ...] | None = None) -> Scale:
     """Validate a notebook's parameters in its first cell, with the fix in the message."""
+    from .pipeline import check_seed
+
     sizes = get_scale(scale)
-    if not isinstance(seed, int) or seed < 0:
-        raise InputError(f"parameter seed={seed!r} must be an integer >= 0")
+    check_seed(seed, "parameter seed")
+    if parts is not None and (isinstance(parts, str) or not parts
+                              or not set(parts) <= set(RECORDING_PARTS)):
+        raise InputError(f"parameter parts={parts!r} must be a non-empty list of "
+                         f"{' and '.join(RECORDING_PARTS)}, e.g. [\"eval\"]")
     if model is not None and model not in MODELS:
         raise InputError(f"parameter model={model!r} is unknown: use one of {', '.join(MODELS)}")
     if driver is not None and driver not in DRIVERS:
@@ -48,6 +56,18 @@ def _notebook_dir() -> Path:
     return folder
 
 
+def check_notebook_parameters(name: str, parameters: dict) -> None:
+    """Refuse a parameter the notebook does not declare (papermill itself only warns and runs
+    the notebook on its default, e.g. ``scale="paper"``)."""
+    import papermill
+
+    declared = papermill.inspect_notebook(str(_notebook_dir() / f"{name}.ipynb"))
+    unknown = sorted(set(parameters) - set(declared))
+    if unknown:
+        raise InputError(f"notebook {name} has no parameter {', '.join(unknown)}: use "
+                         f"{', '.join(declared)}")
+
+
 def run_notebook(name: str, parameters: dict, root: Path, scale: str,
                  label: str | None = None) -> Path:
     """Execute ``notebooks/<name>.ipynb`` with papermill in ``root``; the executed copy goes to
@@ -57,6 +77,7 @@ def run_notebook(name: str, parameters: dict, root: Path, scale: str,
     out_dir = root / "results" / scale / "notebooks"
     out_dir.mkdir(parents=True, exist_ok=True)
     output = out_dir / f"{label or name}.ipynb"
+    check_notebook_parameters(name, parameters)
     start = time.perf_counter()
     print(f"[reproduce] {label or name} ...", flush=True)
     papermill.execute_notebook(str(_notebook_dir() / f"{name}.ipynb"), str(output),

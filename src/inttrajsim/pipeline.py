@@ -7,35 +7,50 @@ it stopped) and refuses, unless ``force``, to overwrite an output made from othe
 
 from __future__ import annotations
 
+import math
+from contextlib import ExitStack
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from .errors import InputError
-from .scales import DEFAULT_SEED, eval_seed, get_scale
+from .scales import DEFAULT_SEED, EVAL_SEED_OFFSET, MAX_SEED, eval_seed, get_scale
 
 if TYPE_CHECKING:
     import pandas as pd
 
 
+def check_seed(seed: int, option: str = "--seed") -> None:
+    """A seed the whole pipeline can take: SUMO's ``--seed`` is a 32-bit signed integer and
+    the evaluation demand adds :data:`.scales.EVAL_SEED_OFFSET`."""
+    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed <= MAX_SEED:
+        raise InputError(f"{option} {seed!r} is out of range: pass an integer from 0 to "
+                         f"{MAX_SEED} (SUMO's seed is 32-bit and the evaluation demand adds "
+                         f"{EVAL_SEED_OFFSET})")
+
+
 def check_run_arguments(seed: int, duration: float | None = None) -> None:
-    if duration is not None and not duration > 0:
-        raise InputError(f"--duration {duration} is not positive: pass a number of simulated "
-                         f"seconds > 0")
-    if seed < 0:
-        raise InputError(f"--seed {seed} is negative: pass a seed >= 0")
+    if duration is not None and not (math.isfinite(duration) and duration > 0):
+        raise InputError(f"--duration {duration} is not a positive, finite number: pass a "
+                         f"number of simulated seconds > 0")
+    check_seed(seed)
 
 
 def kept(folder: Path, expected: dict, force: bool) -> bool:
     """True if ``folder`` already holds the recording ``expected`` describes (then it is kept);
     an :class:`InputError` if it holds another one and ``force`` is not set."""
-    from .recording import read_metadata
+    from .recording import check_data, read_metadata
 
     if force or not (folder / "recording.json").exists():
         return False
     meta = read_metadata(folder)
     if all(meta.get(key) == value for key, value in expected.items()):
-        print(f"{folder}: recording of this scenario already present, kept (--force "
-              f"regenerates it)")
+        try:
+            check_data(folder, meta)
+        except InputError as exc:
+            print(f"{folder}: recording of this scenario is damaged ({exc}); regenerating it")
+            return False
+        print(f"{folder}: recording of this scenario already present and verified, kept "
+              f"(--force regenerates it)")
         return True
     old = meta.get("scenario", {})
     raise InputError(
@@ -51,6 +66,7 @@ def generate_recordings(out: str | Path, scale: str = "paper", seed: int = DEFAU
                         progress: bool = True) -> list[Path]:
     """Ground-truth recordings: ``out`` itself when ``duration`` is given, else ``out/train``
     (seed) and ``out/eval`` (seed + 1000) at the scale's horizons, as far as ``parts`` asks."""
+    from .fileio import locked_folder
     from .groundtruth import record_ground_truth
     from .intersection_map import IntersectionMap
     from .recording import write_recording
@@ -67,25 +83,43 @@ def generate_recordings(out: str | Path, scale: str = "paper", seed: int = DEFAU
         jobs = [(out / part, Scenario(signal_plan, *(
             (seed, sizes.train_duration) if part == "train"
             else (eval_seed(seed), sizes.eval_duration)))) for part in parts]
-    todo = [(folder, scenario) for folder, scenario in jobs  # check all before the first run
-            if not kept(folder, {"scenario": scenario.to_json(), "driver": "sumo"}, force)]
-    for folder, scenario in todo:
-        frame, meta = record_ground_truth(scenario, imap, progress=progress)
-        path = write_recording(frame, {**meta, "scale": sizes.name}, folder)
-        v = meta["vehicles"]
-        print(f"{path}: {len(frame)} rows, {v['recorded']} of {v['inserted']} vehicles, "
-              f"seed {scenario.seed}, {scenario.duration:g} s, plan {scenario.plan.name}")
+    with ExitStack() as held:  # every folder checked and locked before the first run
+        todo = [(folder, scenario) for folder, scenario in jobs
+                if not kept(held.enter_context(locked_folder(folder)),
+                            {"scenario": scenario.to_json(), "driver": "sumo"}, force)]
+        for folder, scenario in todo:
+            frame, meta = record_ground_truth(scenario, imap, progress=progress)
+            path = write_recording(frame, {**meta, "scale": sizes.name}, folder)
+            v = meta["vehicles"]
+            print(f"{path}: {len(frame)} rows, {v['recorded']} of {v['inserted']} vehicles, "
+                  f"seed {scenario.seed}, {scenario.duration:g} s, plan {scenario.plan.name}")
     return [folder for folder, _ in jobs]
+
+
+#: In a rollout's folder while it runs: the placement log the watcher reads after a crash,
+#: and the child's result.
+_PLACEMENT_LOG = ".placements.log"
+_CHILD_RESULT = ".rollout-result.json"
+#: Written into a rollout's folder when SUMO crashes: the last placements, for a bug report.
+CRASH_PLACEMENTS_NAME = "crash_placements.csv"
 
 
 def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
                 scale: str = "paper", seed: int = DEFAULT_SEED, duration: float | None = None,
                 plan: str = "paper", sample: bool = False, force: bool = False,
                 progress: bool = True) -> Path:
-    """Simulation-in-the-loop on the scale's evaluation demand (seed + 1000), into ``out``."""
-    from .closed_loop import make_driver, simulate
+    """Simulation-in-the-loop on the scale's evaluation demand (seed + 1000), into ``out``.
+
+    Everything is checked here first (arguments, plan, checkpoint, the output folder, which
+    stays locked for the run); the rollout itself runs in a child process that this one
+    watches, so that a crash of SUMO (a signal, not a Python error) is reported as one
+    :class:`.errors.SimulationCrashed` naming the step, the simulated time and the vehicles
+    just placed, with the run's last placements kept in ``out/crash_placements.csv``.
+    """
+    from .closed_loop import make_driver
+    from .fileio import locked_folder
     from .intersection_map import IntersectionMap
-    from .recording import write_recording
+    from .recording import SIDECAR_NAME
     from .scenario import Scenario, load_plan
 
     sizes = get_scale(scale)
@@ -94,20 +128,104 @@ def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
     the_driver = make_driver(driver, checkpoint, sample=sample, seed=seed, imap=imap)
     scenario = Scenario(load_plan(plan, n_links=imap.n_links), eval_seed(seed),
                         duration if duration is not None else sizes.eval_duration)
-    out = Path(out)
     expected = {"scenario": scenario.to_json(), "driver": the_driver.name,
                 "checkpoint_sha256": getattr(the_driver, "checkpoint_sha256", None),
                 "driver_settings": getattr(the_driver, "settings", None)}
-    if kept(out, expected, force):
-        return out
-    frame, meta = simulate(scenario, the_driver, imap, progress=progress)
-    path = write_recording(frame, {**meta, "scale": sizes.name}, out)
+    with locked_folder(out) as folder:
+        if kept(folder, expected, force):
+            return folder
+        (folder / SIDECAR_NAME).unlink(missing_ok=True)  # the old run no longer vouched for
+        (folder / CRASH_PLACEMENTS_NAME).unlink(missing_ok=True)
+        job = {"out": str(folder), "driver": driver, "checkpoint": checkpoint, "sample": sample,
+               "seed": seed, "plan": str(plan), "scenario_seed": scenario.seed,
+               "duration": scenario.duration, "scale": sizes.name, "progress": progress}
+        result = _watch_rollout(folder, job)
+    print(result)
+    return folder
+
+
+def _watch_rollout(folder: Path, job: dict, command: list[str] | None = None) -> str:
+    """Run :func:`rollout_child` on ``job`` in a child process (``command``, by default this
+    Python calling it) and wait for it; its summary line, or the error it ended with (SUMO's
+    crash included)."""
+    import json
+    import signal
+    import subprocess
+    import sys
+
+    from .closed_loop import PlacementLog
+    from .errors import SimulationCrashed
+    from .scenario import STEP_LENGTH, die_with_parent
+
+    log, result = folder / _PLACEMENT_LOG, folder / _CHILD_RESULT
+    result.unlink(missing_ok=True)
+    try:
+        proc = subprocess.run(
+            command or [sys.executable, "-c", "from inttrajsim.pipeline import rollout_child; "
+                        "rollout_child()"], input=json.dumps(job), text=True,
+            preexec_fn=die_with_parent)
+        if proc.returncode == 0:
+            return json.loads(result.read_text())["summary"]
+        if proc.returncode == 2:
+            raise InputError(json.loads(result.read_text())["error"])
+        if proc.returncode > 0:
+            raise RuntimeError(f"the {job['driver']} rollout failed with exit code "
+                               f"{proc.returncode} (its traceback is above)")
+        name = signal.Signals(-proc.returncode).name
+        step, rows = (PlacementLog.read(log) if log.exists() and log.stat().st_size
+                      else (-1, None))
+        if rows is None or step < 0:
+            raise SimulationCrashed(
+                f"SUMO crashed ({name}) in the {job['driver']} rollout (seed "
+                f"{job['scenario_seed']}, plan {job['plan']}) before the driver placed any "
+                f"vehicle")
+        rows.to_csv(folder / CRASH_PLACEMENTS_NAME, index=False)
+        placed = rows.loc[rows["step"] == step, "vehicle_id"].tolist()
+        raise SimulationCrashed(
+            f"SUMO crashed ({name}) in simulation step {step + 1} (t = "
+            f"{(step + 1) * STEP_LENGTH:.1f} s) of the {job['driver']} rollout (seed "
+            f"{job['scenario_seed']}, plan {job['plan']}), right after the driver placed "
+            f"{len(placed)} vehicles ({', '.join(placed[:12])}{' ...' if len(placed) > 12 else ''}"
+            f"); no recording was written; the last {rows['step'].nunique()} steps' placements "
+            f"are in {folder / CRASH_PLACEMENTS_NAME} for a bug report")
+    finally:
+        log.unlink(missing_ok=True)
+        result.unlink(missing_ok=True)
+
+
+def rollout_child() -> None:
+    """The child process of :func:`run_rollout`: reads the job (JSON) from stdin, runs the
+    closed loop with its placement log and writes the recording; exit code 2 and the message
+    in the result file for bad input."""
+    import json
+    import sys
+
+    from .closed_loop import PlacementLog, make_driver, simulate
+    from .fileio import atomic_write_text
+    from .intersection_map import IntersectionMap
+    from .recording import write_recording
+    from .scenario import Scenario, load_plan
+
+    job = json.loads(sys.stdin.read())
+    folder = Path(job["out"])
+    try:
+        imap = IntersectionMap()
+        driver = make_driver(job["driver"], job["checkpoint"], sample=job["sample"],
+                             seed=job["seed"], imap=imap)
+        scenario = Scenario(load_plan(job["plan"], n_links=imap.n_links), job["scenario_seed"],
+                            job["duration"])
+        frame, meta = simulate(scenario, driver, imap, progress=job["progress"],
+                               log=PlacementLog(folder / _PLACEMENT_LOG))
+        path = write_recording(frame, {**meta, "scale": job["scale"]}, folder)
+    except InputError as exc:
+        atomic_write_text(folder / _CHILD_RESULT, json.dumps({"error": str(exc)}))
+        sys.exit(2)
     v = meta["vehicles"]
     removed = ", ".join(f"{k} {len(ids)}" for k, ids in v["removed"].items()) or "none"
-    print(f"{path}: {len(frame)} rows, driver {the_driver.name}, {v['inserted']} vehicles "
-          f"inserted, {v['driven_by_driver']} driven by the driver, {len(v['completed'])} "
-          f"completed, removed: {removed}")
-    return out
+    atomic_write_text(folder / _CHILD_RESULT, json.dumps({"summary": (
+        f"{path}: {len(frame)} rows, driver {driver.name}, {v['inserted']} vehicles inserted, "
+        f"{v['driven_by_driver']} driven by the driver, {len(v['completed'])} completed, "
+        f"removed: {removed}")}))
 
 
 def recording_summary(folders: list[Path]) -> pd.DataFrame:

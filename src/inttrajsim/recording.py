@@ -47,6 +47,9 @@ from .intersection_map import IntersectionMap
 RECORDING_VERSION = 1
 PARQUET_NAME = "recording.parquet"
 SIDECAR_NAME = "recording.json"
+#: Keys every sidecar has (:func:`write_recording` and the runs' metadata write them).
+SIDECAR_KEYS = ("recording_version", "kind", "scenario", "driver", "signal_timeline",
+                "vehicles", "rows", "parquet_sha256")
 
 SCHEMA = pa.schema([
     ("step", pa.int64()), ("time", pa.float64()), ("vehicle_id", pa.string()),
@@ -198,10 +201,27 @@ def read_metadata(rec_dir: str | Path) -> dict:
         meta = json.loads(sidecar.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{sidecar} is corrupted ({exc}): regenerate the recording") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{sidecar} is corrupted (a JSON {type(meta).__name__}, not an "
+                         f"object): regenerate the recording")
+    missing = [key for key in SIDECAR_KEYS if key not in meta]
+    if missing:
+        raise InputError(f"{sidecar} is corrupted (no {', '.join(missing)}): regenerate the "
+                         f"recording")
     if meta.get("recording_version") != RECORDING_VERSION:
         raise InputError(f"{sidecar} has recording version {meta.get('recording_version')}, "
                          f"this code reads version {RECORDING_VERSION}: regenerate the recording")
     return meta
+
+
+def check_data(rec_dir: str | Path, meta: dict) -> None:
+    """:class:`InputError` unless the folder's parquet exists and has its sidecar's checksum."""
+    parquet = Path(rec_dir) / PARQUET_NAME
+    if not parquet.is_file():
+        raise InputError(f"{parquet} is missing: regenerate the recording")
+    if _sha256(parquet) != meta["parquet_sha256"]:
+        raise InputError(f"{parquet} does not match the checksum in its sidecar (truncated, "
+                         f"corrupted or modified): regenerate the recording")
 
 
 def read_recording(rec_dir: str | Path, verify: bool = True) -> tuple[pd.DataFrame, dict]:
@@ -212,11 +232,10 @@ def read_recording(rec_dir: str | Path, verify: bool = True) -> tuple[pd.DataFra
     """
     meta = read_metadata(rec_dir)
     parquet = Path(rec_dir) / PARQUET_NAME
-    if not parquet.exists():
+    if verify:
+        check_data(rec_dir, meta)
+    elif not parquet.exists():
         raise InputError(f"{parquet} is missing: regenerate the recording")
-    if verify and _sha256(parquet) != meta["parquet_sha256"]:
-        raise InputError(f"{parquet} does not match the checksum in its sidecar (corrupted or "
-                         f"modified): regenerate the recording")
     try:
         table = pq.read_table(parquet, schema=SCHEMA)
     except (pa.ArrowException, OSError) as exc:

@@ -11,6 +11,9 @@ DEFAULT_SEED = 42
 #: The evaluation recording uses ``seed + EVAL_SEED_OFFSET`` ("unseen traffic"); the large offset
 #: keeps seed sweeps (1, 2, 3, ...) from evaluating one seed on another's training demand.
 EVAL_SEED_OFFSET = 1000
+#: Largest seed: SUMO's ``--seed`` is a 32-bit signed integer, and the evaluation demand adds
+#: :data:`EVAL_SEED_OFFSET`.
+MAX_SEED = 2**31 - 1 - EVAL_SEED_OFFSET
 
 
 @dataclass(frozen=True)

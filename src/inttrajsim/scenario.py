@@ -8,13 +8,14 @@ that is renamed into place, so an interrupted build never leaves a half-written 
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import json
+import math
 import os
-import shutil
+import signal
 import subprocess
 import sys
-import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from importlib import resources
@@ -23,6 +24,7 @@ from pathlib import Path
 import sumo
 
 from .errors import InputError
+from .fileio import locked_build, user_umask
 
 #: SUMO simulation step (s); the Recording holds one row per vehicle per step.
 STEP_LENGTH = 0.1
@@ -49,6 +51,9 @@ SUMO_OPTIONS = (
 )
 #: Signal-state characters SUMO accepts in a ``<phase state="...">``.
 SIGNAL_CHARS = frozenset("rRyYgGsuoO")
+
+#: prctl option of Linux: a signal sent to this process when its parent dies.
+_PR_SET_PDEATHSIG = 1
 
 _NETWORK_SOURCES = ("intersection.nod.xml", "intersection.edg.xml", "intersection.con.xml")
 
@@ -96,21 +101,19 @@ def network_hash() -> str:
 
 
 def build_cached(key: str, build) -> Path:
-    """The cache folder ``key``, built by ``build(tmpdir)`` into a temporary folder if missing."""
+    """The cache folder ``key``, built by ``build(tmpdir)`` into a temporary folder if missing.
+
+    One process builds a key at a time (:func:`.fileio.locked_build`); a build killed half-way
+    leaves only a temporary folder, which the next build of that key deletes.
+    """
     final = cache_dir() / key
     if final.exists():
         return final
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{key}.", dir=final.parent))
-    try:
-        build(tmp)
-        try:
+    with locked_build(final) as tmp:
+        if tmp is not None:
+            build(tmp)
+            os.chmod(tmp, 0o777 & ~user_umask())
             tmp.rename(final)
-        except OSError:
-            if not final.exists():  # another process won the race only if final now exists
-                raise
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return final
 
 
@@ -129,9 +132,16 @@ def compile_network() -> Path:
     return build_cached(f"net-{network_hash()}", build) / "intersection.net.xml"
 
 
+def die_with_parent() -> None:
+    """In the child, before exec: the kernel kills it when its parent dies (even by SIGKILL),
+    so a killed command never leaves randomTrips.py or netconvert running."""
+    ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
 def _run_tool(cmd: list[str], name: str, cwd: Path | None = None) -> None:
     env = dict(os.environ, SUMO_HOME=sumo.SUMO_HOME)
-    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True,
+                          preexec_fn=die_with_parent)
     if proc.returncode != 0:
         raise RuntimeError(f"{name} failed (exit {proc.returncode}):\n{proc.stderr[-2000:]}")
 
@@ -220,9 +230,9 @@ def load_plan(name_or_path: str | os.PathLike = "paper", n_links: int | None = N
             duration = float(el.get("duration", ""))
         except ValueError:
             duration = float("nan")
-        if not duration > 0:
+        if not (math.isfinite(duration) and duration > 0):
             raise InputError(f"signal plan {path}: phase {i} has duration {el.get('duration')!r}, "
-                             f"it must be a positive number of seconds: {fix}")
+                             f"it must be a positive, finite number of seconds: {fix}")
         bad = sorted(set(state) - SIGNAL_CHARS)
         if not state or bad:
             raise InputError(f"signal plan {path}: phase {i} state {state!r} has invalid "
@@ -235,6 +245,8 @@ def load_plan(name_or_path: str | os.PathLike = "paper", n_links: int | None = N
         raise InputError(f"signal plan {path} has no <phase> elements: {fix}")
     try:
         offset = float(logic.get("offset", "0"))
+        if not math.isfinite(offset):
+            raise ValueError
     except ValueError:
         raise InputError(f"signal plan {path}: offset {logic.get('offset')!r} is not a number: "
                          f"{fix}") from None
@@ -279,8 +291,9 @@ class Scenario:
     duration: float
 
     def __post_init__(self) -> None:
-        if not self.duration > 0:
-            raise InputError(f"duration {self.duration!r} s is not positive: pass --duration > 0")
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise InputError(f"duration {self.duration!r} s is not a positive, finite number: "
+                             f"pass --duration > 0")
 
     def sumo_command(self) -> list[str]:
         """The full command line of the SUMO run (binary first), building artefacts as needed."""

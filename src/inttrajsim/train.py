@@ -146,6 +146,7 @@ def save_checkpoint(path: Path, model: TrajectoryModel, config: TrainConfig, dat
         "config": config.to_dict(), "feature_version": FEATURE_VERSION,
         "data_sha256": data_sha256, "epoch": epoch, "metrics": metrics,
         "code_version": code_version(), "torch_version": str(torch.__version__),
+        "threads": torch.get_num_threads(),
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
     }
     if optimizer is not None:
@@ -173,6 +174,27 @@ def read_checkpoint(path: str | Path, expected_model: str | None = None) -> dict
     if expected_model is not None and ckpt["model"] != expected_model:
         raise InputError(f"checkpoint {path} is of model {ckpt['model']!r}, not "
                          f"{expected_model!r}: pass a checkpoint of {expected_model!r}")
+    missing = [key for key in ("config", "state_dict", "data_sha256", "epoch", "metrics")
+               if key not in ckpt]
+    if missing:
+        raise InputError(f"checkpoint {path} is corrupted (no {', '.join(missing)}): use "
+                         f"another checkpoint or train again")
+    try:
+        TrainConfig.from_dict(ckpt["config"])
+    except (TypeError, KeyError, AttributeError, ValueError) as exc:
+        raise InputError(f"checkpoint {path} has a corrupted config ({type(exc).__name__}: "
+                         f"{exc}): use another checkpoint or train again") from None
+    weights = ckpt["state_dict"]
+    if not isinstance(weights, dict) or not all(isinstance(w, torch.Tensor)
+                                                for w in weights.values()):
+        raise InputError(f"checkpoint {path} has corrupted weights: use another checkpoint "
+                         f"or train again")
+    bad = [name for name, w in weights.items()
+           if w.is_floating_point() and not bool(torch.isfinite(w).all())]
+    if bad:
+        raise InputError(f"checkpoint {path} has NaN or infinite weights ({', '.join(bad[:3])}"
+                         f"{' ...' if len(bad) > 3 else ''}): it cannot drive; use another "
+                         f"checkpoint or train again")
     if ckpt.get("feature_version") != FEATURE_VERSION:
         raise InputError(f"checkpoint {path} was trained on feature version "
                          f"{ckpt.get('feature_version')}, this code builds version "
@@ -224,17 +246,28 @@ def _epoch_generator(seed: int, epoch: int, offset: int, device: torch.device) -
 
 def train(config: TrainConfig, data_dir: str | Path, out_dir: str | Path,
           device: str | torch.device = "auto", resume: str | Path | None = None,
-          progress: bool = True) -> dict:
+          progress: bool = True, threads: int | None = None) -> dict:
     """Train (or, with ``resume``, go on training) one model; returns the last epoch's metrics.
 
     With ``resume`` (a ``last.pt``), ``config`` must be the checkpoint's own configuration
     except perhaps ``epochs``, which may be raised to train longer (:func:`resume_config`);
-    the data must be the checkpoint's.
+    the data must be the checkpoint's. ``threads`` sets torch's CPU thread count (the result
+    depends on it: it is recorded, and a resumed run takes the checkpoint's unless told
+    otherwise, which is refused). The output folder is locked for the run.
     """
+    from .fileio import locked_folder
+
+    if threads is not None and threads < 1:
+        raise InputError(f"--threads {threads} is not positive: pass at least 1")
+    with locked_folder(out_dir):
+        return _train(config, data_dir, Path(out_dir), device, resume, progress, threads)
+
+
+def _train(config: TrainConfig, data_dir: str | Path, out: Path, device: str | torch.device,
+           resume: str | Path | None, progress: bool, threads: int | None) -> dict:
     from .dataset import load_exemplars, time_split
 
     dev = resolve_device(device)
-    out = Path(out_dir)
     if resume is None and (out / LAST_NAME).exists():
         raise InputError(f"{out} already holds a training run: pass --resume "
                          f"{out / LAST_NAME} to continue it, or choose another --out")
@@ -247,6 +280,14 @@ def train(config: TrainConfig, data_dir: str | Path, out_dir: str | Path,
         if replace(TrainConfig.from_dict(ckpt["config"]), epochs=config.epochs) != config:
             raise InputError(f"{resume} was trained with another configuration: resume it "
                              f"with its own (only --epochs may change)")
+        recorded = ckpt.get("threads")
+        if recorded is not None and threads is not None and threads != recorded:
+            raise InputError(f"{resume} was trained with {recorded} torch threads, not "
+                             f"{threads}: the result depends on the thread count; resume with "
+                             f"--threads {recorded} (or leave --threads out)")
+        threads = threads or recorded
+    if threads is not None:
+        torch.set_num_threads(threads)
     if config.epochs < 1 or config.batch_size < 1:
         raise InputError(f"epochs {config.epochs} and batch size {config.batch_size} must be "
                          f"positive")

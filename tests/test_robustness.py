@@ -1,0 +1,277 @@
+"""The rough edges found by trying to break the command line (issue: the loop never crashes):
+damaged or contended output folders, unwritable paths, out-of-range numbers, corrupted
+sidecars and checkpoints, leftovers of killed runs, file modes, notebook parameters, the
+training thread count, and a crash of SUMO reported as one clear error."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from inttrajsim.cli import main
+from inttrajsim.errors import InputError, SimulationCrashed
+from inttrajsim.fileio import atomic_write_text, locked_folder
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def generate(capsys, out, *extra):
+    return run(capsys, "generate", "--scale", "ci", "--seed", "3", "--duration", "30",
+               "--out", str(out), "--quiet", *extra)
+
+
+@pytest.fixture(scope="module")
+def recording_dir(tmp_path_factory):
+    from inttrajsim.pipeline import generate_recordings
+
+    out = tmp_path_factory.mktemp("rec") / "rec"
+    generate_recordings(out, "ci", 3, 30.0, progress=False)
+    return out
+
+
+@pytest.mark.parametrize("damage", ["truncated", "missing"])
+def test_a_damaged_recording_is_regenerated_not_kept(tmp_path, capsys, recording_dir, damage):
+    out = tmp_path / "rec"
+    out.mkdir()
+    for name in ("recording.parquet", "recording.json"):
+        (out / name).write_bytes((recording_dir / name).read_bytes())
+    parquet = out / "recording.parquet"
+    good = parquet.read_bytes()
+    if damage == "truncated":
+        parquet.write_bytes(good[: len(good) // 2])
+    else:
+        parquet.unlink()
+    code, stdout, _ = generate(capsys, out)
+    assert code == 0 and "damaged" in stdout and "regenerating" in stdout
+    assert parquet.read_bytes() == good
+
+
+def test_training_refuses_a_damaged_recording_even_with_cached_features(tmp_path, recording_dir):
+    from inttrajsim.dataset import load_exemplars
+
+    out = tmp_path / "rec"
+    out.mkdir()
+    for name in ("recording.parquet", "recording.json"):
+        (out / name).write_bytes((recording_dir / name).read_bytes())
+    load_exemplars(out, progress=False)  # features now cached under the parquet's checksum
+    (out / "recording.parquet").write_bytes(b"PAR1 truncated")
+    with pytest.raises(InputError, match="does not match the checksum"):
+        load_exemplars(out, progress=False)
+
+
+def test_a_second_run_into_a_locked_folder_is_refused(tmp_path, capsys):
+    out = tmp_path / "rec"
+    with locked_folder(out):
+        code, _, err = generate(capsys, out)
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "is being written by another inttrajsim run" in err
+    assert not (out / "recording.json").exists()
+    with locked_folder(out):  # released with its holder
+        pass
+
+
+def test_an_output_path_that_is_a_file_or_below_one_is_refused_before_any_work(tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    start = time.perf_counter()
+    for out, message in ((afile, "is a file, not a folder"), (afile / "sub", "cannot be written")):
+        code, _, err = generate(capsys, out)
+        assert code == 2 and message in err and len(err.strip().splitlines()) == 1
+    assert time.perf_counter() - start < 5  # refused before SUMO ran
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["simulate", "--driver", "sumo", "--scale", "ci", "--seed", str(2**31)], "out of range"),
+    (["simulate", "--driver", "sumo", "--scale", "ci", "--duration", "inf"], "finite"),
+    (["simulate", "--driver", "sumo", "--scale", "ci", "--duration", "nan"], "finite"),
+    (["train", "--model", "inttrajsim", "--scale", "ci", "--seed", str(2**64)], "out of range"),
+    (["train", "--model", "inttrajsim", "--scale", "ci", "--threads", "0"], "not positive"),
+])
+def test_out_of_range_numbers_are_one_line_and_exit_2(tmp_path, capsys, argv, message,
+                                                      recording_dir):
+    extra = ["--data", str(recording_dir)] if argv[0] == "train" else []
+    code, _, err = run(capsys, *argv, *extra, "--out", str(tmp_path / "out"), "--quiet")
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_plan_phase_of_infinite_duration_is_refused(tmp_path, capsys):
+    plan = tmp_path / "inf.add.xml"
+    plan.write_text("<additional><tlLogic id='C' type='static' programID='x'>"
+                    "<phase duration='inf' state='GGGGGGGGGGG'/></tlLogic></additional>")
+    code, _, err = generate(capsys, tmp_path / "rec", "--plan", str(plan))
+    assert code == 2 and "positive, finite number of seconds" in err
+
+
+@pytest.mark.parametrize("sidecar", ["[1, 2]", "{}", "drop parquet_sha256"])
+def test_a_corrupted_sidecar_is_named_not_a_traceback(tmp_path, capsys, recording_dir, sidecar):
+    out = tmp_path / "rec"
+    out.mkdir()
+    (out / "recording.parquet").write_bytes((recording_dir / "recording.parquet").read_bytes())
+    meta = json.loads((recording_dir / "recording.json").read_text())
+    text = (json.dumps({k: v for k, v in meta.items() if k != "parquet_sha256"})
+            if sidecar.startswith("drop") else sidecar)
+    (out / "recording.json").write_text(text)
+    for argv in (["evaluate", str(out), "--out", str(tmp_path / "ev")],
+                 ["generate", "--scale", "ci", "--seed", "3", "--duration", "30", "--out",
+                  str(out), "--quiet"]):
+        code, _, err = run(capsys, *argv)
+        assert code == 2 and "is corrupted" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.fixture(scope="module")
+def small_checkpoint(tmp_path_factory):
+    from inttrajsim.models import ModelConfig, build_model
+    from inttrajsim.train import default_config, save_checkpoint
+
+    torch.manual_seed(0)
+    config = default_config("inttrajsim", "ci", model_config=ModelConfig(hidden=32,
+                                                                         future_hidden=16))
+    model = build_model(config.model)
+    folder = tmp_path_factory.mktemp("ckpt")
+    save_checkpoint(folder / "last.pt", model, config, "sha", 1, [],
+                    torch.optim.Adam(model.parameters()))
+    return folder / "last.pt", model, config
+
+
+def test_checkpoints_without_config_or_with_nan_weights_are_refused(tmp_path, small_checkpoint):
+    from inttrajsim.closed_loop import make_driver
+    from inttrajsim.train import read_checkpoint
+
+    path, _, _ = small_checkpoint
+    payload = torch.load(path, weights_only=True)
+    no_config = {k: v for k, v in payload.items() if k != "config"}
+    bad_config = {**payload, "config": [1, 2]}
+    nan = {**payload, "state_dict": {k: torch.full_like(v, float("nan"))
+                                     if v.is_floating_point() else v
+                                     for k, v in payload["state_dict"].items()}}
+    for name, content, message in (("noconfig", no_config, "corrupted .no config"),
+                                   ("badconfig", bad_config, "corrupted config"),
+                                   ("nan", nan, "NaN or infinite weights")):
+        torch.save(content, tmp_path / f"{name}.pt")
+        with pytest.raises(InputError, match=message):
+            read_checkpoint(tmp_path / f"{name}.pt")
+        with pytest.raises(InputError, match=message):
+            make_driver("inttrajsim", str(tmp_path / f"{name}.pt"))
+
+
+def test_resume_with_another_thread_count_is_refused(tmp_path, small_checkpoint):
+    from inttrajsim.train import resume_config, train
+
+    path, _, _ = small_checkpoint
+    recorded = torch.load(path, weights_only=True)["threads"]
+    config = resume_config(path, "inttrajsim")
+    with pytest.raises(InputError, match=f"trained with {recorded} torch threads"):
+        train(config, tmp_path / "no-data", tmp_path / "out", resume=path, threads=recorded + 1)
+
+
+def test_leftovers_of_killed_runs_are_cleaned(tmp_path, monkeypatch):
+    from inttrajsim.scenario import build_cached
+
+    out = tmp_path / "rec"
+    out.mkdir()
+    stale = out / ".recording.parquet.abc123.tmp"
+    stale.write_text("half a file")
+    with locked_folder(out):
+        assert not stale.exists()
+    monkeypatch.setenv("INTTRAJSIM_CACHE", str(tmp_path / "cache"))
+    half_built = tmp_path / "cache" / ".demand-0123.xyz"
+    half_built.mkdir(parents=True)
+    (half_built / "trips.xml").write_text("<trips>")
+    final = build_cached("demand-0123", lambda tmp: (tmp / "routes.rou.xml").write_text("ok"))
+    assert (final / "routes.rou.xml").read_text() == "ok" and not half_built.exists()
+    assert [p.name for p in final.parent.iterdir() if p.is_dir()] == ["demand-0123"]
+
+
+def test_a_tool_child_dies_with_its_killed_parent(tmp_path):
+    """randomTrips.py and netconvert run with PR_SET_PDEATHSIG: kill -9 of the command ends
+    them too."""
+    pidfile = tmp_path / "child.pid"
+    script = textwrap.dedent(f"""
+        import subprocess, sys
+        from inttrajsim.scenario import die_with_parent
+        child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"],
+                                 preexec_fn=die_with_parent)
+        open({str(pidfile)!r}, "w").write(str(child.pid))
+        child.wait()
+    """)
+    parent = subprocess.Popen([sys.executable, "-c", script])
+    for _ in range(100):
+        if pidfile.exists() and pidfile.read_text():
+            break
+        time.sleep(0.1)
+    child = int(pidfile.read_text())
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    for _ in range(50):
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    else:
+        os.kill(child, signal.SIGKILL)
+        pytest.fail("the tool's child outlived its killed parent")
+
+
+def test_outputs_get_the_users_umask_not_0600(tmp_path):
+    old = os.umask(0o022)
+    try:
+        path = atomic_write_text(tmp_path / "table.csv", "a,b\n")
+    finally:
+        os.umask(old)
+    assert path.stat().st_mode & 0o777 == 0o644
+
+
+def test_notebook_parameters_are_checked():
+    from inttrajsim.notebook import check_notebook_parameters, check_parameters
+
+    for parts in (["evaluation"], "eval", []):
+        with pytest.raises(InputError, match="parameter parts="):
+            check_parameters("ci", 0, parts=parts)
+    check_parameters("ci", 0, parts=["train", "eval"])
+    with pytest.raises(InputError, match="notebook 01_data has no parameter scal"):
+        check_notebook_parameters("01_data", {"scal": "ci"})
+    check_notebook_parameters("01_data", {"scale": "ci", "parts": ["eval"]})
+
+
+def test_a_sumo_crash_is_one_clear_error_with_the_last_placements(tmp_path):
+    """The watcher's report of a child killed by a signal: which step, which time, which
+    vehicles were just placed, and the placements kept in a file; no recording left."""
+    from inttrajsim.closed_loop import PlacementLog
+    from inttrajsim.pipeline import CRASH_PLACEMENTS_NAME, _PLACEMENT_LOG, _watch_rollout
+
+    folder = tmp_path / "rollout"
+    folder.mkdir()
+    crashing_child = textwrap.dedent(f"""
+        import os, signal
+        import numpy as np
+        from inttrajsim.closed_loop import PlacementLog
+        log = PlacementLog({str(folder / _PLACEMENT_LOG)!r})
+        for step in range(100, 110):
+            log.record(step, ["veh1", "veh2"], np.array([[1.0, step], [2.0, -step]]))
+        os.kill(os.getpid(), signal.SIGSEGV)
+    """)
+    job = {"driver": "inttrajsim", "scenario_seed": 1007, "plan": "paper"}
+    with pytest.raises(SimulationCrashed) as caught:
+        _watch_rollout(folder, job, command=[sys.executable, "-c", crashing_child])
+    message = str(caught.value)
+    assert "SIGSEGV" in message and "step 110 (t = 11.0 s)" in message
+    assert "placed 2 vehicles (veh1, veh2)" in message and CRASH_PLACEMENTS_NAME in message
+    assert "\n" not in message
+    kept = __import__("pandas").read_csv(folder / CRASH_PLACEMENTS_NAME)
+    assert len(kept) == 20 and kept["step"].max() == 109
+    assert sorted(p.name for p in folder.iterdir()) == [CRASH_PLACEMENTS_NAME]
+    assert PlacementLog.CAPACITY > 0 and np.isfinite(kept["x"]).all()
