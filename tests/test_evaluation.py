@@ -84,7 +84,7 @@ def test_evaluate_command_writes_every_file(short_recording, tmp_path, capsys):
     names = {p.name for p in out.iterdir()}
     assert names == {"table.csv", "table.md", "table.tex", "vehicles.parquet", "events.csv",
                      "macro.csv", "distributions.csv", "table_vs_paper.csv", "table_vs_paper.md",
-                     "evaluation.json"}
+                     "evaluation.json", "outcomes.csv", "startup.csv"}
     vehicles = pd.read_parquet(out / "vehicles.parquet")
     assert len(vehicles) == frame["vehicle_id"].nunique()
     assert json.loads((out / "evaluation.json").read_text())["recording_sha256"] == \

@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 from inttrajsim.metrics import (TTC_THRESHOLD_S, UNSAFE_DECEL, VEHICLE_LENGTH, VEHICLE_WIDTH,
-                                _boxes_overlap, cluster_table, rows_of, vehicle_metrics)
+                                boxes_overlap, cluster_table, rows_of, vehicle_metrics)
 from synthetic import (braking, constant_speed, link_of, recording, stop_line_s,
                        vehicle)
 
@@ -122,7 +122,7 @@ def _contact_arc(imap, link, other_xy, other_heading):
     centre = pts - VEHICLE_LENGTH / 2 * np.column_stack([np.cos(head), np.sin(head)])
     other_centre = other_xy - VEHICLE_LENGTH / 2 * np.array([np.cos(other_heading),
                                                              np.sin(other_heading)])
-    hit = _boxes_overlap(centre, head, np.broadcast_to(other_centre, centre.shape),
+    hit = boxes_overlap(centre, head, np.broadcast_to(other_centre, centre.shape),
                          np.full(len(s), other_heading), VEHICLE_WIDTH)
     return s[np.argmax(hit)]
 

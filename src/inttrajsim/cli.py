@@ -18,7 +18,8 @@ def _generate(args: argparse.Namespace) -> int:
     from .pipeline import generate_recordings
 
     generate_recordings(args.out, args.scale, args.seed, args.duration, args.plan,
-                        force=args.force, progress=not args.quiet)
+                        force=args.force, progress=not args.quiet,
+                        random_stops=args.random_stops)
     return 0
 
 
@@ -26,7 +27,8 @@ def _simulate(args: argparse.Namespace) -> int:
     from .pipeline import run_rollout
 
     run_rollout(args.out, args.driver, args.checkpoint, args.scale, args.seed, args.duration,
-                args.plan, args.sample, args.force, progress=not args.quiet)
+                args.plan, args.sample, args.force, progress=not args.quiet,
+                rules=tuple(args.rule or ()))
     return 0
 
 
@@ -65,10 +67,12 @@ def _train(args: argparse.Namespace) -> int:
         raise InputError(f"--epochs {args.epochs} is not positive: pass at least 1")
     check_run_arguments(args.seed)
     get_scale(args.scale)
-    data = Path(args.data) if args.data else Path("data") / args.scale / "train"
-    if not (data / "recording.json").exists():
-        raise InputError(f"no training recording in {data}: write one with `inttrajsim "
-                         f"generate --scale {args.scale} --out data/{args.scale}` or pass --data")
+    data = [Path(d) for d in args.data] if args.data else [Path("data") / args.scale / "train"]
+    for folder in data:
+        if not (folder / "recording.json").exists():
+            raise InputError(f"no training recording in {folder}: write one with `inttrajsim "
+                             f"generate --scale {args.scale} --out data/{args.scale}` or pass "
+                             f"--data")
     if args.resume:
         config = resume_config(args.resume, args.model, args.epochs)
     else:
@@ -122,6 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
                      "seconds of demand instead of the scale's train and eval pair")
     gen.add_argument("--plan", default="paper", help="signal plan: a shipped name or the path "
                      "of a SUMO additional file with <tlLogic id=\"C\">")
+    gen.add_argument("--random-stops", type=float, metavar="SHARE",
+                     help="stop-and-go training data: this share of the vehicles stops once "
+                     "on its approach lane, 3-55 m before the stop line, for 2-20 s")
     gen.add_argument("--out", required=True, help="output folder")
     gen.add_argument("--force", action="store_true", help="overwrite existing recordings")
     gen.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -134,7 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--model", required=True, help="inttrajsim or earlier")
     tr.add_argument("--scale", default="paper", help=f"one of {', '.join(SCALES)}: sets the "
                     "epochs, batch size and exemplars per epoch (default paper)")
-    tr.add_argument("--data", help="training recording folder (default data/SCALE/train)")
+    tr.add_argument("--data", action="append", help="training recording folder (default "
+                    "data/SCALE/train); repeat it to train on several (e.g. a --random-stops "
+                    "recording): the first one validates")
     tr.add_argument("--epochs", type=int, help="epochs (default: the scale's; with --resume, "
                     "the checkpoint's, or more to train longer)")
     tr.add_argument("--seed", type=int, default=0, help="weights, data order, latent noise")
@@ -170,6 +179,10 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--checkpoint", help="model checkpoint (drivers inttrajsim and earlier)")
     sim.add_argument("--sample", action="store_true",
                      help="sample the next position instead of the most likely mode's mean")
+    sim.add_argument("--rule", action="append", choices=("hold_at_red", "no_reverse"),
+                     help="a named rule on a learned driver's output (repeatable): hold_at_red "
+                     "holds a car slower than 1 m/s still at a red or yellow, no_reverse drops "
+                     "the backward part of a step; reported in the sidecar")
     sim.add_argument("--scale", default="paper", help=f"one of {', '.join(SCALES)} "
                      "(default paper: the 4000 s evaluation demand)")
     sim.add_argument("--seed", type=int, default=DEFAULT_SEED,

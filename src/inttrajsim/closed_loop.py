@@ -167,15 +167,19 @@ MODEL_DRIVERS = ("inttrajsim", "earlier")
 
 
 def make_driver(name: str, checkpoint: str | None = None, sample: bool = False,
-                seed: int = 0, imap: IntersectionMap | None = None) -> Driver:
+                seed: int = 0, imap: IntersectionMap | None = None,
+                rules: tuple[str, ...] = ()) -> Driver:
     """The driver called ``name``, its checkpoint loaded and checked before SUMO starts;
-    :class:`InputError` for an unknown name, a missing or mismatched checkpoint, or a
-    checkpoint given to a driver that takes none."""
+    :class:`InputError` for an unknown name, a missing or mismatched checkpoint, a checkpoint
+    or rules (:data:`.model_driver.RULES`) given to a driver that takes none."""
     simple = {"sumo": SumoDriver, "constant-velocity": ConstantVelocityDriver}
     if name in simple:
         if checkpoint:
             raise InputError(f"driver {name} takes no --checkpoint: drop it, or use driver "
                              f"inttrajsim or earlier")
+        if rules:
+            raise InputError(f"driver {name} takes no --rule: rules apply to the learned "
+                             f"drivers inttrajsim and earlier")
         return simple[name]()
     if name in MODEL_DRIVERS:
         if not checkpoint:
@@ -183,7 +187,8 @@ def make_driver(name: str, checkpoint: str | None = None, sample: bool = False,
                              f"`inttrajsim train --model {name}`")
         from .model_driver import ModelDriver
 
-        return ModelDriver(checkpoint, imap or IntersectionMap(), name, sample=sample, seed=seed)
+        return ModelDriver(checkpoint, imap or IntersectionMap(), name, sample=sample, seed=seed,
+                           rules=tuple(rules))
     raise InputError(f"unknown driver {name!r}: use one of "
                      f"{', '.join([*simple, *MODEL_DRIVERS])}")
 

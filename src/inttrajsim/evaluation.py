@@ -12,6 +12,7 @@ from .fileio import atomic_write, atomic_write_text
 from .intersection_map import IntersectionMap
 from .macro import distributions, macro_table
 from .metrics import Rows, cluster_table, rows_of, ttc_events, vehicle_metrics
+from .outcomes import outcome_summary, queue_startup, vehicle_outcomes
 from .recording import code_version, read_recording
 from .tables import PAPER_TABLES, paper_table, side_by_side, side_by_side_markdown, to_latex, to_markdown
 
@@ -29,16 +30,23 @@ class Evaluation:
     events: pd.DataFrame  # one row per TTC event
     macro: pd.DataFrame  # movement and queue statistics (long format)
     distributions: pd.DataFrame  # fixed-bin histograms
+    outcomes: pd.DataFrame  # one row: how the vehicles left, backward travel (outcomes.py)
+    startup: pd.DataFrame  # per approach: start-up of the queue at green (outcomes.py)
 
 
 def evaluate(frame: pd.DataFrame, meta: dict, imap: IntersectionMap) -> Evaluation:
     rows = rows_of(frame, imap)
     events = ttc_events(rows.frame, rows.link, rows.reached_exit, imap)
     vehicles = vehicle_metrics(rows, meta["signal_timeline"], imap, events)
+    outcome = vehicle_outcomes(rows, meta, imap)
+    vehicles = vehicles.assign(exit=outcome["exit"].to_numpy(),
+                               max_backward_m=outcome["max_backward_m"].to_numpy())
     return Evaluation(rows=rows, vehicles=vehicles, table=cluster_table(vehicles, imap),
                       events=events,
                       macro=macro_table(vehicles, rows, meta, imap),
-                      distributions=distributions(vehicles, rows))
+                      distributions=distributions(vehicles, rows),
+                      outcomes=pd.DataFrame([outcome_summary(vehicles)]),
+                      startup=queue_startup(rows, meta, imap))
 
 
 def write_evaluation(result: Evaluation, meta: dict, rec_dir: str | Path, out_dir: str | Path
@@ -62,6 +70,8 @@ def write_evaluation(result: Evaluation, meta: dict, rec_dir: str | Path, out_di
         atomic_write(out / "macro.csv", lambda p: result.macro.to_csv(p, index=False)),
         atomic_write(out / "distributions.csv",
                      lambda p: result.distributions.to_csv(p, index=False)),
+        atomic_write(out / "outcomes.csv", lambda p: result.outcomes.to_csv(p, index=False)),
+        atomic_write(out / "startup.csv", lambda p: result.startup.to_csv(p, index=False)),
     ]
     if driver in PAPER_TABLES:
         paper = paper_table(driver)

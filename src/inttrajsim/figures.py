@@ -259,3 +259,36 @@ def plot_sample_rollouts(imap: IntersectionMap, frames: dict[str, pd.DataFrame],
         ax.set_xlabel("")
         ax.set_ylabel("")
     return fig
+
+
+#: Colours of the ways a vehicle can leave (outcomes.EXIT_KINDS) in the failure figure.
+EXIT_COLOURS = {"back_across_entry": "#d62728", "other_boundary": "#9467bd",
+                "off_map": "#8c564b", "lifetime_cap": "#e377c2", "invalid_prediction": "#7f7f7f"}
+
+
+def plot_failures(imap: IntersectionMap, frames: dict[str, pd.DataFrame],
+                  vehicles: dict[str, pd.DataFrame], per_kind: int = 6, seed: int = 0
+                  ) -> plt.Figure:
+    """Per driver, the tracks of a few vehicles of every failed way of leaving (back across
+    their entry, across another boundary, off the map, lifetime cap), and how many there were."""
+    fig, axes = plt.subplots(1, len(frames), figsize=(4.2 * len(frames), 4.4), squeeze=False)
+    rng = np.random.default_rng(seed)
+    for ax, (name, frame) in zip(axes[0], frames.items()):
+        plot_map(imap, extent=62.0, ax=ax, labels=False)
+        v = vehicles[name]
+        counts = []
+        for kind, colour in EXIT_COLOURS.items():
+            ids = v.loc[v["exit"] == kind, "vehicle_id"].to_numpy()
+            counts.append(f"{kind} {len(ids)}")
+            for k, vid in enumerate(rng.choice(ids, size=min(per_kind, len(ids)), replace=False)):
+                g = frame[frame["vehicle_id"] == vid]
+                ax.plot(g["x"], g["y"], lw=1.0, color=colour, label=kind if k == 0 else None)
+                ax.plot(g["x"].iloc[-1], g["y"].iloc[-1], "x", ms=4, color=colour)
+        ax.set_title(f"{name}: " + ", ".join(c for c in counts if not c.endswith(" 0"))
+                     if any(not c.endswith(" 0") for c in counts) else f"{name}: none",
+                     fontsize=8, wrap=True)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7, loc="lower left")
+        ax.set_xlabel("")
+        ax.set_ylabel("")
+    return fig

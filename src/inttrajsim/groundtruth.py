@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import datetime as dt
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 
 import libsumo
 import numpy as np
@@ -146,21 +147,61 @@ class SumoRun:
         }
 
 
+@dataclass(frozen=True)
+class RandomStops:
+    """Stop-and-go training data: a share of the vehicles is made to stop once on its approach
+    lane, at a random distance before the stop line and for a random time, then goes on.
+
+    SUMO's drivers stop before a stop line only behind a leader or at a red, so the paper's
+    recording never shows a vehicle starting from rest on a free road away from the stop line,
+    a situation the closed loop produces whenever a model stops early. A recording with random
+    stops (``vehicle.setStop`` on the lane of the vehicle's movement, seeded by the scenario's
+    seed) shows SUMO's own start from rest there, and the queues behind it.
+    """
+
+    fraction: float
+    distance_m: tuple[float, float] = (3.0, 55.0)
+    duration_s: tuple[float, float] = (2.0, 20.0)
+
+    def to_json(self) -> dict:
+        return {"fraction": self.fraction, "distance_m": list(self.distance_m),
+                "duration_s": list(self.duration_s)}
+
+    def apply(self, vid: str, rng: np.random.Generator, imap: IntersectionMap,
+              movement: tuple[str, str]) -> None:
+        if rng.uniform() >= self.fraction:
+            return
+        link = imap.links[rng.choice(imap.movements[movement])]
+        lane = imap.lanes[link.from_lane]
+        position = lane.centre_line.length - rng.uniform(*self.distance_m)
+        libsumo.vehicle.setStop(vid, lane.edge_id, position, lane.index,
+                                float(rng.uniform(*self.duration_s)))
+
+
 def record_ground_truth(scenario: Scenario, imap: IntersectionMap | None = None,
                         progress: bool = True, diagnostics: bool = False,
-                        extra_options: Sequence[str] = ()) -> tuple[pd.DataFrame, dict]:
+                        extra_options: Sequence[str] = (), stops: RandomStops | None = None
+                        ) -> tuple[pd.DataFrame, dict]:
     """Run SUMO on ``scenario`` and return the Recording table and its sidecar metadata.
 
     With ``diagnostics`` the table also holds SUMO's own speed, acceleration, lane and lateral
     offset (columns :data:`DIAGNOSTIC_COLUMNS`), which the writer drops. ``extra_options`` are
-    appended to SUMO's command line (measurement devices such as SSM).
+    appended to SUMO's command line (measurement devices such as SSM). With ``stops``, vehicles
+    are made to stop at random places (:class:`RandomStops`); the sidecar says so.
     """
     imap = imap or IntersectionMap()
     variables = _TRACKED + (_DIAGNOSTIC if diagnostics else ())
     run = SumoRun(scenario, imap, variables, progress, extra_options)
     rows: list[tuple] = []
+    rng = np.random.default_rng(scenario.seed)
+    stopped: set[str] = set()
     for step, results in run.steps():
         index = run.vehicle_index
+        if stops is not None:
+            for vid in results:  # in departure order: the draws are reproducible
+                if vid not in stopped:
+                    stops.apply(vid, rng, imap, run.movements[index[vid]])
+                    stopped.add(vid)
         for vid, values in results.items():
             rows.append((index[vid], step, *values[_TRACKED[0]], values[_TRACKED[1]], 0,
                          *(values[v] for v in variables[2:])))
@@ -168,7 +209,8 @@ def record_ground_truth(scenario: Scenario, imap: IntersectionMap | None = None,
         rows, columns=[*RAW_COLUMNS, *(DIAGNOSTIC_COLUMNS if diagnostics else ())])
     frame = to_recording(raw, list(run.vehicle_index), run.movements, imap, run.timeline,
                          ("sumo",), diagnostics)
-    return frame, run.metadata("ground_truth", "sumo", frame, checkpoint_sha256=None)
+    return frame, run.metadata("ground_truth", "sumo", frame, checkpoint_sha256=None,
+                               random_stops=stops.to_json() if stops else None)
 
 
 def to_recording(raw: pd.DataFrame, ids: list[str], movements: list[tuple[str, str]],

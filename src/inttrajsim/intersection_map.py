@@ -506,18 +506,25 @@ class IntersectionMap:
             of_movement[code, list(self.movements[key])] = True
         return lines, of_movement
 
-    def route_position(self, xy: np.ndarray, movement: np.ndarray) -> np.ndarray:
-        """Arc length (m) of each position (n, 2) along its own route: along the nearest
-        centre line of the links of its movement (``movement``: known codes of
-        :meth:`movement_code`), from the start of that link's approach lane."""
+    def route_projection(self, xy: np.ndarray, movement: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Arc length (m) of each position (n, 2) along its own route, and the route's unit
+        direction (n, 2) there: on the nearest centre line of the links of its movement
+        (``movement``: known codes of :meth:`movement_code`), the arc length from the start of
+        that link's approach lane."""
         xy = _finite_points(xy)
         codes = np.asarray(movement, dtype=np.int64)
         if codes.shape != (len(xy),) or ((codes < 0) | (codes >= len(self.movement_keys))).any():
-            raise ValueError("route_position needs one known movement code per position")
+            raise ValueError("route_projection needs one known movement code per position")
         lines, of_movement = self._movement_links
-        s, offset, _ = lines.project(xy)
-        distance = np.where(of_movement[codes], np.abs(offset), np.inf)
-        return s[np.arange(len(xy)), distance.argmin(axis=1)]
+        s, offset, tangent = lines.project(xy)
+        nearest = np.where(of_movement[codes], np.abs(offset), np.inf).argmin(axis=1)
+        rows = np.arange(len(xy))
+        return s[rows, nearest], tangent[rows, nearest]
+
+    def route_position(self, xy: np.ndarray, movement: np.ndarray) -> np.ndarray:
+        """The arc length of :meth:`route_projection`."""
+        return self.route_projection(xy, movement)[0]
 
     @cached_property
     def _lane_id_or_off(self) -> np.ndarray:

@@ -302,7 +302,7 @@ def _smoothed_accel(signed: np.ndarray, group_start: np.ndarray, vehicle_code: n
 # ----------------------------------------------------------------------------- TTC
 
 
-def _boxes_overlap(c1, h1, c2, h2, width: float) -> np.ndarray:
+def boxes_overlap(c1, h1, c2, h2, width: float) -> np.ndarray:
     """Separating-axis test of two sets of VEHICLE_LENGTH x ``width`` boxes (centres, headings).
 
     In 2-d the four axes are each box's heading and normal; with ``c, s = |cos|, |sin|`` of the
@@ -402,7 +402,7 @@ def ttc_events(frame: pd.DataFrame, link: np.ndarray, reached_exit: np.ndarray,
         half = VEHICLE_LENGTH / 2
         ca = pa - half * np.stack([np.cos(ha), np.sin(ha)], -1)  # box centre behind the front
         cb = pb - half * np.stack([np.cos(hb), np.sin(hb)], -1)
-        hit = _boxes_overlap(ca, ha, cb, hb, width)
+        hit = boxes_overlap(ca, ha, cb, hb, width)
         first = np.argmax(hit, axis=1)
         ttc[lo:lo + len(sa)] = np.where(hit.any(axis=1), tau[first], np.inf)
     danger = ttc < threshold_s

@@ -32,9 +32,11 @@ import onnxruntime
 import torch
 
 from .closed_loop import LiveScene
+from .errors import InputError
 from .features import (WINDOW, FeatureMap, Features, Scene, build_features, carry_links,
                        feature_shapes, observed_links)
 from .intersection_map import IntersectionMap
+from .scenario import STEP_LENGTH
 from .models import TrajectoryModel
 from .train import load_checkpoint
 
@@ -89,6 +91,17 @@ class OnnxFirstStep:
         return self.session.run(None, feed)[0]
 
 
+#: Rules a learned driver may apply to the model's output, each a named option that the
+#: rollout's sidecar reports (``driver_settings.rules``); the model without any is always
+#: reported too. ``hold_at_red``: the rule of the authors' follow-up code (the Enactor
+#: repository): at a red or yellow link, a predicted speed below :data:`HOLD_SPEED` holds the
+#: car still. ``no_reverse``: the backward component of a step, along the route's direction
+#: at the vehicle, is dropped (the vehicle stands instead of reversing).
+RULES = ("hold_at_red", "no_reverse")
+#: Speed (m/s) below which ``hold_at_red`` holds a car still.
+HOLD_SPEED = 1.0
+
+
 class ModelDriver:
     """Drives the controlled vehicles with the model of a checkpoint (``best.pt``)."""
 
@@ -96,7 +109,12 @@ class ModelDriver:
     moves_vehicles = True
 
     def __init__(self, checkpoint: str | Path, imap: IntersectionMap, name: str,
-                 sample: bool = False, seed: int = 0) -> None:
+                 sample: bool = False, seed: int = 0, rules: tuple[str, ...] = ()) -> None:
+        unknown = sorted(set(rules) - set(RULES))
+        if unknown:
+            raise InputError(f"unknown driver rule {', '.join(unknown)}: use "
+                             f"{', '.join(RULES)} (or none)")
+        self.rules = tuple(sorted(set(rules)))
         self.model, ckpt = load_checkpoint(checkpoint, expected_model=name)
         self.first_step = OnnxFirstStep(self.model, sample, threads=torch.get_num_threads())
         self.name = name
@@ -107,7 +125,8 @@ class ModelDriver:
         #: What, besides the checkpoint, decides this driver's predictions (in the sidecar: a
         #: rollout made otherwise is not kept for this one).
         self.settings = {"sample": sample, "seed": seed,
-                         "inference": f"onnxruntime {onnxruntime.__version__} float32"}
+                         "inference": f"onnxruntime {onnxruntime.__version__} float32",
+                         **({"rules": list(self.rules)} if self.rules else {})}
         self._links: dict[str, tuple[int, bool]] = {}
         #: Seconds spent building features and running the model (the closed-loop benchmark).
         self.timing_s = {"features": 0.0, "model": 0.0}
@@ -134,6 +153,8 @@ class ModelDriver:
         self._links = {v: (int(k), bool(r)) for v, k, r in zip(scene.vehicle_ids, link, reached)}
         actors = np.flatnonzero(scene.controlled)
         live = Scene.single(positions, valid, movement, link, reached, scene.signal_state)
+        self._actor_signal = np.array([scene.signal_state[k] if k >= 0 and not r else ""
+                                       for k, r in zip(link[actors], reached[actors])])
         return build_features(self.fmap, live, actors), current[actors]
 
     def predict(self, scene: LiveScene) -> np.ndarray:
@@ -148,6 +169,21 @@ class ModelDriver:
         if self.sample:
             arrays["uniform"] = self.rng.random(len(current), dtype=np.float32)
             arrays["normal"] = self.rng.standard_normal((len(current), 1, 2), dtype=np.float32)
-        nxt = current + self.first_step(arrays).astype(np.float64)
+        step = self.first_step(arrays).astype(np.float64)
+        if self.rules:
+            step = self._apply_rules(step, current, scene.movement[scene.controlled])
         self.timing_s["model"] += time.perf_counter() - built
-        return nxt
+        return current + step
+
+    def _apply_rules(self, step: np.ndarray, current: np.ndarray, movement: np.ndarray
+                     ) -> np.ndarray:
+        """The named rules (:data:`RULES`) on the model's predicted steps."""
+        step = step.copy()
+        if "no_reverse" in self.rules:
+            _, forward = self.imap.route_projection(current, movement)
+            along = np.einsum("ij,ij->i", step, forward)
+            step -= np.minimum(along, 0.0)[:, None] * forward
+        if "hold_at_red" in self.rules:
+            slow = np.hypot(step[:, 0], step[:, 1]) < HOLD_SPEED * STEP_LENGTH
+            step[slow & np.isin(self._actor_signal, ("r", "y"))] = 0.0
+        return step

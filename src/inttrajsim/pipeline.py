@@ -63,17 +63,24 @@ def kept(folder: Path, expected: dict, force: bool) -> bool:
 def generate_recordings(out: str | Path, scale: str = "paper", seed: int = DEFAULT_SEED,
                         duration: float | None = None, plan: str = "paper",
                         parts: tuple[str, ...] = ("train", "eval"), force: bool = False,
-                        progress: bool = True) -> list[Path]:
+                        progress: bool = True, random_stops: float | None = None
+                        ) -> list[Path]:
     """Ground-truth recordings: ``out`` itself when ``duration`` is given, else ``out/train``
-    (seed) and ``out/eval`` (seed + 1000) at the scale's horizons, as far as ``parts`` asks."""
+    (seed) and ``out/eval`` (seed + 1000) at the scale's horizons, as far as ``parts`` asks.
+    ``random_stops``: the share of vehicles made to stop once at random
+    (:class:`.groundtruth.RandomStops`, stop-and-go training data)."""
     from .fileio import locked_folder
-    from .groundtruth import record_ground_truth
+    from .groundtruth import RandomStops, record_ground_truth
     from .intersection_map import IntersectionMap
     from .recording import write_recording
     from .scenario import Scenario, load_plan
 
     sizes = get_scale(scale)
     check_run_arguments(seed, duration)
+    if random_stops is not None and not 0.0 < random_stops <= 1.0:
+        raise InputError(f"--random-stops {random_stops} is not a share of the vehicles: pass "
+                         f"a number in (0, 1]")
+    stops = RandomStops(random_stops) if random_stops is not None else None
     imap = IntersectionMap()
     signal_plan = load_plan(plan, n_links=imap.n_links)
     out = Path(out)
@@ -86,9 +93,10 @@ def generate_recordings(out: str | Path, scale: str = "paper", seed: int = DEFAU
     with ExitStack() as held:  # every folder checked and locked before the first run
         todo = [(folder, scenario) for folder, scenario in jobs
                 if not kept(held.enter_context(locked_folder(folder)),
-                            {"scenario": scenario.to_json(), "driver": "sumo"}, force)]
+                            {"scenario": scenario.to_json(), "driver": "sumo",
+                             "random_stops": stops.to_json() if stops else None}, force)]
         for folder, scenario in todo:
-            frame, meta = record_ground_truth(scenario, imap, progress=progress)
+            frame, meta = record_ground_truth(scenario, imap, progress=progress, stops=stops)
             path = write_recording(frame, {**meta, "scale": sizes.name}, folder)
             v = meta["vehicles"]
             print(f"{path}: {len(frame)} rows, {v['recorded']} of {v['inserted']} vehicles, "
@@ -107,8 +115,9 @@ CRASH_PLACEMENTS_NAME = "crash_placements.csv"
 def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
                 scale: str = "paper", seed: int = DEFAULT_SEED, duration: float | None = None,
                 plan: str = "paper", sample: bool = False, force: bool = False,
-                progress: bool = True) -> Path:
-    """Simulation-in-the-loop on the scale's evaluation demand (seed + 1000), into ``out``.
+                progress: bool = True, rules: tuple[str, ...] = ()) -> Path:
+    """Simulation-in-the-loop on the scale's evaluation demand (seed + 1000), into ``out``;
+    ``rules``: named rules of a learned driver (:data:`.model_driver.RULES`).
 
     Everything is checked here first (arguments, plan, checkpoint, the output folder, which
     stays locked for the run); the rollout itself runs in a child process that this one
@@ -125,7 +134,8 @@ def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
     sizes = get_scale(scale)
     check_run_arguments(seed, duration)
     imap = IntersectionMap()
-    the_driver = make_driver(driver, checkpoint, sample=sample, seed=seed, imap=imap)
+    the_driver = make_driver(driver, checkpoint, sample=sample, seed=seed, imap=imap,
+                             rules=rules)
     scenario = Scenario(load_plan(plan, n_links=imap.n_links), eval_seed(seed),
                         duration if duration is not None else sizes.eval_duration)
     expected = {"scenario": scenario.to_json(), "driver": the_driver.name,
@@ -138,7 +148,8 @@ def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
         (folder / CRASH_PLACEMENTS_NAME).unlink(missing_ok=True)
         job = {"out": str(folder), "driver": driver, "checkpoint": checkpoint, "sample": sample,
                "seed": seed, "plan": str(plan), "scenario_seed": scenario.seed,
-               "duration": scenario.duration, "scale": sizes.name, "progress": progress}
+               "duration": scenario.duration, "scale": sizes.name, "progress": progress,
+               "rules": list(rules)}
         result = _watch_rollout(folder, job)
     print(result)
     return folder
@@ -211,7 +222,7 @@ def rollout_child() -> None:
     try:
         imap = IntersectionMap()
         driver = make_driver(job["driver"], job["checkpoint"], sample=job["sample"],
-                             seed=job["seed"], imap=imap)
+                             seed=job["seed"], imap=imap, rules=tuple(job["rules"]))
         scenario = Scenario(load_plan(job["plan"], n_links=imap.n_links), job["scenario_seed"],
                             job["duration"])
         frame, meta = simulate(scenario, driver, imap, progress=job["progress"],
@@ -226,6 +237,23 @@ def rollout_child() -> None:
         f"{path}: {len(frame)} rows, driver {driver.name}, {v['inserted']} vehicles inserted, "
         f"{v['driven_by_driver']} driven by the driver, {len(v['completed'])} completed, "
         f"removed: {removed}")}))
+
+
+def driver_exam(driver: str, checkpoint: str | None, out: str | Path,
+                rules: tuple[str, ...] = ()) -> pd.DataFrame:
+    """The driving exam (:mod:`.exam`) of a driver, written to ``out/exam.csv``; its results."""
+    from .closed_loop import make_driver
+    from .exam import run_exam
+    from .fileio import atomic_write
+    from .intersection_map import IntersectionMap
+
+    imap = IntersectionMap()
+    the_driver = make_driver(driver, checkpoint, imap=imap, rules=rules)
+    if not the_driver.moves_vehicles:
+        raise InputError(f"driver {driver} moves no vehicle: the exam is for drivers that do")
+    results = run_exam(the_driver, imap)
+    atomic_write(Path(out) / "exam.csv", lambda p: results.to_csv(p, index=False))
+    return results
 
 
 def recording_summary(folders: list[Path]) -> pd.DataFrame:

@@ -157,3 +157,31 @@ def claims_in_words(claims: pd.DataFrame) -> str:
         lines.append(f"- {row.claim}: {verdict} for us ({ours}); the paper: {paper}"
                      f" ({'holds' if row.holds_paper else 'does not hold'}).")
     return "\n".join(lines) + "\n"
+
+
+def per_driver(folders: dict[str, "Path"], name: str) -> pd.DataFrame:
+    """The one-row (or per-approach) table ``name`` (outcomes.csv, startup.csv) of each
+    driver's evaluation folder, with a ``driver`` column first."""
+    parts = [pd.read_csv(folder / name).assign(driver=driver)
+             for driver, folder in folders.items() if (folder / name).exists()]
+    table = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame({"driver": []})
+    return table[["driver", *[c for c in table.columns if c != "driver"]]]
+
+
+def startup_side_by_side(startup: pd.DataFrame) -> pd.DataFrame:
+    """Median start-up time of the queue's first vehicle per approach (s), one column per
+    driver, with the count that never started in brackets."""
+    cell = startup.apply(lambda r: f"{r['median start-up (s)']:g} ({int(r['never started'])} "
+                         f"of {int(r['green onsets with a queue'])} never)", axis=1)
+    return (startup.assign(cell=cell).pivot(index="approach", columns="driver", values="cell")
+            .reset_index())
+
+
+
+def plain_markdown(table: pd.DataFrame) -> str:
+    """Any table as a GitHub Markdown table, cells as they print."""
+    lines = ["| " + " | ".join(map(str, table.columns)) + " |",
+             "|" + "|".join("---" for _ in table.columns) + "|"]
+    lines += ["| " + " | ".join(f"{v:g}" if isinstance(v, float) else str(v) for v in row)
+              + " |" for row in table.itertuples(index=False)]
+    return "\n".join(lines) + "\n"

@@ -244,7 +244,7 @@ def _epoch_generator(seed: int, epoch: int, offset: int, device: torch.device) -
     return torch.Generator(device=device).manual_seed(seed * EPOCH_SEED_STRIDE + epoch + offset)
 
 
-def train(config: TrainConfig, data_dir: str | Path, out_dir: str | Path,
+def train(config: TrainConfig, data_dir: str | Path | list, out_dir: str | Path,
           device: str | torch.device = "auto", resume: str | Path | None = None,
           progress: bool = True, threads: int | None = None) -> dict:
     """Train (or, with ``resume``, go on training) one model; returns the last epoch's metrics.
@@ -263,7 +263,8 @@ def train(config: TrainConfig, data_dir: str | Path, out_dir: str | Path,
         return _train(config, data_dir, Path(out_dir), device, resume, progress, threads)
 
 
-def _train(config: TrainConfig, data_dir: str | Path, out: Path, device: str | torch.device,
+def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
+           device: str | torch.device,
            resume: str | Path | None, progress: bool, threads: int | None) -> dict:
     from .dataset import load_exemplars, time_split
 
@@ -292,18 +293,25 @@ def _train(config: TrainConfig, data_dir: str | Path, out: Path, device: str | t
         raise InputError(f"epochs {config.epochs} and batch size {config.batch_size} must be "
                          f"positive")
 
-    ex = load_exemplars(data_dir, progress=progress)
-    sha = ex.meta["parquet_sha256"]
+    dirs = [Path(d) for d in (data_dir if isinstance(data_dir, (list, tuple)) else [data_dir])]
+    sets = [load_exemplars(d, progress=progress) for d in dirs]
+    sha = "+".join(ex.meta["parquet_sha256"] for ex in sets)
     if ckpt is not None and ckpt["data_sha256"] != sha:
-        raise InputError(f"{resume} was trained on another recording than {data_dir}: pass "
-                         f"the --data it was trained on")
-    train_idx, val_idx = time_split(ex.arrays["step"], config.val_fraction)
+        raise InputError(f"{resume} was trained on other recordings than "
+                         f"{', '.join(map(str, dirs))}: pass the --data it was trained on")
+    # Every recording trains on its earlier 90 %; validation (and so the best checkpoint) is
+    # the first recording's last 10 % alone, comparable with a run on that recording only.
+    offsets = np.cumsum([0, *(len(ex) for ex in sets)])
+    splits = [time_split(ex.arrays["step"], config.val_fraction) for ex in sets]
+    train_idx = np.concatenate([train + off for (train, _), off in zip(splits, offsets)])
+    val_idx = splits[0][1]
     if len(train_idx) == 0 or len(val_idx) == 0:
-        raise InputError(f"recording {data_dir} is too short to train on ({len(ex)} "
+        raise InputError(f"recording {dirs[0]} is too short to train on ({len(sets[0])} "
                          f"exemplars): generate a longer one")
     val_idx = val_idx[np.unique(np.linspace(0, len(val_idx) - 1,
                                             min(config.val_exemplars, len(val_idx))).astype(int))]
-    tensors = exemplar_tensors(ex.arrays)
+    tensors = exemplar_tensors(sets[0].arrays if len(sets) == 1 else {
+        k: np.concatenate([ex.arrays[k] for ex in sets]) for k in sets[0].arrays})
 
     torch.manual_seed(config.seed)
     model = build_model(config.model).to(dev)
@@ -317,7 +325,7 @@ def _train(config: TrainConfig, data_dir: str | Path, out: Path, device: str | t
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / CONFIG_NAME, lambda tmp: tmp.write_text(json.dumps({
         "train_config": config.to_dict(), "feature_version": FEATURE_VERSION,
-        "data": str(data_dir), "data_sha256": sha, "train_exemplars": len(train_idx),
+        "data": [str(d) for d in dirs], "data_sha256": sha, "train_exemplars": len(train_idx),
         "val_exemplars": len(val_idx), "device": str(dev), "threads": torch.get_num_threads(),
         "torch_version": str(torch.__version__), "code_version": code_version()}, indent=1)))
 
