@@ -183,3 +183,19 @@ def test_a_rollout_is_kept_only_for_the_same_driver_settings(tiny_checkpoint, tm
     with pytest.raises(InputError, match="driver settings .*'sample': False.*--force"):
         run_rollout(out, "inttrajsim", tiny_checkpoint, scale="ci", duration=40.0, sample=True,
                     progress=False)
+
+
+def test_the_no_reverse_rule_never_steps_backwards(imap, tiny_checkpoint):
+    """An untrained model drives every which way; with ``no_reverse`` the exam sees no backward
+    travel anywhere, and the rule is in the driver's settings."""
+    from inttrajsim.exam import run_exam
+
+    plain = make_driver("inttrajsim", tiny_checkpoint, imap=imap)
+    ruled = make_driver("inttrajsim", tiny_checkpoint, imap=imap, rules=("no_reverse",))
+    assert ruled.settings["rules"] == ["no_reverse"] and "rules" not in plain.settings
+    starts = run_exam(ruled, imap).query("kind == 'start_from_rest'")
+    assert (starts["backward_m"] <= 0.02).all()
+    with pytest.raises(InputError, match="unknown driver rule"):
+        make_driver("inttrajsim", tiny_checkpoint, imap=imap, rules=("teleport",))
+    with pytest.raises(InputError, match="takes no --rule"):
+        make_driver("constant-velocity", rules=("no_reverse",))

@@ -326,3 +326,27 @@ def test_sampled_modes_follow_the_prior(batch):
     assert ((got - means[torch.arange(3)[:, None], mode]).abs() < 1e-6).all()
     freq = torch.stack([torch.bincount(m, minlength=25) for m in mode]).double() / draws
     torch.testing.assert_close(freq, prior.double(), atol=1.0 / draws + 1e-6, rtol=0)
+
+
+def test_training_on_two_recordings_validates_on_the_first(recordings, tmp_path, monkeypatch):
+    """`train --data A --data B`: both train, A alone validates; the data hash names both."""
+    import json
+
+    from inttrajsim.dataset import load_exemplars, time_split
+
+    monkeypatch.setenv("INTTRAJSIM_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "run"
+    code = main(["train", "--model", "earlier", "--scale", "ci", "--data",
+                 str(recordings / "train"), "--data", str(recordings / "eval"), "--epochs", "1",
+                 "--exemplars-per-epoch", "128", "--threads", "1", "--out", str(out), "--quiet"])
+    assert code == 0
+    config = json.loads((out / "config.json").read_text())
+    first, second = (load_exemplars(recordings / part, progress=False)
+                     for part in ("train", "eval"))
+    assert config["data_sha256"] == (f"{first.meta['parquet_sha256']}+"
+                                     f"{second.meta['parquet_sha256']}")
+    assert config["threads"] == 1
+    train_first, val_first = time_split(first.arrays["step"])
+    train_second, _ = time_split(second.arrays["step"])
+    assert config["train_exemplars"] == len(train_first) + len(train_second)
+    assert config["val_exemplars"] == min(len(val_first), 2_000)

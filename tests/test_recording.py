@@ -153,3 +153,27 @@ def test_invalid_tables_are_refused(short_recording, tmp_path):
         write_recording(dup, meta, tmp_path)
     assert not (tmp_path / "recording.json").exists()
     json.dumps(meta)  # the sidecar is plain JSON
+
+
+def test_random_stops_make_vehicles_stand_on_a_free_road(imap, paper_plan):
+    """Stop-and-go data: vehicles stand still far before the stop line with nobody ahead,
+    then go on; the sidecar says so, and the same seed gives the same recording."""
+    from inttrajsim.groundtruth import RandomStops, record_ground_truth
+    from inttrajsim.metrics import rows_of
+    from inttrajsim.scenario import Scenario
+
+    scenario = Scenario(paper_plan, 8, 200.0)
+    stops = RandomStops(1.0)
+    frame, meta = record_ground_truth(scenario, imap, progress=False, stops=stops)
+    again, _ = record_ground_truth(scenario, imap, progress=False, stops=stops)
+    pd.testing.assert_frame_equal(frame, again)
+    assert meta["random_stops"] == stops.to_json()
+    rows = rows_of(frame, imap)
+    f = rows.frame
+    far = (f["speed"].to_numpy() < 0.1) & (rows.along < -10.0) & (rows.along > -55.0)
+    assert f.loc[far, "vehicle_id"].nunique() >= 3
+    # every vehicle still reaches its exit: the stops end
+    leaving = set(f["vehicle_id"]) - set(meta["vehicles"]["still_in_network_at_end"])
+    last = f.groupby("vehicle_id").tail(1).set_index("vehicle_id")
+    assert (last.loc[sorted(leaving), "lane_id"].map(lambda lane: imap.lanes[lane].kind)
+            == "exit").all()
