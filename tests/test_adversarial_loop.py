@@ -1,8 +1,8 @@
 """The loop survives every driver: adversarial drivers (tests/adversarial.py) over several
-demand seeds and two shipped plans, real SUMO, short demand. A crash of SUMO would kill the
-test process; every inserted vehicle must be accounted for exactly once.
+demand seeds and two shipped plans, real SUMO, 100 s or 200 s of demand. A crash of SUMO
+would kill the test process; every inserted vehicle must be accounted for exactly once.
 
-Running time on the 2-core development machine: about 2 minutes (tests/README.md).
+Running time on the 2-core development machine: about a minute (50 SUMO runs).
 """
 
 from __future__ import annotations
@@ -33,10 +33,11 @@ def check_accounted(frame, meta, driver_name):
 @pytest.mark.parametrize("plan", PLANS)
 @pytest.mark.parametrize("adversary", ADVERSARIES, ids=lambda kind: kind.name)
 def test_each_adversary_cannot_crash_the_loop(adversary, plan, imap):
-    driver = adversary(seed=3)
-    frame, meta = simulate(Scenario(load_plan(plan, n_links=imap.n_links), 21, DURATION),
-                           driver, imap, progress=False)
-    check_accounted(frame, meta, driver.name)
+    for seed in (21, 22, 23):
+        driver = adversary(seed=seed)
+        frame, meta = simulate(Scenario(load_plan(plan, n_links=imap.n_links), seed, DURATION),
+                               driver, imap, progress=False)
+        check_accounted(frame, meta, driver.name)
 
 
 @pytest.mark.parametrize("plan", PLANS)

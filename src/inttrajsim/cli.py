@@ -34,7 +34,9 @@ def _simulate(args: argparse.Namespace) -> int:
 
 def _evaluate(args: argparse.Namespace) -> int:
     from .evaluation import evaluate_dir
+    from .fileio import check_output_folder
 
+    check_output_folder(args.out)
     result, written = evaluate_dir(args.recording, args.out)
     total = result.table[result.table["Trajectory Cluster"] == "Total"].iloc[0]
     print(f"{args.out}: {len(result.vehicles)} vehicles, "
@@ -45,11 +47,12 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _ssm_check(args: argparse.Namespace) -> int:
-    from .fileio import atomic_write
+    from .fileio import atomic_write, check_output_folder
     from .intersection_map import IntersectionMap
     from .recording import read_recording
     from .ssm import ttc_cross_check
 
+    check_output_folder(args.out)
     frame, meta = read_recording(args.recording)
     pairs, summary = ttc_cross_check(frame, meta, IntersectionMap(), progress=not args.quiet)
     out = Path(args.out)
@@ -94,6 +97,9 @@ def _train(args: argparse.Namespace) -> int:
 
 def _evaluate_open_loop(args: argparse.Namespace) -> int:
     from .evaluate import evaluate_open_loop
+    from .fileio import check_output_folder
+
+    check_output_folder(args.out)
 
     if not (Path(args.data) / "recording.json").exists():
         raise InputError(f"no recording in {args.data}: pass a folder written by `inttrajsim "

@@ -140,7 +140,8 @@ class SumoRun:
             "vehicles": {
                 "inserted": len(ids),
                 "recorded": len(recorded),
-                "never_in_study_area": sorted(set(ids) - recorded),
+                # a partition: a vehicle still queued upstream at the end is only "still in"
+                "never_in_study_area": sorted(set(ids) - recorded - set(self.still_running)),
                 "still_in_network_at_end": sorted(self.still_running),
                 **vehicles,
             },
