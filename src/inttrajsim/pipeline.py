@@ -105,9 +105,10 @@ def generate_recordings(out: str | Path, scale: str = "paper", seed: int = DEFAU
 
 
 #: In a rollout's folder while it runs: the placement log the watcher reads after a crash,
-#: and the child's result.
-_PLACEMENT_LOG = ".placements.log"
-_CHILD_RESULT = ".rollout-result.json"
+#: and the child's result; temporary files (``.tmp``) that the next run into a folder deletes
+#: if a killed run left them.
+_PLACEMENT_LOG = ".placements.tmp"
+_CHILD_RESULT = ".rollout-result.tmp"
 #: Written into a rollout's folder when SUMO crashes: the last placements, for a bug report.
 CRASH_PLACEMENTS_NAME = "crash_placements.csv"
 
