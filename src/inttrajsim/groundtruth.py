@@ -78,6 +78,7 @@ class SumoRun:
         #: ``imap.movement_code`` of each vehicle's movement, by vehicle index.
         self.movement_codes: list[int] = []
         self.still_running: list[str] = []
+        self.never_inserted: list[str] = []
         self.step = 0
         self._timeline_steps: list[int] = []
         self._timeline_states: list[str] = []
@@ -119,6 +120,8 @@ class SumoRun:
                 if self.step <= horizon:
                     self.bar.update(1)
             self.still_running = list(libsumo.vehicle.getIDList())
+            # demand SUMO could not insert by the end (its entry lane blocked by a queue)
+            self.never_inserted = list(libsumo.simulation.getPendingVehicles())
         finally:
             self.bar.close()
             libsumo.close()
@@ -143,6 +146,7 @@ class SumoRun:
                 # a partition: a vehicle still queued upstream at the end is only "still in"
                 "never_in_study_area": sorted(set(ids) - recorded - set(self.still_running)),
                 "still_in_network_at_end": sorted(self.still_running),
+                "never_inserted": sorted(self.never_inserted),
                 **vehicles,
             },
         }

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -39,6 +40,9 @@ from .intersection_map import IntersectionMap
 from .scenario import STEP_LENGTH
 from .models import TrajectoryModel
 from .train import load_checkpoint
+
+
+_EXPORT_LOCK = threading.Lock()
 
 
 class _FirstStep(torch.nn.Module):
@@ -70,7 +74,9 @@ class OnnxFirstStep:
         graph = io.BytesIO()
         was_training = model.training
         model.eval()
-        with torch.no_grad(), warnings.catch_warnings():
+        # torch's exporter keeps global state: one export at a time in a process (threaded
+        # callers such as the benchmark scripts make drivers side by side).
+        with _EXPORT_LOCK, torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
             torch.onnx.export(_FirstStep(model, sample), example, graph, dynamo=False,
                               input_names=names, output_names=["step"],
