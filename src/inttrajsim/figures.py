@@ -277,16 +277,17 @@ def plot_failures(imap: IntersectionMap, frames: dict[str, pd.DataFrame],
         plot_map(imap, extent=62.0, ax=ax, labels=False)
         v = vehicles[name]
         counts = []
-        for kind, colour in EXIT_COLOURS.items():
+        for kind, colour in reversed(EXIT_COLOURS.items()):  # backward exits drawn on top
             ids = v.loc[v["exit"] == kind, "vehicle_id"].to_numpy()
-            counts.append(f"{kind} {len(ids)}")
+            if len(ids):
+                counts.append(f"{kind.replace('_', ' ')}: {len(ids)}")
             for k, vid in enumerate(rng.choice(ids, size=min(per_kind, len(ids)), replace=False)):
                 g = frame[frame["vehicle_id"] == vid]
                 ax.plot(g["x"], g["y"], lw=1.0, color=colour, label=kind if k == 0 else None)
                 ax.plot(g["x"].iloc[-1], g["y"].iloc[-1], "x", ms=4, color=colour)
-        ax.set_title(f"{name}: " + ", ".join(c for c in counts if not c.endswith(" 0"))
-                     if any(not c.endswith(" 0") for c in counts) else f"{name}: none",
-                     fontsize=8, wrap=True)
+        ax.set_title(f"{name} ({len(v)} vehicles)", fontsize=9)
+        ax.text(0.02, 0.98, "\n".join(reversed(counts)) or "no failure", transform=ax.transAxes,
+                va="top", fontsize=7, bbox={"facecolor": "white", "alpha": 0.8, "lw": 0})
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7, loc="lower left")
         ax.set_xlabel("")
