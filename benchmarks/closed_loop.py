@@ -15,7 +15,8 @@ from __future__ import annotations
 import argparse
 import time
 
-from inttrajsim.closed_loop import make_driver, simulate
+from inttrajsim.closed_loop import simulate
+from inttrajsim.drivers import make_driver
 from inttrajsim.groundtruth import record_ground_truth
 from inttrajsim.intersection_map import IntersectionMap
 from inttrajsim.scales import DEFAULT_SEED, SCALES, eval_seed

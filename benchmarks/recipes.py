@@ -24,7 +24,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pandas as pd  # noqa: E402
 
-from inttrajsim.closed_loop import make_driver  # noqa: E402
+from inttrajsim.drivers import make_driver  # noqa: E402
 from inttrajsim.evaluation import evaluate  # noqa: E402
 from inttrajsim.exam import run_exam  # noqa: E402
 from inttrajsim.intersection_map import IntersectionMap  # noqa: E402

@@ -7,7 +7,8 @@ import pandas as pd
 import pytest
 
 from inttrajsim.closed_loop import (WARMUP_STEPS, ConstantVelocityDriver, SumoDriver, _Fleet,
-                                    make_driver, simulate)
+                                    simulate)
+from inttrajsim.drivers import make_driver
 from inttrajsim.errors import InputError
 from inttrajsim.evaluation import evaluate
 from inttrajsim.scenario import Scenario

@@ -147,7 +147,7 @@ def small_checkpoint(tmp_path_factory):
 
 
 def test_checkpoints_without_config_or_with_nan_weights_are_refused(tmp_path, small_checkpoint):
-    from inttrajsim.closed_loop import make_driver
+    from inttrajsim.drivers import make_driver
     from inttrajsim.train import read_checkpoint
 
     path, _, _ = small_checkpoint

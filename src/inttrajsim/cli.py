@@ -96,7 +96,7 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _evaluate_open_loop(args: argparse.Namespace) -> int:
-    from .evaluate import evaluate_open_loop
+    from .pipeline import evaluate_open_loop
     from .fileio import check_output_folder
 
     check_output_folder(args.out)
@@ -185,7 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--checkpoint", help="model checkpoint (drivers inttrajsim and earlier)")
     sim.add_argument("--sample", action="store_true",
                      help="sample the next position instead of the most likely mode's mean")
-    sim.add_argument("--rule", action="append", choices=("hold_at_red", "no_reverse"),
+    sim.add_argument("--rule", action="append",
                      help="a named rule on a learned driver's output (repeatable): hold_at_red "
                      "holds a car slower than 1 m/s still at a red or yellow, no_reverse drops "
                      "the backward part of a step; reported in the sidecar")

@@ -43,7 +43,6 @@ import libsumo
 import numpy as np
 import pandas as pd
 
-from .errors import InputError
 from .features import HEADING_MIN_STEP
 from .groundtruth import RAW_COLUMNS, SumoRun, to_recording
 from .intersection_map import IntersectionMap
@@ -161,36 +160,6 @@ class ConstantVelocityDriver:
     def predict(self, scene: LiveScene) -> np.ndarray:
         last = scene.history[scene.controlled, -1]
         return last + (last - scene.history[scene.controlled, -2])
-
-
-MODEL_DRIVERS = ("inttrajsim", "earlier")
-
-
-def make_driver(name: str, checkpoint: str | None = None, sample: bool = False,
-                seed: int = 0, imap: IntersectionMap | None = None,
-                rules: tuple[str, ...] = ()) -> Driver:
-    """The driver called ``name``, its checkpoint loaded and checked before SUMO starts;
-    :class:`InputError` for an unknown name, a missing or mismatched checkpoint, a checkpoint
-    or rules (:data:`.model_driver.RULES`) given to a driver that takes none."""
-    simple = {"sumo": SumoDriver, "constant-velocity": ConstantVelocityDriver}
-    if name in simple:
-        if checkpoint:
-            raise InputError(f"driver {name} takes no --checkpoint: drop it, or use driver "
-                             f"inttrajsim or earlier")
-        if rules:
-            raise InputError(f"driver {name} takes no --rule: rules apply to the learned "
-                             f"drivers inttrajsim and earlier")
-        return simple[name]()
-    if name in MODEL_DRIVERS:
-        if not checkpoint:
-            raise InputError(f"driver {name} needs --checkpoint: the best.pt written by "
-                             f"`inttrajsim train --model {name}`")
-        from .model_driver import ModelDriver
-
-        return ModelDriver(checkpoint, imap or IntersectionMap(), name, sample=sample, seed=seed,
-                           rules=tuple(rules))
-    raise InputError(f"unknown driver {name!r}: use one of "
-                     f"{', '.join([*simple, *MODEL_DRIVERS])}")
 
 
 class _Fleet:

@@ -201,7 +201,7 @@ def load_exemplars(rec_dir: str | Path, imap: IntersectionMap | None = None,
         except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
             print(f"feature cache {folder} is unreadable ({exc}): rebuilding it")
             shutil.rmtree(folder, ignore_errors=True)
-    frame, meta = read_recording(rec_dir)
+    frame, meta = read_recording(rec_dir, verify=False)  # checked above
     imap = imap or IntersectionMap()
 
     def build(tmp: Path) -> None:

@@ -1,4 +1,5 @@
-"""Open-loop evaluation (`inttrajsim evaluate-open-loop`): ADE/FDE, minADE_25/minFDE_25 and NLL.
+"""Open-loop metrics (`inttrajsim evaluate-open-loop`, run by :func:`.pipeline.evaluate_open_loop`):
+ADE/FDE, minADE_25/minFDE_25 and NLL.
 
 Every exemplar of a recording (2 s of history, 2 s of ground-truth future) is predicted once
 by each model and by constant velocity. The paper argues these numbers are not enough; they
@@ -97,27 +98,3 @@ def write_table(rows: list[dict], path: Path) -> Path:
                                      "" if isinstance(v, float) else v) for k, v in row.items()})
 
     return atomic_write(path, write)
-
-
-def evaluate_open_loop(checkpoints: list[str | Path], data_dir: str | Path, out_dir: str | Path,
-                       device: str = "auto", progress: bool = True) -> Path:
-    """Evaluate each checkpoint and constant velocity on the recording ``data_dir``.
-
-    Writes ``out_dir/open_loop.csv`` (one row per predictor) and returns its path.
-    """
-    from .dataset import load_exemplars
-    from .train import load_checkpoint, resolve_device
-
-    dev = resolve_device(device)
-    models = [(Path(c), *load_checkpoint(c, device=dev)) for c in checkpoints]  # fail early
-    ex = load_exemplars(data_dir, progress=progress)
-    tensors = exemplar_tensors(ex.arrays)
-    index = np.arange(len(ex))
-    sha = ex.meta["parquet_sha256"]
-    rows = [{"predictor": CONSTANT_VELOCITY, "exemplars": len(index),
-             **constant_velocity_metrics(tensors, index), "checkpoint": "", "data_sha256": sha}]
-    for path, model, ckpt in models:
-        metrics = open_loop_metrics(model, tensors, index, dev, progress=progress)
-        rows.append({"predictor": ckpt["model"], "exemplars": len(index), **metrics,
-                     "checkpoint": str(path), "data_sha256": sha})
-    return write_table(rows, Path(out_dir) / "open_loop.csv")

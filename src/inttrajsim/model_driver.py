@@ -11,8 +11,8 @@ same builder as training, and returns the first step of the predicted future: th
 mode's mean, or with ``sample`` a draw from the mixture.
 
 The whole inference step (scene encoder, prior, mode choice, one GRU step) runs in ONNX Runtime
-(:class:`OnnxFirstStep`): the checkpoint's own PyTorch methods, exported once when the driver
-is made, in float32 like all inference. A loop step predicts about ten vehicles; at such batch
+(:class:`OnnxFirstStep`): the checkpoint's own PyTorch methods, exported once, at the driver's
+first prediction, in float32 like all inference. A loop step predicts about ten vehicles; at such batch
 sizes PyTorch's per-call costs (oneDNN LSTM set-up, module dispatch) outweigh the arithmetic,
 and ONNX Runtime runs the same graph about twice as fast. Sampling takes its random numbers as
 inputs (:meth:`.models.LatentDecoder.sample_from_noise`), drawn from the driver's seeded
@@ -26,6 +26,7 @@ import io
 import threading
 import time
 import warnings
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -122,7 +123,7 @@ class ModelDriver:
                              f"{', '.join(RULES)} (or none)")
         self.rules = tuple(sorted(set(rules)))
         self.model, ckpt = load_checkpoint(checkpoint, expected_model=name)
-        self.first_step = OnnxFirstStep(self.model, sample, threads=torch.get_num_threads())
+        self._threads = torch.get_num_threads()
         self.name = name
         self.checkpoint_sha256 = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()
         self.imap, self.fmap = imap, FeatureMap.from_map(imap)
@@ -136,6 +137,12 @@ class ModelDriver:
         self._links: dict[str, tuple[int, bool]] = {}
         #: Seconds spent building features and running the model (the closed-loop benchmark).
         self.timing_s = {"features": 0.0, "model": 0.0}
+
+    @cached_property
+    def first_step(self) -> OnnxFirstStep:
+        """The exported inference graph, made at the first prediction: a driver made only to
+        check its checkpoint and settings (the parent of a watched rollout) exports nothing."""
+        return OnnxFirstStep(self.model, self.sample, threads=self._threads)
 
     def features(self, scene: LiveScene) -> tuple[Features, np.ndarray]:
         """Track the links of every scene vehicle one step on; the controlled ones' features.

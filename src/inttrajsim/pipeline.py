@@ -126,7 +126,7 @@ def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
     :class:`.errors.SimulationCrashed` naming the step, the simulated time and the vehicles
     just placed, with the run's last placements kept in ``out/crash_placements.csv``.
     """
-    from .closed_loop import make_driver
+    from .drivers import make_driver
     from .fileio import locked_folder
     from .intersection_map import IntersectionMap
     from .recording import SIDECAR_NAME
@@ -212,7 +212,8 @@ def rollout_child() -> None:
     import json
     import sys
 
-    from .closed_loop import PlacementLog, make_driver, simulate
+    from .closed_loop import PlacementLog, simulate
+    from .drivers import make_driver
     from .fileio import atomic_write_text
     from .intersection_map import IntersectionMap
     from .recording import write_recording
@@ -243,7 +244,7 @@ def rollout_child() -> None:
 def driver_exam(driver: str, checkpoint: str | None, out: str | Path,
                 rules: tuple[str, ...] = ()) -> pd.DataFrame:
     """The driving exam (:mod:`.exam`) of a driver, written to ``out/exam.csv``; its results."""
-    from .closed_loop import make_driver
+    from .drivers import make_driver
     from .exam import run_exam
     from .fileio import atomic_write
     from .intersection_map import IntersectionMap
@@ -282,3 +283,31 @@ def evaluate_into(recording: str | Path, out: str | Path) -> pd.DataFrame:
 
     result, _ = evaluate_dir(recording, out)
     return result.table
+
+
+def evaluate_open_loop(checkpoints: list[str | Path], data_dir: str | Path, out_dir: str | Path,
+                       device: str = "auto", progress: bool = True) -> Path:
+    """Evaluate each checkpoint and constant velocity on the recording ``data_dir``.
+
+    Writes ``out_dir/open_loop.csv`` (one row per predictor) and returns its path.
+    """
+    import numpy as np
+
+    from .dataset import load_exemplars
+    from .evaluate import (CONSTANT_VELOCITY, constant_velocity_metrics, exemplar_tensors,
+                           open_loop_metrics, write_table)
+    from .train import load_checkpoint, resolve_device
+
+    dev = resolve_device(device)
+    models = [(Path(c), *load_checkpoint(c, device=dev)) for c in checkpoints]  # fail early
+    ex = load_exemplars(data_dir, progress=progress)
+    tensors = exemplar_tensors(ex.arrays)
+    index = np.arange(len(ex))
+    sha = ex.meta["parquet_sha256"]
+    rows = [{"predictor": CONSTANT_VELOCITY, "exemplars": len(index),
+             **constant_velocity_metrics(tensors, index), "checkpoint": "", "data_sha256": sha}]
+    for path, model, ckpt in models:
+        metrics = open_loop_metrics(model, tensors, index, dev, progress=progress)
+        rows.append({"predictor": ckpt["model"], "exemplars": len(index), **metrics,
+                     "checkpoint": str(path), "data_sha256": sha})
+    return write_table(rows, Path(out_dir) / "open_loop.csv")

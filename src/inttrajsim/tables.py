@@ -4,6 +4,7 @@ side-by-side comparison with the paper's published tables."""
 from __future__ import annotations
 
 from importlib import resources
+from pathlib import Path
 
 import pandas as pd
 
@@ -159,7 +160,7 @@ def claims_in_words(claims: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
-def per_driver(folders: dict[str, "Path"], name: str) -> pd.DataFrame:
+def per_driver(folders: dict[str, Path], name: str) -> pd.DataFrame:
     """The one-row (or per-approach) table ``name`` (outcomes.csv, startup.csv) of each
     driver's evaluation folder, with a ``driver`` column first."""
     parts = [pd.read_csv(folder / name).assign(driver=driver)

@@ -1,0 +1,39 @@
+"""The drivers by name: what `inttrajsim simulate --driver`, the notebooks and the benchmarks
+build a driver with. It sits above the loop (:mod:`.closed_loop`: the Driver protocol, SUMO
+and constant velocity) and the learned driver (:mod:`.model_driver`), so neither imports the
+other's layer upwards.
+"""
+
+from __future__ import annotations
+
+from .closed_loop import ConstantVelocityDriver, Driver, SumoDriver
+from .errors import InputError
+from .intersection_map import IntersectionMap
+from .model_driver import ModelDriver
+
+MODEL_DRIVERS = ("inttrajsim", "earlier")
+
+
+def make_driver(name: str, checkpoint: str | None = None, sample: bool = False,
+                seed: int = 0, imap: IntersectionMap | None = None,
+                rules: tuple[str, ...] = ()) -> Driver:
+    """The driver called ``name``, its checkpoint loaded and checked before SUMO starts;
+    :class:`InputError` for an unknown name, a missing or mismatched checkpoint, a checkpoint
+    or rules (:data:`.model_driver.RULES`) given to a driver that takes none."""
+    simple = {"sumo": SumoDriver, "constant-velocity": ConstantVelocityDriver}
+    if name in simple:
+        if checkpoint:
+            raise InputError(f"driver {name} takes no --checkpoint: drop it, or use driver "
+                             f"inttrajsim or earlier")
+        if rules:
+            raise InputError(f"driver {name} takes no --rule: rules apply to the learned "
+                             f"drivers inttrajsim and earlier")
+        return simple[name]()
+    if name in MODEL_DRIVERS:
+        if not checkpoint:
+            raise InputError(f"driver {name} needs --checkpoint: the best.pt written by "
+                             f"`inttrajsim train --model {name}`")
+        return ModelDriver(checkpoint, imap or IntersectionMap(), name, sample=sample, seed=seed,
+                           rules=tuple(rules))
+    raise InputError(f"unknown driver {name!r}: use one of "
+                     f"{', '.join([*simple, *MODEL_DRIVERS])}")
