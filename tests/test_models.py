@@ -12,7 +12,8 @@ from inttrajsim.cli import main
 from inttrajsim.dataset import recording_exemplars
 from inttrajsim.errors import InputError
 from inttrajsim.evaluate import exemplar_tensors, gather
-from inttrajsim.models import MODELS, IntTrajSim, ModelConfig, build_model, to_batch
+from inttrajsim.models import (FRAMES, MODELS, IntTrajSim, ModelConfig, build_model, rotate,
+                               to_batch)
 from inttrajsim.recording import write_recording
 from inttrajsim.train import (LAST_NAME, default_config, load_checkpoint, read_checkpoint,
                               save_checkpoint, train)
@@ -284,12 +285,13 @@ def test_decoding_one_step_is_the_first_step_of_the_full_future(name, batch):
 
 @pytest.mark.parametrize("name", sorted(MODELS))
 @pytest.mark.parametrize("sample", [False, True], ids=["most-likely", "sample"])
-def test_the_loops_onnx_graph_computes_what_the_pytorch_model_does(name, sample, batch):
+@pytest.mark.parametrize("frame", FRAMES)
+def test_the_loops_onnx_graph_computes_what_the_pytorch_model_does(name, sample, frame, batch):
     """The closed loop runs the model's first step in ONNX Runtime: the same numbers as the
     PyTorch methods, for every batch size, with or without any neighbour in the batch."""
     from inttrajsim.model_driver import OnnxFirstStep
 
-    model = make(name)
+    model = make(name, frame=frame)
     graph = OnnxFirstStep(model, sample, threads=1)
     rng = np.random.default_rng(0)
     no_neighbours = np.flatnonzero(~batch["neighbour_mask"].any(1).numpy())
@@ -301,9 +303,8 @@ def test_the_loops_onnx_graph_computes_what_the_pytorch_model_does(name, sample,
             if sample:
                 arrays["uniform"] = rng.random(len(rows), dtype=np.float32)
                 arrays["normal"] = rng.standard_normal((len(rows), 1, 2), dtype=np.float32)
-                expected = model.latent.sample_from_noise(
-                    model.h_enc(part), torch.from_numpy(arrays["uniform"]),
-                    torch.from_numpy(arrays["normal"]))
+                expected = model.sample_from_noise(
+                    part, torch.from_numpy(arrays["uniform"]), torch.from_numpy(arrays["normal"]))
             else:
                 expected = model.most_likely(part, steps=1)
         np.testing.assert_allclose(graph(arrays), expected[:, 0].numpy(), atol=1e-5, rtol=0)
@@ -350,3 +351,72 @@ def test_training_on_two_recordings_validates_on_the_first(recordings, tmp_path,
     train_second, _ = time_split(second.arrays["step"])
     assert config["train_exemplars"] == len(train_first) + len(train_second)
     assert config["val_exemplars"] == min(len(val_first), 2_000)
+
+
+def _rotated_scene(batch, angle):
+    """The whole batch turned rigidly by ``angle`` about each actor (its absolute position about
+    the junction centre): every vector of the features and the target."""
+    rotation = torch.tensor([[np.cos(-angle), np.sin(-angle)]]).float().expand(len(batch["history"]), 2)
+    turn = lambda xy: rotate(xy, rotation)  # noqa: E731  (frame at -angle: world turned +angle)
+    out = dict(batch)
+    for key, pairs in (("history", 3), ("neighbours", 3), ("signal", 2)):
+        x = batch[key]
+        out[key] = torch.cat([*(turn(x[..., 2 * i:2 * i + 2]) for i in range(pairs)),
+                              x[..., 2 * pairs:]], -1)
+    lanes = batch["lanes"]
+    direction = turn(torch.stack([lanes[..., 4], lanes[..., 3]], -1))  # cos, sin
+    out["lanes"] = torch.cat([turn(lanes[..., :2]), lanes[..., 2:3], direction[..., 1:],
+                              direction[..., :1]], -1)
+    out["position"] = torch.cat([turn(batch["position"][:, :2]), turn(batch["position"][:, 2:])], -1)
+    out["future"] = turn(batch["future"])
+    return out, turn
+
+
+def test_the_route_frame_makes_predictions_turn_with_the_scene(batch):
+    """Known answer: in the route frame IntTrajSim (which has no absolute input) predicts the
+    same motion for a scene turned by any angle, turned by that angle; its likelihood of the
+    turned future is the same. In world axes it does not (the issue-11 bias)."""
+    for frame, equivariant in (("route", True), ("world", False)):
+        model = make("inttrajsim", frame=frame)
+        turned, turn = _rotated_scene(batch, 0.7)
+        with torch.no_grad():
+            a, b = turn(model.most_likely(batch)), model.most_likely(turned)
+            nll_a = model.mixture(batch).log_prob(batch["future"])
+            nll_b = model.mixture(turned).log_prob(turned["future"])
+        close = torch.allclose(a, b, atol=1e-4) and torch.allclose(nll_a, nll_b, atol=1e-3)
+        assert close == equivariant, frame
+
+
+def test_history_perturbation_moves_every_relative_input_consistently(batch):
+    """Share 0 is the identity. Share 1: a standing actor's perturbed history creeps and ends
+    where it is, the rest unchanged; any other actor is offset sideways by the same d in every
+    relative input (-d), its absolute position (+d), and its target comes back to SUMO's
+    future over the horizon (the last step -d), the first history step keeping its place."""
+    from inttrajsim.perturbation import perturb
+
+    gen = lambda: torch.Generator().manual_seed(5)  # noqa: E731
+    assert perturb(batch, 0.0, gen()) is batch
+    out = perturb(batch, 1.0, gen())
+    again = perturb(batch, 1.0, gen())
+    assert all(torch.equal(out[k], again[k]) for k in out)
+    speed = torch.linalg.vector_norm(batch["history"][:, 10:, 2:4], dim=-1).amax(-1)
+    standing = (speed < 0.1) & batch["history_mask"].all(-1)
+    moving = ~standing
+    assert standing.any() and moving.any()
+    torch.testing.assert_close(out["history"][:, -1, :2], batch["history"][:, -1, :2])
+    torch.testing.assert_close(out["future"][standing], batch["future"][standing])
+    creep = out["history"][standing, 0, :2] - batch["history"][standing, 0, :2]
+    assert (torch.linalg.vector_norm(creep, dim=-1) <= 0.4 * 1.9 + 1e-5).all()
+    d = out["position"][:, :2] - batch["position"][:, :2]
+    assert (d[standing] == 0).all() and (torch.linalg.vector_norm(d[moving], dim=-1) > 0).any()
+    torch.testing.assert_close(out["future"][:, -1] - batch["future"][:, -1], -d)
+    lanes = batch["lane_mask"][:, 0]
+    torch.testing.assert_close((out["lanes"] - batch["lanes"])[lanes, 0, 0, :2], -d[lanes])
+    full = batch["history_mask"].all(-1)
+    torch.testing.assert_close(out["history"][full & moving, 0, :2],
+                               batch["history"][full & moving, 0, :2] - d[full & moving],
+                               atol=1e-5, rtol=0)
+    # Sideways means sideways: d is normal to the route direction.
+    from inttrajsim.models import route_rotation
+    along = (d * route_rotation(batch)).sum(-1)
+    assert along.abs().max() < 1e-5

@@ -64,6 +64,7 @@ def _ssm_check(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace) -> int:
     from .pipeline import check_run_arguments
+    from .models import FRAMES, ModelConfig
     from .train import default_config, resume_config, train
 
     if args.epochs is not None and args.epochs < 1:
@@ -85,6 +86,13 @@ def _train(args: argparse.Namespace) -> int:
                 raise InputError(f"--exemplars-per-epoch {args.exemplars_per_epoch} is not "
                                  f"positive")
             overrides["exemplars_per_epoch"] = args.exemplars_per_epoch
+        if not 0.0 <= args.perturb <= 1.0:
+            raise InputError(f"--perturb {args.perturb} is not a share: pass a number from 0 "
+                             f"to 1")
+        if args.frame not in FRAMES:
+            raise InputError(f"--frame {args.frame!r}: use one of {', '.join(FRAMES)}")
+        overrides["perturb_share"] = args.perturb
+        overrides["model_config"] = ModelConfig(model=args.model, frame=args.frame)
         config = default_config(args.model, args.scale, seed=args.seed, epochs=args.epochs,
                                 **overrides)
     last = train(config, data, args.out, device=args.device, resume=args.resume,
@@ -155,6 +163,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=int, default=0, help="weights, data order, latent noise")
     tr.add_argument("--exemplars-per-epoch", type=int, help="random training exemplars per "
                     "epoch (default: the scale's)")
+    tr.add_argument("--frame", default="world", help="world (the paper's) or route: inputs "
+                    "and target rotated into each vehicle's route direction")
+    tr.add_argument("--perturb", type=float, default=0.0, help="share of each batch whose "
+                    "history is perturbed (lateral drift or creep; default 0, the paper's)")
     tr.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
     tr.add_argument("--threads", type=int, help="torch CPU threads (default: torch's, or with "
                     "--resume the checkpoint's); results depend on it and it is recorded")

@@ -64,7 +64,7 @@ def open_loop_metrics(model: TrajectoryModel, tensors: dict[str, torch.Tensor],
             y = batch["future"]
             mix = model.mixture(batch)
             err = torch.linalg.vector_norm(mix.most_likely() - y, dim=-1)
-            every = torch.linalg.vector_norm(mix.mean - y.unsqueeze(1), dim=-1)  # (B, K, T)
+            every = torch.linalg.vector_norm(mix.world_mean - y.unsqueeze(1), dim=-1)  # (B, K, T)
             sums["ade"] += float(err.mean(-1).sum())
             sums["fde"] += float(err[:, -1].sum())
             sums["min_ade_25"] += float(every.mean(-1).min(-1).values.sum())

@@ -55,12 +55,11 @@ class _FirstStep(torch.nn.Module):
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         n = len(Features.names())
-        h_enc = self.model.h_enc(dict(zip(Features.names(), inputs[:n])))
-        latent = self.model.latent
+        batch = dict(zip(Features.names(), inputs[:n]))
         if self.sample:
             uniform, normal = inputs[n:]
-            return latent.sample_from_noise(h_enc, uniform, normal)[:, 0]
-        return latent.most_likely(h_enc, steps=1)[:, 0]
+            return self.model.sample_from_noise(batch, uniform, normal)[:, 0]
+        return self.model.most_likely(batch, steps=1)[:, 0]
 
 
 class OnnxFirstStep:

@@ -30,6 +30,15 @@ modes (:meth:`mixture`) or just the one needed (:meth:`most_likely`, :meth:`samp
 
 Inputs are the :mod:`.features` arrays as torch tensors (:func:`to_batch`), in SI units; the
 models scale them by the fixed constants below.
+
+Frame (:attr:`ModelConfig.frame`): the features are translation invariant but keep the world's
+axes. With ``frame="route"`` a model rotates every relative vector of its inputs (history,
+neighbours, lane vectors, stop line) and its training target into each actor's own frame, x
+along its route's centre line at its projection (:func:`route_rotation`), and rotates its
+predictions back: "forward" then means the same on every approach, and a standing vehicle looks
+the same everywhere. The absolute position input of the earlier model stays in the intersection
+frame (it says which approach the actor is on). Inputs and outputs of every public method stay
+in world axes, so datasets, drivers and metrics do not know the frame.
 """
 
 from __future__ import annotations
@@ -63,6 +72,8 @@ RHO_LIMIT = 0.95
 GUMBEL_TEMPERATURE = 1.0
 #: Precisions the encoders may be trained in (:attr:`ModelConfig.encoder_precision`).
 ENCODER_PRECISIONS = ("bfloat16", "float32")
+#: Frames a model may work in (:attr:`ModelConfig.frame`, module docstring).
+FRAMES = ("world", "route")
 
 Batch = dict[str, torch.Tensor]
 
@@ -86,6 +97,13 @@ class ModelConfig:
     # the faster path, and the paper-scale checkpoints score the same or marginally better
     # (IntTrajSim ADE 0.1300 m vs 0.1302 m on 20,000 evaluation exemplars).
     encoder_precision: str = "bfloat16"
+    # "world" (the paper's recipe) or "route" (the module docstring); checkpoints from before
+    # the option have no such key and are "world".
+    frame: str = "world"
+
+    def __post_init__(self) -> None:
+        if self.frame not in FRAMES:
+            raise ValueError(f"frame {self.frame!r}: one of {FRAMES}")
 
 
 def _encoder_autocast(precision: str, device: torch.device, training: bool) -> torch.autocast:
@@ -104,6 +122,57 @@ def to_batch(features: Features | dict[str, np.ndarray], device: torch.device | 
     if future is not None:
         arrays["future"] = future
     return {k: torch.as_tensor(np.asarray(v)).to(device) for k, v in arrays.items()}
+
+
+# --------------------------------------------------------------------------- the route frame
+
+
+def route_rotation(batch: Batch) -> torch.Tensor:
+    """(B, 2) cos, sin of each actor's route direction at its projection on the route centre
+    line: the direction of its first lane vector; where the actor has no lane (off every
+    route), its heading (the ``position`` feature); where neither is known, the world's x."""
+    lane = batch["lanes"][:, 0, 0]
+    lane_dir = torch.stack([lane[:, 4], lane[:, 3]], dim=-1)  # the vector stores sin, cos
+    heading = batch["position"][:, 2:4]
+    has_lane = batch["lane_mask"][:, :1]
+    direction = torch.where(has_lane, lane_dir, heading)
+    norm = torch.linalg.vector_norm(direction, dim=-1, keepdim=True)
+    identity = torch.zeros_like(direction)
+    identity[:, 0] = 1.0
+    return torch.where(norm > 0.5, direction / norm.clamp(min=1e-6), identity)
+
+
+def rotate(xy: torch.Tensor, rotation: torch.Tensor, inverse: bool = False) -> torch.Tensor:
+    """Vectors ``xy`` (B, ..., 2) in world axes expressed in the frames ``rotation`` (B, 2:
+    cos, sin of each frame's x axis); ``inverse``: from those frames back to world axes."""
+    shape = (-1,) + (1,) * (xy.dim() - 2)  # not len(rotation): the exported batch size varies
+    c, s = rotation[:, 0].view(shape), rotation[:, 1].view(shape)
+    if inverse:
+        s = -s
+    x, y = xy[..., 0], xy[..., 1]
+    return torch.stack([c * x + s * y, c * y - s * x], dim=-1)
+
+
+def _rotate_pairs(x: torch.Tensor, rotation: torch.Tensor, pairs: int) -> torch.Tensor:
+    """The first ``pairs`` (x, y) pairs of the last dimension of ``x`` rotated into the frames."""
+    parts = [rotate(x[..., 2 * i:2 * i + 2], rotation) for i in range(pairs)]
+    return torch.cat([*parts, x[..., 2 * pairs:]], dim=-1)
+
+
+def to_route_frame(batch: Batch, rotation: torch.Tensor) -> Batch:
+    """The relative inputs of ``batch`` in each actor's frame (``future`` too, if present)."""
+    out = dict(batch)
+    out["history"] = _rotate_pairs(batch["history"], rotation, 3)
+    out["neighbours"] = _rotate_pairs(batch["neighbours"], rotation, 3)
+    lanes = batch["lanes"]
+    sin, cos = lanes[..., 3], lanes[..., 4]
+    c, s = rotation[:, 0].view(-1, 1, 1), rotation[:, 1].view(-1, 1, 1)
+    out["lanes"] = torch.cat([rotate(lanes[..., :2], rotation), lanes[..., 2:3],
+                              torch.stack([sin * c - cos * s, cos * c + sin * s], dim=-1)], -1)
+    out["signal"] = _rotate_pairs(batch["signal"], rotation, 2)
+    if "future" in batch:
+        out["future"] = rotate(batch["future"], rotation)
+    return out
 
 
 # --------------------------------------------------------------------------- input scaling
@@ -225,23 +294,33 @@ class Mixture:
     """The predicted distribution of B futures: a GMM over modes of per-step Gaussians.
 
     ``log_pi`` (B, K) = log p(z|x); ``mean``, ``log_sigma`` (B, K, T, 2); ``rho`` (B, K, T).
-    Positions are relative to each actor's current position, in metres.
+    Positions are relative to each actor's current position, in metres, in the model's frame:
+    ``rotation`` (B, 2) is that frame per actor (None: world axes); :attr:`world_mean` and
+    :meth:`log_prob` take and give world axes.
     """
 
     log_pi: torch.Tensor
     mean: torch.Tensor
     log_sigma: torch.Tensor
     rho: torch.Tensor
+    rotation: torch.Tensor | None = None
+
+    @property
+    def world_mean(self) -> torch.Tensor:
+        """Every mode's mean (B, K, T, 2) in world axes."""
+        return self.mean if self.rotation is None else rotate(self.mean, self.rotation, True)
 
     def log_prob(self, y: torch.Tensor) -> torch.Tensor:
-        """log p(y|x) (B,) of whole futures ``y`` (B, T, 2), summed over the steps."""
+        """log p(y|x) (B,) of whole futures ``y`` (B, T, 2, world axes), summed over the steps."""
+        if self.rotation is not None:
+            y = rotate(y, self.rotation)
         per_mode = gaussian_log_prob(y.unsqueeze(1), self.mean, self.log_sigma, self.rho).sum(-1)
         return torch.logsumexp(self.log_pi + per_mode, dim=-1)
 
     def most_likely(self) -> torch.Tensor:
-        """The mean (B, T, 2) of the mode with the largest p(z|x)."""
+        """The mean (B, T, 2, world axes) of the mode with the largest p(z|x)."""
         k = self.log_pi.argmax(dim=-1)
-        return self.mean[torch.arange(len(k), device=k.device), k]
+        return self.world_mean[torch.arange(len(k), device=k.device), k]
 
 
 class LatentDecoder(nn.Module):
@@ -372,9 +451,16 @@ class TrajectoryModel(nn.Module):
         """The scene encoding h_enc (B, enc_dim) of each model, in the autocast of ``h_enc``."""
         raise NotImplementedError
 
+    def in_frame(self, batch: Batch) -> tuple[Batch, torch.Tensor | None]:
+        """``batch`` in the model's frame and that frame per actor (None: world axes)."""
+        if self.config.frame == "world":
+            return batch, None
+        rotation = route_rotation(batch)
+        return to_route_frame(batch, rotation), rotation
+
     def h_enc(self, batch: Batch) -> torch.Tensor:
-        """h_enc in float32; in training the encoders run in
-        :attr:`ModelConfig.encoder_precision`."""
+        """h_enc of a batch already in the model's frame (:meth:`in_frame`), in float32; in
+        training the encoders run in :attr:`ModelConfig.encoder_precision`."""
         with _encoder_autocast(self.config.encoder_precision, batch["history"].device,
                                self.training):
             return self.encode(batch).float()
@@ -382,21 +468,40 @@ class TrajectoryModel(nn.Module):
     def loss(self, batch: Batch, beta: float, generator: torch.Generator | None = None
              ) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss -(E_q[log p(y|x,z)] - beta KL(q||p)), mean over the batch."""
-        return self.latent.loss(self.h_enc(batch), batch["future"], beta, generator)
+        framed, _ = self.in_frame(batch)
+        return self.latent.loss(self.h_enc(framed), framed["future"], beta, generator)
 
     def mixture(self, batch: Batch) -> Mixture:
         """All modes: the full 25-component predicted distribution."""
-        return self.latent.mixture(self.h_enc(batch))
+        framed, rotation = self.in_frame(batch)
+        mixture = self.latent.mixture(self.h_enc(framed))
+        mixture.rotation = rotation
+        return mixture
+
+    @staticmethod
+    def _to_world(xy: torch.Tensor, rotation: torch.Tensor | None) -> torch.Tensor:
+        return xy if rotation is None else rotate(xy, rotation, inverse=True)
 
     def most_likely(self, batch: Batch, steps: int | None = None) -> torch.Tensor:
         """The most likely mode's mean (B, steps or 20, 2), relative to each actor's current
         position."""
-        return self.latent.most_likely(self.h_enc(batch), steps)
+        framed, rotation = self.in_frame(batch)
+        return self._to_world(self.latent.most_likely(self.h_enc(framed), steps), rotation)
 
     def sample(self, batch: Batch, generator: torch.Generator | None = None,
                steps: int | None = None) -> torch.Tensor:
         """One sampled future (B, steps or 20, 2) per actor."""
-        return self.latent.sample(self.h_enc(batch), generator, steps)
+        framed, rotation = self.in_frame(batch)
+        return self._to_world(self.latent.sample(self.h_enc(framed), generator, steps),
+                              rotation)
+
+    def sample_from_noise(self, batch: Batch, uniform: torch.Tensor, normal: torch.Tensor
+                          ) -> torch.Tensor:
+        """:meth:`LatentDecoder.sample_from_noise` of each actor, in world axes (the noise is
+        drawn in the model's frame)."""
+        framed, rotation = self.in_frame(batch)
+        return self._to_world(self.latent.sample_from_noise(self.h_enc(framed), uniform, normal),
+                              rotation)
 
 
 class IntTrajSim(TrajectoryModel):

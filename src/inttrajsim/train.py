@@ -41,6 +41,7 @@ from .evaluate import exemplar_tensors, gather, open_loop_metrics
 from .features import FEATURE_VERSION
 from .fileio import atomic_write
 from .models import MODELS, ModelConfig, TrajectoryModel, build_model
+from .perturbation import perturb
 from .recording import code_version
 
 #: Bumped when the checkpoint layout changes.
@@ -50,6 +51,8 @@ METRICS_NAME, CONFIG_NAME = "metrics.csv", "config.json"
 #: Epoch e's generators are seeded with ``seed * EPOCH_SEED_STRIDE + e`` (+1 for the Gumbel
 #: noise): distinct for every (seed, epoch) pair of any realistic run.
 EPOCH_SEED_STRIDE = 100_003
+#: Offset of the history perturbation's generator within an epoch's seeds.
+PERTURBATION_SEED_OFFSET = 50_001
 
 
 @dataclass(frozen=True)
@@ -69,6 +72,9 @@ class TrainConfig:
     val_fraction: float
     val_exemplars: int
     seed: int
+    # Share of every batch whose history is perturbed (:mod:`.perturbation`); 0 in the paper's
+    # recipe and in checkpoints from before the option.
+    perturb_share: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -336,6 +342,9 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
         order_gen = _epoch_generator(config.seed, epoch, 0, torch.device("cpu"))
         order = train_idx[torch.randperm(len(train_idx), generator=order_gen)[:per_epoch].numpy()]
         noise = _epoch_generator(config.seed, epoch, 1, dev)
+        # Far from the other two offsets, so that no epoch's perturbation shares a seed with
+        # another epoch's order or noise.
+        perturbation = _epoch_generator(config.seed, epoch, PERTURBATION_SEED_OFFSET, dev)
         for group in optimizer.param_groups:
             group["lr"] = config.learning_rate * config.lr_decay**epoch
         model.train()
@@ -345,6 +354,7 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
         for i in bar:
             beta = beta_at(config, epoch * steps_per_epoch + i, steps_per_epoch)
             batch = gather(tensors, order[i * config.batch_size:(i + 1) * config.batch_size], dev)
+            batch = perturb(batch, config.perturb_share, perturbation)
             loss, stats = model.loss(batch, beta, noise)
             if not torch.isfinite(loss):
                 raise RuntimeError(f"non-finite training loss at epoch {epoch + 1}, batch {i}: "
