@@ -103,6 +103,23 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sweep(args: argparse.Namespace) -> int:
+    from .fileio import check_output_folder
+    from .sweep import plan_sweep, run_sweep
+
+    get_scale(args.scale)
+    specs = plan_sweep(args.driver, args.plan or ["paper"], args.seeds, args.repetitions,
+                       args.sample)
+    check_output_folder(args.out)
+    _, lines = run_sweep(specs, args.out, scale=args.scale, duration=args.duration,
+                         workers=args.workers, scheduler=args.scheduler,
+                         progress=not args.quiet)
+    counts = lines["status"].value_counts().to_dict()
+    print(f"{args.out}: {len(lines)} rollouts ({', '.join(f'{v} {k}' for k, v in counts.items())}"
+          f"); table {Path(args.out) / 'sweep.parquet'}")
+    return 1 if counts.get("failed") else 0
+
+
 def _evaluate_open_loop(args: argparse.Namespace) -> int:
     from .pipeline import evaluate_open_loop
     from .fileio import check_output_folder
@@ -230,6 +247,34 @@ def build_parser() -> argparse.ArgumentParser:
     ssm.add_argument("--out", required=True, help="output folder")
     ssm.add_argument("--quiet", action="store_true", help="no progress bar")
     ssm.set_defaults(func=_ssm_check)
+
+    sw = sub.add_parser(
+        "sweep", help="every combination of drivers, plans, seeds (and repetitions) on Dask",
+        description="Run each rollout on a Dask cluster (default: a local one, one "
+                    "single-threaded worker process per core), evaluate it, and write "
+                    "OUT/sweep.parquet|csv (one row per rollout x cluster x metric), "
+                    "OUT/rollouts.csv (status, error, wall time per rollout) and the rollout "
+                    "folders OUT/rollouts/LABEL/PLAN/seedS-repR. Finished rollouts are kept: "
+                    "rerun the same command to resume a killed sweep.")
+    sw.add_argument("--driver", action="append", required=True,
+                    help="[LABEL=]DRIVER[:CHECKPOINT], repeatable: sumo, constant-velocity, "
+                    "inttrajsim:PATH, earlier:PATH; LABEL tells checkpoints of one model apart")
+    sw.add_argument("--plan", action="append", help="signal plan name or file, repeatable "
+                    "(default paper)")
+    sw.add_argument("--seeds", type=int, nargs="+", required=True,
+                    help="demand seeds (each evaluation demand is seed + 1000)")
+    sw.add_argument("--repetitions", type=int, default=1, help="rollouts per demand of each "
+                    "sampled learned driver (with --sample; default 1)")
+    sw.add_argument("--sample", action="store_true", help="learned drivers sample their steps")
+    sw.add_argument("--scale", default="paper", help=f"one of {', '.join(SCALES)}")
+    sw.add_argument("--duration", type=float, help="seconds of demand instead of the scale's")
+    sw.add_argument("--workers", type=int, help="local worker processes (default: one per "
+                    "core; 0: one rollout after another in this process)")
+    sw.add_argument("--scheduler", help="address of a running Dask scheduler (e.g. "
+                    "tcp://host:8786) instead of a local cluster")
+    sw.add_argument("--out", required=True, help="output folder")
+    sw.add_argument("--quiet", action="store_true", help="no progress bar")
+    sw.set_defaults(func=_sweep)
 
     rep = sub.add_parser(
         "reproduce", help="run the notebooks with papermill: every table and figure",

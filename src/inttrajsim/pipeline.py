@@ -116,9 +116,12 @@ CRASH_PLACEMENTS_NAME = "crash_placements.csv"
 def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
                 scale: str = "paper", seed: int = DEFAULT_SEED, duration: float | None = None,
                 plan: str = "paper", sample: bool = False, force: bool = False,
-                progress: bool = True, rules: tuple[str, ...] = ()) -> Path:
+                progress: bool = True, rules: tuple[str, ...] = (),
+                driver_seed: int | None = None) -> Path:
     """Simulation-in-the-loop on the scale's evaluation demand (seed + 1000), into ``out``;
-    ``rules``: named rules of a learned driver (:data:`.model_driver.RULES`).
+    ``rules``: named rules of a learned driver (:data:`.model_driver.RULES`); ``driver_seed``:
+    the seed of a sampling driver's draws (default ``seed``; a sweep's repetitions of one
+    demand differ in it).
 
     Everything is checked here first (arguments, plan, checkpoint, the output folder, which
     stays locked for the run); the rollout itself runs in a child process that this one
@@ -135,7 +138,8 @@ def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
     sizes = get_scale(scale)
     check_run_arguments(seed, duration)
     imap = IntersectionMap()
-    the_driver = make_driver(driver, checkpoint, sample=sample, seed=seed, imap=imap,
+    driver_seed = seed if driver_seed is None else driver_seed
+    the_driver = make_driver(driver, checkpoint, sample=sample, seed=driver_seed, imap=imap,
                              rules=rules)
     scenario = Scenario(load_plan(plan, n_links=imap.n_links), eval_seed(seed),
                         duration if duration is not None else sizes.eval_duration)
@@ -148,7 +152,7 @@ def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
         (folder / SIDECAR_NAME).unlink(missing_ok=True)  # the old run no longer vouched for
         (folder / CRASH_PLACEMENTS_NAME).unlink(missing_ok=True)
         job = {"out": str(folder), "driver": driver, "checkpoint": checkpoint, "sample": sample,
-               "seed": seed, "plan": str(plan), "scenario_seed": scenario.seed,
+               "seed": driver_seed, "plan": str(plan), "scenario_seed": scenario.seed,
                "duration": scenario.duration, "scale": sizes.name, "progress": progress,
                "rules": list(rules)}
         result = _watch_rollout(folder, job)

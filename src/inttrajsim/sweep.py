@@ -1,0 +1,269 @@
+"""Sweeps: every combination of drivers, signal plans, evaluation seeds and repetitions, run on
+Dask distributed and gathered into one tidy table (`inttrajsim sweep`, notebook 05_sweep).
+
+A sweep is a list of :class:`RolloutSpec`. Each one is one task: the rollout
+(:func:`.pipeline.run_rollout`, itself in a watched child process, so a SUMO crash is a
+reported error, not a dead worker), then its evaluation by the one metrics module
+(:func:`.evaluation.evaluate`), written beside the recording, and its rows of the tidy table
+written last, as the mark that the rollout is finished. A rerun of the sweep keeps every
+finished rollout and runs only what is missing; a rollout that fails is reported with its error
+and the others go on.
+
+Parallelism is Dask's: by default a :class:`distributed.LocalCluster` of one single-threaded
+worker process per core (libsumo holds one simulation per process), or any running Dask cluster
+given by its scheduler address (docs/sweeps.md: Slurm through dask-jobqueue). ``workers=0``
+runs the same tasks one after another in this process (the baseline of benchmarks/sweep.py).
+
+The tidy table has one row per rollout x cluster x metric: ``label`` (the driver as named in
+the sweep), ``driver``, ``checkpoint_sha256``, ``plan``, ``seed`` (the demand's seed; the
+evaluation demand is seed + 1000), ``repetition``, ``source`` (``table``: the paper's cluster
+table; ``outcomes``: how the vehicles left; ``macro``: movement and queue statistics),
+``cluster``, ``metric``, ``value``, and the rollout's ``wall_s``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import pandas as pd
+
+from .errors import InputError
+
+#: The rollout folders of a sweep, under its output folder.
+ROLLOUTS_DIR = "rollouts"
+#: In each rollout folder, written last: its rows of the tidy table.
+ROWS_NAME = "sweep_rows.parquet"
+#: ... beside the rollout's spec, so that a rerun with other settings runs it again.
+SPEC_NAME = "sweep_spec.json"
+#: The sweep's outputs: the tidy table and one line per rollout (status, error, wall time).
+TABLE_NAME = "sweep"
+ROLLOUTS_NAME = "rollouts.csv"
+#: Driver seed of repetition r > 0 of a sampled driver: the demand stays the seed's.
+REPETITION_SEED_STRIDE = 2**32
+#: Columns that tell the rollouts apart, in the tidy table's sort order.
+KEY_COLUMNS = ("label", "plan", "seed", "repetition")
+TIDY_COLUMNS = (*KEY_COLUMNS, "driver", "checkpoint_sha256", "source", "cluster", "metric",
+                "value", "wall_s")
+
+
+@dataclass(frozen=True)
+class RolloutSpec:
+    """One rollout of a sweep."""
+
+    label: str
+    driver: str
+    checkpoint: str | None
+    plan: str
+    seed: int
+    repetition: int = 0
+    sample: bool = False
+
+    @property
+    def name(self) -> str:
+        """The rollout's folder name under ``rollouts/``."""
+        return f"{self.label}/{self.plan}/seed{self.seed}-rep{self.repetition}"
+
+    @property
+    def driver_seed(self) -> int:
+        return self.seed + REPETITION_SEED_STRIDE * self.repetition
+
+
+def parse_driver(text: str) -> tuple[str, str, str | None]:
+    """``[LABEL=]DRIVER[:CHECKPOINT]`` -> (label, driver, checkpoint)."""
+    label, _, rest = text.rpartition("=") if "=" in text else ("", "", text)
+    driver, _, checkpoint = rest.partition(":")
+    if not driver:
+        raise InputError(f"--driver {text!r}: write [LABEL=]DRIVER[:CHECKPOINT], e.g. sumo or "
+                         f"inttrajsim:results/paper/checkpoints/inttrajsim/best.pt")
+    return label or driver, driver, checkpoint or None
+
+
+def plan_sweep(drivers: list[str], plans: list[str], seeds: list[int], repetitions: int = 1,
+               sample: bool = False) -> list[RolloutSpec]:
+    """Every combination, each checked before anything runs: drivers (their checkpoints
+    loaded), plans, seeds, repetitions; :class:`InputError` naming the first problem."""
+    from .drivers import MODEL_DRIVERS, make_driver
+    from .intersection_map import IntersectionMap
+    from .pipeline import check_seed
+    from .scenario import load_plan
+
+    if not drivers or not plans or not seeds:
+        raise InputError("a sweep needs at least one --driver, one --plan and one --seeds value")
+    if repetitions < 1:
+        raise InputError(f"--repetitions {repetitions} is not positive: pass at least 1")
+    if len(set(seeds)) != len(seeds):
+        raise InputError(f"--seeds {' '.join(map(str, seeds))} repeats a seed: list each once")
+    for seed in seeds:
+        check_seed(seed, "--seeds value")
+    imap = IntersectionMap()
+    for plan in plans:
+        load_plan(plan, n_links=imap.n_links)
+    parsed = [parse_driver(d) for d in drivers]
+    labels = [label for label, _, _ in parsed]
+    if len(set(labels)) != len(labels):
+        raise InputError(f"driver labels {', '.join(labels)} repeat: name each checkpoint "
+                         f"apart with LABEL=, e.g. route=inttrajsim:PATH")
+    for label, driver, checkpoint in parsed:
+        if "/" in label or label in (".", ".."):
+            raise InputError(f"driver label {label!r} is no folder name: use letters, digits, "
+                             f"'-' and '_'")
+        make_driver(driver, checkpoint, sample=sample, imap=imap)
+    return [RolloutSpec(label, driver, checkpoint, plan, seed, r, sample)
+            for label, driver, checkpoint in parsed for plan in plans for seed in seeds
+            for r in range(repetitions if sample and driver in MODEL_DRIVERS else 1)]
+
+
+def tidy_rows(evaluation, meta: dict, spec: RolloutSpec) -> pd.DataFrame:
+    """The rollout's rows of the tidy table (without ``wall_s``)."""
+    table = evaluation.table.melt(id_vars="Trajectory Cluster", var_name="metric")
+    table = table.rename(columns={"Trajectory Cluster": "cluster"}).assign(source="table")
+    outcomes = evaluation.outcomes.melt(var_name="metric").assign(source="outcomes",
+                                                                  cluster="all")
+    macro = evaluation.macro.assign(cluster=evaluation.macro["scope"] + " "
+                                    + evaluation.macro["key"].astype(str))
+    macro = macro.rename(columns={"statistic": "metric"})[["cluster", "metric", "value"]]
+    rows = pd.concat([table, outcomes, macro.assign(source="macro")], ignore_index=True)
+    rows["value"] = rows["value"].astype(float)
+    return rows.assign(label=spec.label, plan=spec.plan, seed=spec.seed,
+                       repetition=spec.repetition, driver=spec.driver,
+                       checkpoint_sha256=meta.get("checkpoint_sha256") or "")
+
+
+def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> dict:
+    """One sweep task: rollout, evaluation, rows (kept if already finished). Returns the
+    rollout's line of ``rollouts.csv``; raises what the rollout raised."""
+    import torch
+
+    from .evaluation import evaluate, write_evaluation
+    from .fileio import atomic_write
+    from .intersection_map import IntersectionMap
+    from .pipeline import run_rollout
+    from .recording import read_recording
+
+    torch.set_num_threads(1)  # one core per worker; the rollout's child takes its own
+    folder = Path(out) / ROLLOUTS_DIR / spec.name
+    rows_path = folder / ROWS_NAME
+    key = json.dumps({**asdict(spec), "scale": scale, "duration": duration}, sort_keys=True)
+    spec_path = folder / SPEC_NAME
+    if rows_path.exists() and spec_path.exists() and spec_path.read_text() == key:
+        wall = float(pd.read_parquet(rows_path, columns=["wall_s"])["wall_s"].iloc[0])
+        return {**_line(spec), "status": "kept", "wall_s": wall, "error": ""}
+    rows_path.unlink(missing_ok=True)  # no longer vouched for: the rollout runs again
+    start = time.perf_counter()
+    run_rollout(folder, spec.driver, spec.checkpoint, scale=scale, seed=spec.seed,
+                duration=duration, plan=spec.plan, sample=spec.sample, progress=False,
+                driver_seed=spec.driver_seed)
+    frame, meta = read_recording(folder)
+    imap = IntersectionMap()
+    result = evaluate(frame, meta, imap)
+    write_evaluation(result, meta, folder, folder / "evaluation")
+    wall = time.perf_counter() - start
+    rows = tidy_rows(result, meta, spec).assign(wall_s=wall)
+    atomic_write(spec_path, lambda p: p.write_text(key))
+    atomic_write(rows_path, lambda p: rows.to_parquet(p, index=False))
+    return {**_line(spec), "status": "finished", "wall_s": wall, "error": ""}
+
+
+def _line(spec: RolloutSpec) -> dict:
+    return {"rollout": spec.name, **{k: getattr(spec, k) for k in KEY_COLUMNS},
+            "driver": spec.driver}
+
+
+def default_workers() -> int:
+    """One worker per core this process may use."""
+    return len(os.sched_getaffinity(0))
+
+
+def run_sweep(specs: list[RolloutSpec], out: str | Path, scale: str = "paper",
+              duration: float | None = None, workers: int | None = None,
+              scheduler: str | None = None, progress: bool = True
+              ) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Run ``specs`` (from :func:`plan_sweep`) into ``out``; the tidy table and the rollouts'
+    lines, both also written to ``out`` (``sweep.parquet``, ``sweep.csv``, ``rollouts.csv``).
+
+    ``scheduler``: address of a running Dask scheduler; else a local cluster of ``workers``
+    single-threaded processes (default: one per core); ``workers=0``: one after another here.
+    """
+    from tqdm import tqdm
+
+    from .fileio import atomic_write, check_output_folder, locked_folder
+
+    if duration is not None and not (math.isfinite(duration) and duration > 0):
+        raise InputError(f"--duration {duration} is not a positive, finite number")
+    if workers is not None and workers < 0:
+        raise InputError(f"--workers {workers} is negative: pass 0 (one by one here) or more")
+    root = check_output_folder(out)
+    lines: list[dict] = []
+    bar = tqdm(total=len(specs), desc="sweep", unit="rollout", disable=not progress)
+
+    def record(line: dict) -> None:
+        lines.append(line)
+        bar.update(1)
+        failed = sum(x["status"] == "failed" for x in lines)
+        bar.set_postfix(finished=len(lines) - failed, failed=failed,
+                        running=min(len(specs) - len(lines), slots), refresh=True)
+        if line["status"] == "failed":
+            tqdm.write(f"{line['rollout']}: failed: {line['error']}")
+
+    with locked_folder(root):
+        if scheduler is None and workers == 0:
+            slots = 1
+            for spec in specs:
+                try:
+                    record(run_one(spec, str(root), scale, duration))
+                except Exception as exc:  # reported; the other rollouts go on
+                    record({**_line(spec), "status": "failed", "wall_s": float("nan"),
+                            "error": _error_text(exc)})
+        else:
+            from distributed import Client, LocalCluster, as_completed
+
+            if scheduler is not None:
+                cluster, client = None, Client(scheduler)
+            else:
+                n = workers or default_workers()
+                cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                       dashboard_address=None, silence_logs=40)
+                client = Client(cluster)
+            try:
+                slots = max(1, sum(client.nthreads().values()))
+                futures = {client.submit(run_one, spec, str(root), scale, duration,
+                                         key=f"rollout-{spec.name}", pure=False): spec
+                           for spec in specs}
+                for future in as_completed(futures):
+                    spec = futures[future]
+                    if future.status == "finished":
+                        record(future.result())
+                    else:
+                        record({**_line(spec), "status": "failed", "wall_s": float("nan"),
+                                "error": _error_text(future.exception())})
+            finally:
+                client.close()
+                if cluster is not None:
+                    cluster.close()
+        bar.close()
+        table = gather_table(root, specs)
+        summary = pd.DataFrame.from_records(lines).sort_values(list(KEY_COLUMNS),
+                                                               ignore_index=True)
+        atomic_write(root / f"{TABLE_NAME}.parquet", lambda p: table.to_parquet(p, index=False))
+        atomic_write(root / f"{TABLE_NAME}.csv", lambda p: table.to_csv(p, index=False))
+        atomic_write(root / ROLLOUTS_NAME, lambda p: summary.to_csv(p, index=False))
+    return table, summary
+
+
+def _error_text(exc: BaseException | None) -> str:
+    return f"{type(exc).__name__}: {exc}" if exc is not None else "unknown error"
+
+
+def gather_table(root: Path, specs: list[RolloutSpec]) -> pd.DataFrame:
+    """The tidy table of every finished rollout of ``specs``, in a fixed order."""
+    parts = [pd.read_parquet(path) for spec in specs
+             if (path := root / ROLLOUTS_DIR / spec.name / ROWS_NAME).exists()]
+    if not parts:
+        return pd.DataFrame(columns=list(TIDY_COLUMNS))
+    table = pd.concat(parts, ignore_index=True)[list(TIDY_COLUMNS)]
+    return table.sort_values([*KEY_COLUMNS, "source", "cluster", "metric"], ignore_index=True)
