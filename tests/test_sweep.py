@@ -1,0 +1,120 @@
+"""Sweeps on Dask (real SUMO, 30 s demands) and the seed intervals of their tables."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from inttrajsim.cli import main
+from inttrajsim.errors import InputError
+from inttrajsim.intervals import paired_difference, seed_intervals, t_interval, verdict
+from inttrajsim.scenario import plans_dir
+from inttrajsim.sweep import ROLLOUTS_DIR, ROWS_NAME, plan_sweep, run_sweep
+
+DURATION = 30.0
+
+
+def _values(table: pd.DataFrame) -> pd.DataFrame:
+    return table.drop(columns="wall_s")
+
+
+@pytest.fixture(scope="module")
+def one_by_one(tmp_path_factory):
+    specs = plan_sweep(["sumo", "constant-velocity"], ["paper"], [3, 4])
+    out = tmp_path_factory.mktemp("serial")
+    table, lines = run_sweep(specs, out, scale="ci", duration=DURATION, workers=0,
+                             progress=False)
+    return specs, out, table, lines
+
+
+def test_a_dask_sweep_gives_the_table_of_the_rollouts_run_one_by_one(one_by_one, tmp_path):
+    specs, _, serial, lines = one_by_one
+    assert (lines["status"] == "finished").all() and len(lines) == 4
+    table, dask_lines = run_sweep(specs, tmp_path, scale="ci", duration=DURATION, workers=2,
+                                  progress=False)
+    assert (dask_lines["status"] == "finished").all()
+    pd.testing.assert_frame_equal(_values(table), _values(serial))
+    assert set(table["source"]) == {"table", "outcomes", "macro"}
+    assert (table.groupby(["label", "seed"])["wall_s"].nunique() == 1).all()
+    written = pd.read_parquet(tmp_path / "sweep.parquet")
+    pd.testing.assert_frame_equal(written, table)
+    # Every vehicle is accounted for in each rollout's outcome rows.
+    outcome = table[(table["source"] == "outcomes") & (table["metric"] == "vehicles")]
+    assert (outcome["value"] > 0).all()
+
+
+def test_a_killed_sweep_resumes_and_runs_only_what_is_missing(one_by_one, tmp_path):
+    specs, out, serial, _ = one_by_one
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    # A kill before a rollout's rows were written: the rollout is unfinished.
+    (copy / ROLLOUTS_DIR / specs[1].name / ROWS_NAME).unlink()
+    table, lines = run_sweep(specs, copy, scale="ci", duration=DURATION, workers=0,
+                             progress=False)
+    status = dict(zip(lines["rollout"], lines["status"]))
+    assert status.pop(specs[1].name) == "finished"
+    assert set(status.values()) == {"kept"}
+    pd.testing.assert_frame_equal(_values(table), _values(serial))
+
+
+def test_a_failing_rollout_is_reported_and_the_others_finish(tmp_path):
+    plan = tmp_path / "mine.add.xml"
+    shutil.copy(plans_dir() / "paper.add.xml", plan)
+    specs = plan_sweep(["sumo"], ["paper", str(plan)], [5])
+    plan.write_text("<additional><tlLogic")  # broken after the check: the rollout fails
+    table, lines = run_sweep(specs, tmp_path / "out", scale="ci", duration=DURATION,
+                             workers=2, progress=False)
+    by_plan = lines.set_index("plan")
+    assert by_plan.loc["paper", "status"] == "finished"
+    assert by_plan.loc[str(plan), "status"] == "failed"
+    assert "InputError" in by_plan.loc[str(plan), "error"]
+    assert set(table["plan"]) == {"paper"}
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--driver", "sumo", "--plan", "no_such_plan", "--seeds", "1"], "no_such_plan"),
+    (["--driver", "bus", "--seeds", "1"], "unknown driver"),
+    (["--driver", "inttrajsim", "--seeds", "1"], "needs --checkpoint"),
+    (["--driver", "inttrajsim:missing.pt", "--seeds", "1"], "missing.pt"),
+    (["--driver", "sumo", "--seeds", "1", "1"], "repeats a seed"),
+    (["--driver", "sumo", "--seeds", "-4"], "out of range"),
+    (["--driver", "sumo", "--driver", "sumo", "--seeds", "1"], "labels"),
+    (["--driver", "sumo", "--seeds", "1", "--repetitions", "0"], "not positive"),
+])
+def test_bad_sweeps_are_refused_before_anything_runs(argv, message, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["sweep", *argv, "--scale", "ci", "--out", str(out)]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_t_interval_known_answer():
+    """Values 1..5: mean 3, s = sqrt(2.5), t(0.975, 4) = 2.7764."""
+    mean, low, high = t_interval(np.arange(1.0, 6.0))
+    half = 2.7764451 * np.sqrt(2.5) / np.sqrt(5)
+    assert mean == 3.0 and low == pytest.approx(3 - half) and high == pytest.approx(3 + half)
+    assert np.isnan(t_interval(np.array([2.0]))[1])
+
+
+def test_paired_differences_and_verdicts():
+    """Two drivers on the same 4 demands: b is a plus 1 plus small noise, so b > a holds
+    although their intervals side by side overlap."""
+    seeds = [1, 2, 3, 4]
+    a = np.array([10.0, 20.0, 30.0, 40.0])
+    b = a + np.array([1.0, 1.1, 0.9, 1.0])
+    rows = [{"label": label, "plan": "paper", "seed": s, "repetition": 0, "source": "table",
+             "cluster": "Total", "metric": "Reversing", "value": v}
+            for label, values in (("a", a), ("b", b)) for s, v in zip(seeds, values)]
+    table = pd.DataFrame(rows)
+    cells = seed_intervals(table).set_index("label")
+    assert cells.loc["a", "high"] > cells.loc["b", "low"]  # overlapping
+    diff = paired_difference(table, "b", "a", "paper", "table", "Total", "Reversing")
+    assert diff["seeds"] == 4 and diff["difference"] == pytest.approx(1.0)
+    assert verdict(diff["low"], diff["high"], 4, "higher") == "holds"
+    assert verdict(diff["low"], diff["high"], 4, "lower") == "does not hold"
+    assert verdict(-1.0, 2.0, 4, "lower") == "cannot tell at 4 seeds"
+    assert verdict(-0.5, 0.5, 4, "within:2") == "holds"
+    assert verdict(3.0, 4.0, 4, "within:2") == "does not hold"
