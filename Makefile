@@ -20,9 +20,10 @@ test: $(STAMP)
 
 # Every table and figure: the notebooks run with papermill (see README). Default: the paper-scale
 # evaluation from the committed checkpoints; FROM_SCRATCH=1 also generates the training data and
-# trains both models; SCALE=ci runs everything from scratch at the small scale.
+# trains both models; SWEEP=1 reruns the sweeps behind notebooks 05 and 06 (about an hour);
+# SCALE=ci runs everything from scratch at the small scale.
 reproduce: $(STAMP)
-	$(VENV)/bin/inttrajsim reproduce --scale $(SCALE) --seed $(SEED) $(if $(FROM_SCRATCH),--from-scratch)
+	$(VENV)/bin/inttrajsim reproduce --scale $(SCALE) --seed $(SEED) $(if $(FROM_SCRATCH),--from-scratch) $(if $(SWEEP),--sweep)
 
 benchmark: $(STAMP)
 	$(VENV)/bin/python benchmarks/generate.py --train

@@ -113,10 +113,10 @@ def _sweep(args: argparse.Namespace) -> int:
     check_output_folder(args.out)
     _, lines = run_sweep(specs, args.out, scale=args.scale, duration=args.duration,
                          workers=args.workers, scheduler=args.scheduler,
-                         progress=not args.quiet)
+                         progress=not args.quiet, name=args.name)
     counts = lines["status"].value_counts().to_dict()
     print(f"{args.out}: {len(lines)} rollouts ({', '.join(f'{v} {k}' for k, v in counts.items())}"
-          f"); table {Path(args.out) / 'sweep.parquet'}")
+          f"); table {Path(args.out) / (args.name + '.parquet')}")
     return 1 if counts.get("failed") else 0
 
 
@@ -138,7 +138,7 @@ def _evaluate_open_loop(args: argparse.Namespace) -> int:
 def _reproduce(args: argparse.Namespace) -> int:
     from .notebook import reproduce
 
-    reproduce(args.scale, args.seed, from_scratch=args.from_scratch)
+    reproduce(args.scale, args.seed, from_scratch=args.from_scratch, sweep=args.sweep)
     return 0
 
 
@@ -252,8 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
         "sweep", help="every combination of drivers, plans, seeds (and repetitions) on Dask",
         description="Run each rollout on a Dask cluster (default: a local one, one "
                     "single-threaded worker process per core), evaluate it, and write "
-                    "OUT/sweep.parquet|csv (one row per rollout x cluster x metric), "
-                    "OUT/rollouts.csv (status, error, wall time per rollout) and the rollout "
+                    "OUT/NAME.parquet|csv (one row per rollout x cluster x metric), "
+                    "OUT/NAME_rollouts.csv (status, error, wall time per rollout) and the rollout "
                     "folders OUT/rollouts/LABEL/PLAN/seedS-repR. Finished rollouts are kept: "
                     "rerun the same command to resume a killed sweep.")
     sw.add_argument("--driver", action="append", required=True,
@@ -273,6 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--scheduler", help="address of a running Dask scheduler (e.g. "
                     "tcp://host:8786) instead of a local cluster")
     sw.add_argument("--out", required=True, help="output folder")
+    sw.add_argument("--name", default="sweep", help="name of the table files (default sweep); "
+                    "sweeps of other names into the same --out share its finished rollouts")
     sw.add_argument("--quiet", action="store_true", help="no progress bar")
     sw.set_defaults(func=_sweep)
 
@@ -286,6 +288,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--seed", type=int, default=DEFAULT_SEED)
     rep.add_argument("--from-scratch", action="store_true", help="also generate the training "
                      "recording and train both models (paper: about 2 hours on 2 cores)")
+    rep.add_argument("--sweep", action="store_true", help="also run the sweeps behind notebooks "
+                     "05_sweep and 06_what_if (paper: about an hour on 2 cores; without it "
+                     "they read the committed sweep tables)")
     rep.set_defaults(func=_reproduce)
     return parser
 

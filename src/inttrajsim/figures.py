@@ -293,3 +293,66 @@ def plot_failures(imap: IntersectionMap, frames: dict[str, pd.DataFrame],
         ax.set_xlabel("")
         ax.set_ylabel("")
     return fig
+
+
+def _colour(label: str) -> str:
+    """A driver label's colour: its model's, darker for another recipe of it."""
+    base = label.split("-")[0] if label not in DRIVER_COLOURS else label
+    colour = DRIVER_COLOURS.get(base, "#17becf")
+    if label != base:
+        rgb = np.array(matplotlib.colors.to_rgb(colour)) * 0.55
+        return matplotlib.colors.to_hex(rgb)
+    return colour
+
+
+def plot_interval_comparison(cells: pd.DataFrame, metrics: list[str], title: str = ""
+                             ) -> plt.Figure:
+    """Bars of the mean over seeds with 95 % interval whiskers, one group per metric, one bar
+    per driver label: ``cells`` from :func:`.intervals.seed_intervals` (label, metric, mean,
+    low, high, seeds)."""
+    labels = list(dict.fromkeys(cells["label"]))
+    fig, axes = plt.subplots(1, len(metrics), figsize=(2.3 * len(metrics) + 1, 3.6))
+    axes = np.atleast_1d(axes)
+    for ax, metric in zip(axes, metrics):
+        part = cells[cells["metric"] == metric].set_index("label")
+        for i, label in enumerate(labels):
+            if label not in part.index:
+                continue
+            row = part.loc[label]
+            err = [[row["mean"] - row["low"]], [row["high"] - row["mean"]]]
+            ax.bar(i, row["mean"], color=_colour(label),
+                   yerr=err if np.isfinite(row["low"]) else None, capsize=3, label=label)
+        ax.set_title(metric, fontsize=8)
+        ax.set_xticks([])
+    seeds = int(cells["seeds"].max()) if len(cells) else 0
+    axes[0].legend(fontsize=7, loc="upper left")
+    fig.suptitle(title or f"Mean over {seeds} evaluation seeds, 95 % t intervals", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def plot_plan_measures(cells: pd.DataFrame, measures: list[str]) -> plt.Figure:
+    """Per measure, per plan: each driver's mean over seeds with its 95 % interval, SUMO's
+    beside the learned ones (``cells`` from :func:`.what_if.measure_intervals`)."""
+    labels = list(dict.fromkeys(cells["label"]))
+    plans = list(dict.fromkeys(cells["plan"]))
+    fig, axes = plt.subplots(1, len(measures), figsize=(3.2 * len(measures), 3.4))
+    axes = np.atleast_1d(axes)
+    width = 0.8 / max(len(labels), 1)
+    for ax, measure in zip(axes, measures):
+        part = cells[cells["measure"] == measure].set_index(["label", "plan"])
+        for j, label in enumerate(labels):
+            for i, plan in enumerate(plans):
+                if (label, plan) not in part.index:
+                    continue
+                row = part.loc[(label, plan)]
+                err = ([[row["mean"] - row["low"]], [row["high"] - row["mean"]]]
+                       if np.isfinite(row["low"]) else None)
+                ax.bar(i + (j - (len(labels) - 1) / 2) * width, row["mean"], width,
+                       color=_colour(label), yerr=err, capsize=2,
+                       label=label if i == 0 else None)
+        ax.set_xticks(range(len(plans)), plans, fontsize=7)
+        ax.set_title(measure, fontsize=8)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    return fig

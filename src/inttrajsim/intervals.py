@@ -88,3 +88,61 @@ def format_interval(mean: float, low: float, high: float, digits: int = 1) -> st
     if not np.isfinite(low):
         return f"{mean:.{digits}f}"
     return f"{mean:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+def _seed_values(table: pd.DataFrame, label: str, plan: str, source: str, cluster: str,
+                 metric: str) -> pd.Series:
+    rows = per_seed(table)
+    rows = rows[(rows["label"] == label) & (rows["plan"] == plan) & (rows["source"] == source)
+                & (rows["cluster"] == cluster) & (rows["metric"] == metric)]
+    return rows.set_index("seed")["value"]
+
+
+def interval_table(table: pd.DataFrame, label: str, plan: str = "paper",
+                   digits: int = 1) -> pd.DataFrame:
+    """A paper-style cluster table of ``label`` on ``plan``: each cell the mean over seeds and
+    its t interval. Clusters that some seed lacks (a few vehicles in odd clusters) are left
+    out; the Total row is always there."""
+    rows = per_seed(table)
+    rows = rows[(rows["label"] == label) & (rows["plan"] == plan) & (rows["source"] == "table")]
+    seeds = rows["seed"].nunique()
+    present = rows.groupby("cluster")["seed"].nunique()
+    clusters = [c for c in dict.fromkeys(rows["cluster"]) if present[c] == seeds]
+    clusters = [c for c in clusters if c != "Total"] + ["Total"]
+    cells = {}
+    for (cluster, metric), group in rows.groupby(["cluster", "metric"], sort=False):
+        if cluster in clusters:
+            cells[(cluster, metric)] = format_interval(*t_interval(group["value"].to_numpy()),
+                                                       digits)
+    metrics = list(dict.fromkeys(rows["metric"]))
+    return pd.DataFrame([{"Trajectory Cluster": c, **{m: cells.get((c, m), "") for m in metrics}}
+                         for c in clusters])
+
+
+def claims_with_intervals(table: pd.DataFrame, plan: str = "paper", new: str = "inttrajsim",
+                          earlier: str = "earlier", truth: str = "sumo") -> pd.DataFrame:
+    """The paper's claims (:data:`.tables.CLAIMED_IMPROVEMENTS`, ``CLAIMED_COMPARABLE``) as
+    paired differences over seeds of the Total row's shares (%; TTC: event counts)."""
+    from .tables import CLAIMED_COMPARABLE, CLAIMED_IMPROVEMENTS, COMPARABLE_POINTS
+
+    def metric_of(column: str) -> str:
+        return column if column == "TTC Events" else f"{column} %"
+
+    cases = [(f"{new} has fewer {c} than {earlier}", c, earlier, "lower")
+             for c in CLAIMED_IMPROVEMENTS]
+    cases += [(f"{new} is comparable to {truth} on {c} (within {COMPARABLE_POINTS:g} points)",
+               c, truth, f"within:{COMPARABLE_POINTS}") for c in CLAIMED_COMPARABLE]
+    records = []
+    for claim, column, other, better in cases:
+        metric = metric_of(column)
+        a = _seed_values(table, new, plan, "table", "Total", metric)
+        b = _seed_values(table, other, plan, "table", "Total", metric)
+        diff = paired_difference(table, new, other, plan, "table", "Total", metric)
+        records.append({"claim": claim, "metric": metric,
+                        new: format_interval(*t_interval(a.to_numpy())),
+                        "other": f"{other}: {format_interval(*t_interval(b.to_numpy()))}",
+                        "difference": format_interval(diff["difference"], diff["low"],
+                                                      diff["high"]),
+                        "seeds": diff["seeds"],
+                        "verdict": verdict(diff["low"], diff["high"], diff["seeds"], better)})
+    return pd.DataFrame.from_records(records)

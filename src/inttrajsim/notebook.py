@@ -14,11 +14,66 @@ from .errors import InputError
 from .scales import Scale, get_scale
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-NOTEBOOKS = ("01_data", "02_train", "03_closed_loop", "04_paper")
+NOTEBOOKS = ("01_data", "02_train", "03_closed_loop", "04_paper", "05_sweep", "06_what_if")
 MODELS = ("inttrajsim", "earlier")
 DRIVERS = ("sumo", "constant-velocity", *MODELS)
+#: The sweeps of notebooks 05_sweep (``paper``: Tables I-III over seeds) and 06_what_if
+#: (``what_if``: the plans), per scale: `inttrajsim sweep` driver specs (checkpoints relative
+#: to the repository), plans and seeds. Both sweep into results/SCALE/sweep and share its
+#: finished rollouts. The evaluation seeds are not the validation seed (7) that chose the
+#: recipe. "recovery": the recipe of issue 11 (route frame, history perturbation, stop-and-go
+#: data; README "Realism").
+SWEEPS: dict[str, dict[str, dict]] = {
+    "paper": {
+        "paper": {"drivers": ["sumo",
+                              "inttrajsim:results/paper/checkpoints/inttrajsim/best.pt",
+                              "earlier:results/paper/checkpoints/earlier/best.pt",
+                              "inttrajsim-recovery=inttrajsim:results/paper/"
+                              "checkpoints_recovery/inttrajsim/best.pt",
+                              "earlier-recovery=earlier:results/paper/checkpoints_recovery/"
+                              "earlier/best.pt"],
+                  "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
+        "what_if": {"drivers": ["sumo",
+                                "inttrajsim-recovery=inttrajsim:results/paper/"
+                                "checkpoints_recovery/inttrajsim/best.pt",
+                                "earlier-recovery=earlier:results/paper/checkpoints_recovery/"
+                                "earlier/best.pt"],
+                    "plans": ["paper", "long_cycle", "permissive_lefts"],
+                    "seeds": [42, 43, 44, 45, 46]},
+    },
+    "ci": {
+        "paper": {"drivers": ["sumo", "inttrajsim:results/ci/checkpoints/inttrajsim/best.pt",
+                              "earlier:results/ci/checkpoints/earlier/best.pt"],
+                  "plans": ["paper"], "seeds": [42, 43]},
+        "what_if": {"drivers": ["sumo", "inttrajsim:results/ci/checkpoints/inttrajsim/best.pt"],
+                    "plans": ["paper", "long_cycle"], "seeds": [42, 43]},
+    },
+}
 #: The recordings notebook 01_data can make.
 RECORDING_PARTS = ("train", "eval")
+
+
+def study(scale: str, name: str, results_dir: str | Path = "results", run: bool = False,
+          workers: int | None = None, progress: bool = True):
+    """The tidy table and the rollout lines of sweep ``name`` of :data:`SWEEPS` at ``scale``:
+    run (resuming what is there) with ``run``, else read from ``results_dir/SCALE/sweep``."""
+    import pandas as pd
+
+    from .sweep import plan_sweep, run_sweep
+
+    if scale not in SWEEPS or name not in SWEEPS[scale]:
+        raise InputError(f"no sweep {name!r} at scale {scale!r}: the sweeps are "
+                         f"{', '.join(f'{s}/{n}' for s in SWEEPS for n in SWEEPS[s])}")
+    out = Path(results_dir) / scale / "sweep"
+    config = SWEEPS[scale][name]
+    if run:
+        specs = plan_sweep(config["drivers"], config["plans"], config["seeds"])
+        return run_sweep(specs, out, scale=scale, workers=workers, progress=progress, name=name)
+    table = out / f"{name}.parquet"
+    if not table.is_file():
+        raise InputError(f"no sweep table {table}: run the sweep (`make reproduce SWEEP=1`, or "
+                         f"notebook {name} with run_sweep=True)")
+    return pd.read_parquet(table), pd.read_csv(out / f"{name}_rollouts.csv")
 
 
 def check_parameters(scale: str, seed: int = 0, model: str | None = None,
@@ -94,12 +149,13 @@ def checkpoint_path(root: Path, scale: str, model: str) -> Path:
 
 
 def reproduce(scale: str = "paper", seed: int = 42, from_scratch: bool = False,
-              root: str | Path = REPO_ROOT) -> None:
+              root: str | Path = REPO_ROOT, sweep: bool = False) -> None:
     """Run the notebooks in order: data, (training,) one closed loop per driver, the paper.
 
     At paper scale the default evaluates the committed checkpoints; ``from_scratch`` also
     generates the training recording and trains both models. The ``ci`` scale always runs from
-    scratch. Figures go to ``figures/`` at paper scale, else to ``results/<scale>/figures/``.
+    scratch. Notebooks 05_sweep and 06_what_if read the committed sweep tables at paper scale;
+    ``sweep`` (and the ci scale) runs the sweeps first (:data:`SWEEPS`). Figures go to ``figures/`` at paper scale, else to ``results/<scale>/figures/``.
     """
     check_parameters(scale, seed)
     root = Path(root)
@@ -124,5 +180,7 @@ def reproduce(scale: str = "paper", seed: int = 42, from_scratch: bool = False,
                       if driver in MODELS else "")
         run_notebook("03_closed_loop", {**common, "driver": driver, "checkpoint": checkpoint},
                      root, scale, label=f"03_closed_loop_{driver}")
-    run_notebook("04_paper", {k: common[k] for k in ("scale", "results_dir", "figures_dir")},
-                 root, scale)
+    shown = {k: common[k] for k in ("scale", "results_dir", "figures_dir")}
+    run_notebook("04_paper", shown, root, scale)
+    for name in ("05_sweep", "06_what_if"):
+        run_notebook(name, {**shown, "run_sweep": sweep or scratch}, root, scale)

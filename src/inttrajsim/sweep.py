@@ -40,9 +40,10 @@ ROLLOUTS_DIR = "rollouts"
 ROWS_NAME = "sweep_rows.parquet"
 #: ... beside the rollout's spec, so that a rerun with other settings runs it again.
 SPEC_NAME = "sweep_spec.json"
-#: The sweep's outputs: the tidy table and one line per rollout (status, error, wall time).
-TABLE_NAME = "sweep"
-ROLLOUTS_NAME = "rollouts.csv"
+#: The sweep's outputs by default: OUT/NAME.parquet|csv (the tidy table) and
+#: OUT/NAME_rollouts.csv (one line per rollout: status, error, wall time). Sweeps of other
+#: names may share OUT and so its finished rollouts.
+DEFAULT_NAME = "sweep"
 #: Driver seed of repetition r > 0 of a sampled driver: the demand stays the seed's.
 REPETITION_SEED_STRIDE = 2**32
 #: Columns that tell the rollouts apart, in the tidy table's sort order.
@@ -181,10 +182,11 @@ def default_workers() -> int:
 
 def run_sweep(specs: list[RolloutSpec], out: str | Path, scale: str = "paper",
               duration: float | None = None, workers: int | None = None,
-              scheduler: str | None = None, progress: bool = True
+              scheduler: str | None = None, progress: bool = True, name: str = DEFAULT_NAME
               ) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Run ``specs`` (from :func:`plan_sweep`) into ``out``; the tidy table and the rollouts'
-    lines, both also written to ``out`` (``sweep.parquet``, ``sweep.csv``, ``rollouts.csv``).
+    lines, both also written to ``out`` (``NAME.parquet``, ``NAME.csv``,
+    ``NAME_rollouts.csv``).
 
     ``scheduler``: address of a running Dask scheduler; else a local cluster of ``workers``
     single-threaded processes (default: one per core); ``workers=0``: one after another here.
@@ -195,6 +197,8 @@ def run_sweep(specs: list[RolloutSpec], out: str | Path, scale: str = "paper",
 
     if duration is not None and not (math.isfinite(duration) and duration > 0):
         raise InputError(f"--duration {duration} is not a positive, finite number")
+    if not name or "/" in name or name.startswith("."):
+        raise InputError(f"--name {name!r} is no file name: use letters, digits, '-' and '_'")
     if workers is not None and workers < 0:
         raise InputError(f"--workers {workers} is negative: pass 0 (one by one here) or more")
     root = check_output_folder(out)
@@ -249,9 +253,9 @@ def run_sweep(specs: list[RolloutSpec], out: str | Path, scale: str = "paper",
         table = gather_table(root, specs)
         summary = pd.DataFrame.from_records(lines).sort_values(list(KEY_COLUMNS),
                                                                ignore_index=True)
-        atomic_write(root / f"{TABLE_NAME}.parquet", lambda p: table.to_parquet(p, index=False))
-        atomic_write(root / f"{TABLE_NAME}.csv", lambda p: table.to_csv(p, index=False))
-        atomic_write(root / ROLLOUTS_NAME, lambda p: summary.to_csv(p, index=False))
+        atomic_write(root / f"{name}.parquet", lambda p: table.to_parquet(p, index=False))
+        atomic_write(root / f"{name}.csv", lambda p: table.to_csv(p, index=False))
+        atomic_write(root / f"{name}_rollouts.csv", lambda p: summary.to_csv(p, index=False))
     return table, summary
 
 
