@@ -118,3 +118,38 @@ def test_paired_differences_and_verdicts():
     assert verdict(-1.0, 2.0, 4, "lower") == "cannot tell at 4 seeds"
     assert verdict(-0.5, 0.5, 4, "within:2") == "holds"
     assert verdict(3.0, 4.0, 4, "within:2") == "does not hold"
+
+
+def test_every_sweep_with_sumo_scores_realism(one_by_one):
+    _, out, _, _ = one_by_one
+    realism = pd.read_csv(out / "sweep_realism.csv")
+    assert list(realism["label"]) == ["constant-velocity", "constant-velocity"]
+    assert ((realism["score"] > 0) & (realism["score"] <= realism["ceiling"])).all()
+
+
+def _quantities(speeds, events):
+    rows = pd.DataFrame({"vehicle_id": np.repeat(["a", "b"], len(speeds) // 2),
+                         "speed_mps": speeds, "accel_mps2": 0.0, "nearest_vehicle_m": 20.0,
+                         "off_lane_m": 0.1})
+    flags = pd.DataFrame(events, index=pd.Index(["a", "b"], name="vehicle_id"))
+    return rows, flags
+
+
+def test_realism_score_known_answers():
+    """A driver identical to SUMO scores the ceiling; one bin off in speed and the opposite
+    event lowers exactly those terms; the weights sum to 1."""
+    from inttrajsim.realism import QUANTITIES, SMOOTHING, WEIGHTS, realism_score
+
+    assert sum(WEIGHTS.values()) == pytest.approx(1.0)
+    events = {"collision": [False, False], "off_map": [False, True],
+              "red_light_violation": [False, False]}
+    truth = _quantities(np.full(10, 5.2), events)
+    same = realism_score(truth, [truth])
+    n_bins = len(QUANTITIES["speed_mps"]) - 1
+    assert same["speed_mps"] == pytest.approx((5 + SMOOTHING) / (5 + SMOOTHING * n_bins))
+    assert same["off_map"] == pytest.approx((1 + SMOOTHING) / (1 + 2 * SMOOTHING))
+    other = realism_score(truth, [_quantities(np.full(10, 6.2), {
+        **events, "off_map": [False, False]})])
+    assert other["speed_mps"] == pytest.approx(SMOOTHING / (5 + SMOOTHING * n_bins))
+    assert other["accel_mps2"] == same["accel_mps2"]
+    assert other["off_map"] < same["off_map"] and other["score"] < same["score"]

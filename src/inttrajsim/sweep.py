@@ -38,6 +38,9 @@ from .errors import InputError
 ROLLOUTS_DIR = "rollouts"
 #: In each rollout folder, written last: its rows of the tidy table.
 ROWS_NAME = "sweep_rows.parquet"
+#: The rollout's per-step quantities and per-vehicle events of the realism score.
+QUANTITIES_NAME = "realism_quantities.parquet"
+EVENTS_NAME = "realism_events.parquet"
 #: ... beside the rollout's spec, so that a rerun with other settings runs it again.
 SPEC_NAME = "sweep_spec.json"
 #: The sweep's outputs by default: OUT/NAME.parquet|csv (the tidy table) and
@@ -144,6 +147,7 @@ def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> 
     from .fileio import atomic_write
     from .intersection_map import IntersectionMap
     from .pipeline import run_rollout
+    from .realism import step_quantities
     from .recording import read_recording
 
     torch.set_num_threads(1)  # one core per worker; the rollout's child takes its own
@@ -163,6 +167,9 @@ def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> 
     imap = IntersectionMap()
     result = evaluate(frame, meta, imap)
     write_evaluation(result, meta, folder, folder / "evaluation")
+    per_row, flags = step_quantities(frame, meta, imap)
+    atomic_write(folder / QUANTITIES_NAME, lambda p: per_row.to_parquet(p, index=False))
+    atomic_write(folder / EVENTS_NAME, lambda p: flags.to_parquet(p))
     wall = time.perf_counter() - start
     rows = tidy_rows(result, meta, spec).assign(wall_s=wall)
     atomic_write(spec_path, lambda p: p.write_text(key))
@@ -256,6 +263,9 @@ def run_sweep(specs: list[RolloutSpec], out: str | Path, scale: str = "paper",
         atomic_write(root / f"{name}.parquet", lambda p: table.to_parquet(p, index=False))
         atomic_write(root / f"{name}.csv", lambda p: table.to_csv(p, index=False))
         atomic_write(root / f"{name}_rollouts.csv", lambda p: summary.to_csv(p, index=False))
+        realism = realism_table(root, specs)
+        if len(realism):
+            atomic_write(root / f"{name}_realism.csv", lambda p: realism.to_csv(p, index=False))
     return table, summary
 
 
@@ -271,3 +281,38 @@ def gather_table(root: Path, specs: list[RolloutSpec]) -> pd.DataFrame:
         return pd.DataFrame(columns=list(TIDY_COLUMNS))
     table = pd.concat(parts, ignore_index=True)[list(TIDY_COLUMNS)]
     return table.sort_values([*KEY_COLUMNS, "source", "cluster", "metric"], ignore_index=True)
+
+
+def realism_table(root: Path, specs: list[RolloutSpec], reference: str = "sumo"
+                  ) -> pd.DataFrame:
+    """The realism score (:mod:`.realism`) of every label on every plan and seed against the
+    ``reference`` label's rollout of the same demand, all of a label's repetitions together;
+    ``ceiling``: the reference scored against itself with as many rollouts (the best score
+    that many rollouts can reach), ``relative``: score / ceiling. Empty without the
+    reference."""
+    from .realism import realism_score
+
+    def load(spec: RolloutSpec):
+        folder = root / ROLLOUTS_DIR / spec.name
+        if not (folder / ROWS_NAME).exists():
+            return None
+        return (pd.read_parquet(folder / QUANTITIES_NAME),
+                pd.read_parquet(folder / EVENTS_NAME))
+
+    groups: dict[tuple[str, str, int], list[RolloutSpec]] = {}
+    for spec in specs:
+        groups.setdefault((spec.label, spec.plan, spec.seed), []).append(spec)
+    records = []
+    for (label, plan, seed), members in groups.items():
+        truth_spec = groups.get((reference, plan, seed))
+        if label == reference or truth_spec is None:
+            continue
+        truth = load(truth_spec[0])
+        rollouts = [r for r in map(load, members) if r is not None]
+        if truth is None or not rollouts:
+            continue
+        score = realism_score(truth, rollouts)
+        ceiling = realism_score(truth, [truth] * len(rollouts))["score"]
+        records.append({"label": label, "plan": plan, "seed": seed, **score,
+                        "ceiling": ceiling, "relative": score["score"] / ceiling})
+    return pd.DataFrame.from_records(records)
