@@ -356,3 +356,67 @@ def plot_plan_measures(cells: pd.DataFrame, measures: list[str]) -> plt.Figure:
     axes[0].legend(fontsize=7)
     fig.tight_layout()
     return fig
+
+
+def animate_replay(imap: IntersectionMap, recordings: dict[str, tuple[pd.DataFrame, dict]],
+                   path: str | Path, start_s: float, duration_s: float = 60.0,
+                   fps: int = 10) -> Path:
+    """An animated GIF of rollouts of one demand side by side (e.g. SUMO's ground truth and a
+    learned driver): ``recordings`` maps a panel title to (frame, meta). Vehicles are dots
+    coloured by who drives them at that step (SUMO grey, the driver blue); each signal link's
+    head is a dot at its stop line in its state's colour. One frame per 1/fps s of simulated
+    time (every 10 steps at fps 10: real time)."""
+    from PIL import Image
+
+    from .scenario import STEP_LENGTH
+
+    first = int(round(start_s / STEP_LENGTH))
+    stride = max(1, int(round(1.0 / (fps * STEP_LENGTH))))
+    steps = np.arange(first, first + int(round(duration_s / STEP_LENGTH)), stride)
+    fig, axes = plt.subplots(1, len(recordings), figsize=(4.6 * len(recordings), 4.8),
+                             squeeze=False)
+    # Each link's head on its approach lane's stop line, the lane's links side by side.
+    heads = []
+    for link in imap.links:
+        ends = imap.stop_lines[link.from_lane]
+        siblings = [k.index for k in imap.links if k.from_lane == link.from_lane]
+        share = (siblings.index(link.index) + 1) / (len(siblings) + 1)
+        heads.append(ends[0] + share * (ends[1] - ends[0]))
+    heads = np.array(heads)
+    panels = []
+    for ax, (title, (frame, meta)) in zip(axes[0], recordings.items()):
+        plot_map(imap, extent=62.0, ax=ax, labels=False)
+        ax.set_xlabel("")
+        ax.set_ylabel("")
+        by_step = {s: g for s, g in frame[frame["step"].isin(steps)].groupby("step")}
+        states = states_at(meta["signal_timeline"], steps)
+        dots = ax.scatter([], [], s=14, zorder=5)
+        lights = ax.scatter(heads[:, 0], heads[:, 1], s=30, marker="s", zorder=6,
+                            edgecolors="black", linewidths=0.4)
+        label = ax.set_title(title, fontsize=9)
+        panels.append((by_step, states, dots, lights, label, title))
+
+    def draw(k: int) -> Image.Image:
+        for by_step, states, dots, lights, label, title in panels:
+            g = by_step.get(steps[k])
+            if g is None:
+                dots.set_offsets(np.empty((0, 2)))
+            else:
+                dots.set_offsets(g[["x", "y"]].to_numpy())
+                dots.set_color(np.where(g["controller"].to_numpy() == "sumo", "#636363",
+                                        DRIVER_COLOURS["inttrajsim"]))
+            lights.set_color([SIGNAL_COLOURS.get(c, "#000000") for c in states[k]])
+            label.set_text(f"{title}  t = {steps[k] * STEP_LENGTH:.1f} s")
+        fig.canvas.draw()
+        return Image.frombuffer("RGBA", fig.canvas.get_width_height(),
+                                fig.canvas.buffer_rgba()).convert("RGB").quantize(64)
+
+    fig.text(0.5, 0.02, "dots: vehicles driven by SUMO (grey) or by the driver (blue); "
+             "squares: signal heads", ha="center", fontsize=8)
+    images = [draw(k) for k in range(len(steps))]
+    plt.close(fig)
+    # Pillow writes the GIF (matplotlib's PillowWriter picks the format from the file name,
+    # which the atomic writer's temporary name does not have).
+    return atomic_write(path, lambda tmp: images[0].save(
+        tmp, format="GIF", save_all=True, append_images=images[1:], duration=1000 // fps,
+        loop=0))
