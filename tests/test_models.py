@@ -18,7 +18,7 @@ from inttrajsim.recording import write_recording
 from inttrajsim.train import (LAST_NAME, default_config, load_checkpoint, read_checkpoint,
                               save_checkpoint, train)
 
-#: A small model for the tests that train: the architecture of DESIGN.md at width 32.
+#: A small model for the tests that train: the architecture of docs/DESIGN.md at width 32.
 TINY = dict(hidden=32, future_hidden=16)
 
 

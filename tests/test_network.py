@@ -1,4 +1,4 @@
-"""The compiled network, the IntersectionMap and the signal plan `paper` (DESIGN.md section 3)."""
+"""The compiled network, the IntersectionMap and the signal plan `paper` (docs/DESIGN.md section 3)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Simulation-in-the-loop (paper section VI.B, DESIGN.md section 7).
+"""Simulation-in-the-loop (paper section VI.B, docs/DESIGN.md section 7).
 
 SUMO inserts the demand and runs the signal plan. Each vehicle is driven by SUMO upstream and
 for its first :data:`WARMUP_STEPS` steps inside the study area, then by a :class:`Driver`:

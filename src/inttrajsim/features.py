@@ -1,4 +1,4 @@
-"""Scene features (DESIGN.md section 5, paper section IV): ONE builder for training and the loop.
+"""Scene features (docs/DESIGN.md section 5, paper section IV): ONE builder for training and the loop.
 
 :func:`build_features` turns a :class:`Scene` -- N vehicles at one time t, or many such scenes
 stacked and told apart by a scene id -- into the model's input arrays for any subset of them
@@ -62,7 +62,7 @@ EXTRA_PAST = 2
 WINDOW = HISTORY_STEPS + EXTRA_PAST
 #: Neighbour slots per actor (paper: the two nearest vehicles ahead in the lane).
 N_NEIGHBOURS = 2
-#: Attention radius (m): farther vehicles are never neighbours (DESIGN.md section 5).
+#: Attention radius (m): farther vehicles are never neighbours (docs/DESIGN.md section 5).
 ATTENTION_RADIUS = 50.0
 #: Route polylines per actor and vectors per polyline (paper section IV).
 N_POLYLINES = 2
@@ -70,7 +70,7 @@ VECTORS_PER_POLYLINE = 3
 #: Length (m) of one polyline vector along the route centre line.
 VECTOR_LENGTH = 4.0
 #: A step shorter than this (m, i.e. slower than 0.5 m/s) says nothing about the heading; the
-#: same rule the closed loop uses for a driven vehicle's heading (DESIGN.md section 4).
+#: same rule the closed loop uses for a driven vehicle's heading (docs/DESIGN.md section 4).
 HEADING_MIN_STEP = 0.05
 #: Geometric decisions (ahead or not, in the corridor or not, within the radius, moved or not,
 #: which neighbour is nearer) are taken on values rounded to micrometres, so that the float

@@ -131,7 +131,7 @@ def plot_data_flow() -> plt.Figure:
 
 
 def plot_architecture() -> plt.Figure:
-    """Fig. 2: the IntTrajSim CVAE (DESIGN.md section 6)."""
+    """Fig. 2: the IntTrajSim CVAE (docs/DESIGN.md section 6)."""
     fig, ax = plt.subplots(figsize=(11, 4.8))
     inputs = [((1.4, 4.0), "actor history\n20 x (x,y,vx,vy,ax,ay)", "LSTM 128"),
               ((1.4, 2.9), "2 neighbours ahead\nhistories", "LSTM 128 (shared)"),

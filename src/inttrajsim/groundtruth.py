@@ -1,7 +1,7 @@
 """Ground-truth recordings: SUMO drives every vehicle, libsumo (in-process) reads every step.
 
 Every vehicle is followed from its departure, so ``speed`` and ``accel`` (causal differences
-of positions, DESIGN.md section 2) are defined on its first row in the study area; rows are
+of positions, docs/DESIGN.md section 2) are defined on its first row in the study area; rows are
 kept from the step its front enters the study square until the step before it leaves.
 After the demand horizon the run goes on until every vehicle has left the network (at most
 :data:`DRAIN_CAP_S` more seconds), so each recorded vehicle's trajectory is complete.

@@ -1,6 +1,6 @@
 """The IntersectionMap: everything the features, the closed loop and the metrics know of the road.
 
-Built from the compiled SUMO network with sumolib (DESIGN.md section 2): lane centre lines,
+Built from the compiled SUMO network with sumolib (docs/DESIGN.md section 2): lane centre lines,
 approach-lane labels (EBL, EBT, ...), stop lines, the junction polygon, the exit boundaries of
 the study area, the signal link of every lane-to-exit connection and the centre line of every
 movement's route. Map matching is pure geometry on these shapes (compiled loops), so it works the
@@ -22,7 +22,7 @@ from matplotlib.path import Path as MplPath
 from .scenario import TLS_ID, compile_network
 
 #: Half-width (m) of the study area, the square around the junction centre in which vehicles are
-#: recorded and, in the closed loop, driven by a model (DESIGN.md section 3).
+#: recorded and, in the closed loop, driven by a model (docs/DESIGN.md section 3).
 STUDY_HALF_WIDTH = 60.0
 #: Map matching: a position farther than half a lane width from every lane centre line is off-lane.
 #: Headings only break ties between internal (junction) lanes, which overlap where movements cross;

@@ -1,4 +1,4 @@
-"""Traffic-engineering metrics per trajectory cluster (paper section VI.A, DESIGN.md section 8).
+"""Traffic-engineering metrics per trajectory cluster (paper section VI.A, docs/DESIGN.md section 8).
 
 (Recording, IntersectionMap) -> one row per vehicle with its cluster and events
 (:func:`vehicle_metrics`) -> one row per cluster with the paper's columns

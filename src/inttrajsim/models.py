@@ -1,4 +1,4 @@
-"""The two CVAE trajectory models (DESIGN.md section 6, paper section IV).
+"""The two CVAE trajectory models (docs/DESIGN.md section 6, paper section IV).
 
 Both share ONE latent, decoder and likelihood (:class:`LatentDecoder`) and differ only in how
 they encode the scene into ``h_enc``:
@@ -80,7 +80,7 @@ Batch = dict[str, torch.Tensor]
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Architecture of one model; DESIGN.md section 6 fixes the defaults."""
+    """Architecture of one model; docs/DESIGN.md section 6 fixes the defaults."""
 
     model: str = "inttrajsim"
     hidden: int = 128

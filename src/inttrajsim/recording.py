@@ -1,4 +1,4 @@
-"""The one Recording schema (DESIGN.md section 4), for SUMO's ground truth and every rollout.
+"""The one Recording schema (docs/DESIGN.md section 4), for SUMO's ground truth and every rollout.
 
 A Recording is a folder with ``recording.parquet`` (one row per vehicle per 0.1 s step inside
 the study area) and ``recording.json`` (the sidecar: scenario, seed, network hash, signal plan

@@ -1,4 +1,4 @@
-"""Run scales (DESIGN.md section 9): `ci` for minutes on 2 cores, `paper` for the paper's sizes."""
+"""Run scales (docs/DESIGN.md section 10): `ci` for minutes on 2 cores, `paper` for the paper's sizes."""
 
 from __future__ import annotations
 

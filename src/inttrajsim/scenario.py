@@ -30,7 +30,7 @@ from .fileio import locked_build, user_umask
 STEP_LENGTH = 0.1
 #: Traffic-light id of the junction in the network sources.
 TLS_ID = "C"
-#: Options of netconvert (DESIGN.md section 3): no U-turns, keep our coordinates (centre at 0, 0).
+#: Options of netconvert (docs/DESIGN.md section 3): no U-turns, keep our coordinates (centre at 0, 0).
 NETCONVERT_OPTIONS = ("--no-turnarounds", "--offset.disable-normalization")
 #: randomTrips.py options of the paper (section V): strong preference for trips that start and
 #: end on the map's fringe, binomially distributed departures.
@@ -39,7 +39,7 @@ RANDOM_TRIPS_OPTIONS = ("--fringe-factor", "10", "--binomial", "2", "--validate"
 #: vehicles (the paper's evaluation count), evenly over the nine movements. The paper's own
 #: period of 0.5 s was for its network, whose randomTrips output differs.
 DEMAND_PERIOD = 3.9
-#: SUMO options of every run (DESIGN.md sections 3 and 7). Continuous lane changes over 2 s
+#: SUMO options of every run (docs/DESIGN.md sections 3 and 7). Continuous lane changes over 2 s
 #: instead of a 3.2 m jump in one step; collisions and jams are reported, never teleported.
 SUMO_OPTIONS = (
     "--step-length", str(STEP_LENGTH),
