@@ -36,3 +36,26 @@ def test_no_import_cycle():
     for module in sorted(graph):
         visit(module, [module])
     assert not cycles, f"import cycles: {cycles}"
+
+
+#: docs/DESIGN.md section 11, bottom first: a module may import from its own layer and below.
+LAYERS = (
+    ("__init__", "errors", "scales", "fileio"),
+    ("scenario", "intersection_map"),
+    ("features", "recording"),
+    ("groundtruth", "dataset"),
+    ("models", "perturbation", "evaluate", "train"),
+    ("closed_loop", "model_driver", "drivers"),
+    ("metrics", "outcomes", "macro", "ssm", "realism", "tables", "evaluation", "exam"),
+    ("intervals", "what_if", "figures"),
+    ("pipeline", "sweep", "notebook", "cli"),
+)
+
+
+def test_every_module_has_a_layer_and_imports_only_downwards():
+    graph = imports()
+    layer = {m: i for i, names in enumerate(LAYERS) for m in names}
+    assert set(graph) == set(layer), "update LAYERS (and docs/DESIGN.md section 11)"
+    upward = [f"{m} (layer {layer[m]}) imports {d} (layer {layer[d]})"
+              for m, deps in graph.items() for d in deps if layer[d] > layer[m]]
+    assert not upward, upward

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import re
 
+import pandas as pd
 import papermill
 import pytest
 
@@ -55,10 +56,17 @@ def test_ci_scale_pipeline_through_all_notebooks(tmp_path):
     executed = {p.stem for p in (results / "notebooks").glob("*.ipynb")}
     assert executed == {"01_data", "02_train_inttrajsim", "02_train_earlier",
                         "03_closed_loop_constant-velocity", "03_closed_loop_inttrajsim",
-                        "03_closed_loop_earlier", "04_paper"}
+                        "03_closed_loop_earlier", "04_paper", "05_sweep", "06_what_if"}
     for name in ("table1", "table2", "table3"):
         for ext in ("csv", "md", "tex"):
             assert (results / "tables" / f"{name}.{ext}").is_file()
+    sweep = results / "sweep"
+    rollouts = pd.read_csv(sweep / "paper_rollouts.csv")
+    assert (rollouts["status"] == "finished").all() and len(rollouts) == 6
+    for name in ("table1_intervals.md", "claims_intervals.csv", "what_if_plans.csv",
+                 "what_if_ranks.csv"):
+        assert (sweep / "tables" / name).is_file(), name
+    assert (sweep / "paper_realism.csv").is_file()
     claims = (results / "tables" / "claims.md").read_text()
     assert claims.count("\n") == 8 and "for us" in claims
     for model in ("inttrajsim", "earlier"):
@@ -67,4 +75,4 @@ def test_ci_scale_pipeline_through_all_notebooks(tmp_path):
     figures = {p.name for p in (results / "figures").glob("*.png")}
     assert {"fig1_data_flow.png", "fig2_architecture.png", "fig3_map.png",
             "metrics_comparison.png", "sample_rollouts.png",
-            "distribution_speed_mps.png"} <= figures
+            "distribution_speed_mps.png", "metrics_intervals.png", "what_if_plans.png"} <= figures
