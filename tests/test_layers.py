@@ -40,7 +40,7 @@ def test_no_import_cycle():
 
 #: docs/DESIGN.md section 11, bottom first: a module may import from its own layer and below.
 LAYERS = (
-    ("__init__", "errors", "scales", "fileio"),
+    ("__init__", "errors", "scales", "registry", "fileio"),
     ("scenario", "intersection_map"),
     ("features", "recording"),
     ("groundtruth", "dataset"),

@@ -10,8 +10,7 @@ from .closed_loop import ConstantVelocityDriver, Driver, SumoDriver
 from .errors import InputError
 from .intersection_map import IntersectionMap
 from .model_driver import ModelDriver
-
-MODEL_DRIVERS = ("inttrajsim", "earlier")
+from .registry import LEARNED_DRIVERS
 
 
 def make_driver(name: str, checkpoint: str | None = None, sample: bool = False,
@@ -29,11 +28,11 @@ def make_driver(name: str, checkpoint: str | None = None, sample: bool = False,
             raise InputError(f"driver {name} takes no --rule: rules apply to the learned "
                              f"drivers inttrajsim and earlier")
         return simple[name]()
-    if name in MODEL_DRIVERS:
+    if name in LEARNED_DRIVERS:
         if not checkpoint:
             raise InputError(f"driver {name} needs --checkpoint: the best.pt written by "
                              f"`inttrajsim train --model {name}`")
         return ModelDriver(checkpoint, imap or IntersectionMap(), name, sample=sample, seed=seed,
                            rules=tuple(rules))
     raise InputError(f"unknown driver {name!r}: use one of "
-                     f"{', '.join([*simple, *MODEL_DRIVERS])}")
+                     f"{', '.join([*simple, *LEARNED_DRIVERS])}")

@@ -14,11 +14,8 @@ from .macro import distributions, macro_table
 from .metrics import Rows, cluster_table, rows_of, ttc_events, vehicle_metrics
 from .outcomes import outcome_summary, queue_startup, vehicle_outcomes
 from .recording import code_version, read_recording
+from .registry import DRIVERS
 from .tables import PAPER_TABLES, paper_table, side_by_side, side_by_side_markdown, to_latex, to_markdown
-
-_DRIVER_NAMES = {"sumo": "SUMO ground truth", "inttrajsim": "IntTrajSim",
-                 "earlier": "the earlier model", "constant-velocity": "constant velocity"}
-
 
 @dataclass(frozen=True)
 class Evaluation:
@@ -55,7 +52,7 @@ def write_evaluation(result: Evaluation, meta: dict, rec_dir: str | Path, out_di
     evaluation.json and, where the paper has a table for the driver, table_vs_paper.csv/.md."""
     out = Path(out_dir)
     driver = meta.get("driver", "")
-    name = _DRIVER_NAMES.get(driver, driver)
+    name = DRIVERS[driver].display if driver in DRIVERS else driver
     scenario = meta["scenario"]
     scale = meta.get("scale", "custom")
     caption = (f"Evaluation metrics of {name} (scale {scale}, seed {scenario['seed']}, "

@@ -21,10 +21,11 @@ from .fileio import atomic_write  # noqa: E402
 from .intersection_map import STUDY_HALF_WIDTH, IntersectionMap  # noqa: E402
 from .metrics import METRIC_COLUMNS, rows_of  # noqa: E402
 from .recording import states_at  # noqa: E402
+from .registry import DRIVERS  # noqa: E402
 
 SIGNAL_COLOURS = {"G": "#2ca02c", "g": "#98df8a", "y": "#ffbf00", "r": "#d62728"}
-DRIVER_COLOURS = {"sumo": "#444444", "inttrajsim": "#1f77b4", "earlier": "#ff7f0e",
-                  "constant-velocity": "#9467bd", "paper": "#bbbbbb"}
+#: The drivers' colours (:mod:`.registry`) and the paper's bars.
+DRIVER_COLOURS = {**{name: info.colour for name, info in DRIVERS.items()}, "paper": "#bbbbbb"}
 
 
 def save(fig: plt.Figure, path: str | Path, dpi: int = 150) -> Path:

@@ -11,12 +11,13 @@ import time
 from pathlib import Path
 
 from .errors import InputError
+from .registry import DRIVERS as ALL_DRIVERS, LEARNED_DRIVERS
 from .scales import Scale, get_scale
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 NOTEBOOKS = ("01_data", "02_train", "03_closed_loop", "04_paper", "05_sweep", "06_what_if")
-MODELS = ("inttrajsim", "earlier")
-DRIVERS = ("sumo", "constant-velocity", *MODELS)
+MODELS = LEARNED_DRIVERS
+DRIVERS = tuple(ALL_DRIVERS)
 #: The sweeps of notebooks 05_sweep (``paper``: Tables I-III over seeds) and 06_what_if
 #: (``what_if``: the plans), per scale: `inttrajsim sweep` driver specs (checkpoints relative
 #: to the repository), plans and seeds. Both sweep into results/SCALE/sweep and share its

@@ -91,9 +91,10 @@ def plan_sweep(drivers: list[str], plans: list[str], seeds: list[int], repetitio
                sample: bool = False) -> list[RolloutSpec]:
     """Every combination, each checked before anything runs: drivers (their checkpoints
     loaded), plans, seeds, repetitions; :class:`InputError` naming the first problem."""
-    from .drivers import MODEL_DRIVERS, make_driver
+    from .drivers import make_driver
     from .intersection_map import IntersectionMap
     from .pipeline import check_seed
+    from .registry import LEARNED_DRIVERS
     from .scenario import load_plan
 
     if not drivers or not plans or not seeds:
@@ -119,7 +120,7 @@ def plan_sweep(drivers: list[str], plans: list[str], seeds: list[int], repetitio
         make_driver(driver, checkpoint, sample=sample, imap=imap)
     return [RolloutSpec(label, driver, checkpoint, plan, seed, r, sample)
             for label, driver, checkpoint in parsed for plan in plans for seed in seeds
-            for r in range(repetitions if sample and driver in MODEL_DRIVERS else 1)]
+            for r in range(repetitions if sample and driver in LEARNED_DRIVERS else 1)]
 
 
 def tidy_rows(evaluation, meta: dict, spec: RolloutSpec) -> pd.DataFrame:

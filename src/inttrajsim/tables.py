@@ -10,10 +10,10 @@ import pandas as pd
 
 from .errors import InputError
 from .metrics import EVENT_COLUMNS, METRIC_COLUMNS, TABLE_COLUMNS
+from .registry import DRIVERS
 
 #: The paper's tables (copied from the paper into the package) and the driver each reports.
-PAPER_TABLES = {"sumo": "table3_sumo_ground_truth", "inttrajsim": "table1_new_model",
-                "earlier": "table2_earlier_model"}
+PAPER_TABLES = {name: info.paper_table for name, info in DRIVERS.items() if info.paper_table}
 _PAPER_CSV_COLUMNS = {"cluster": "Trajectory Cluster", "total": "Total Count",
                       "red_light_violation": "Red Light Violation",
                       "mid_intersection_stoppage": "Mid-Intersection Stoppage",
