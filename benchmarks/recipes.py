@@ -33,7 +33,8 @@ from inttrajsim.pipeline import run_rollout  # noqa: E402
 from inttrajsim.recording import read_recording  # noqa: E402
 
 #: label: (driver, checkpoint, rules). "as specified" is the committed recipe; "stop-and-go"
-#: adds the --random-stops recording to its training data (README, "Realism").
+#: adds the --random-stops recording to its training data; "recovery" also trains in the
+#: route frame with history perturbation (--frame route --perturb 0.3; README, "Realism").
 VARIANTS = {
     "inttrajsim as specified": ("inttrajsim", "results/paper/checkpoints/inttrajsim/best.pt", ()),
     "inttrajsim as specified + no_reverse": (
@@ -44,6 +45,11 @@ VARIANTS = {
         "inttrajsim", "results/paper/checkpoints_stopgo/inttrajsim/best.pt", ("no_reverse",)),
     "earlier as specified": ("earlier", "results/paper/checkpoints/earlier/best.pt", ()),
     "earlier stop-and-go": ("earlier", "results/paper/checkpoints_stopgo/earlier/best.pt", ()),
+    "inttrajsim recovery": (
+        "inttrajsim", "results/paper/checkpoints_recovery/inttrajsim/best.pt", ()),
+    "inttrajsim recovery + no_reverse": (
+        "inttrajsim", "results/paper/checkpoints_recovery/inttrajsim/best.pt", ("no_reverse",)),
+    "earlier recovery": ("earlier", "results/paper/checkpoints_recovery/earlier/best.pt", ()),
 }
 SHARES = ("Red Light Violation", "Mid-Intersection Stoppage", "Pre-Stopbar Stoppage",
           "Unsafe Deceleration", "Reversing")
