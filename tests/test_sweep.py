@@ -9,7 +9,6 @@ import pandas as pd
 import pytest
 
 from inttrajsim.cli import main
-from inttrajsim.errors import InputError
 from inttrajsim.intervals import paired_difference, seed_intervals, t_interval, verdict
 from inttrajsim.scenario import plans_dir
 from inttrajsim.sweep import ROLLOUTS_DIR, ROWS_NAME, plan_sweep, run_sweep
