@@ -1,5 +1,5 @@
 <?xml version="1.0" encoding="UTF-8"?>
-<!-- Signal plan "paper" (docs/DESIGN.md section 3): static, cycle 92 s.
+<!-- Signal plan "paper" (DESIGN.md section 3): static, cycle 92 s.
      One state character per link index of the compiled network:
        0 WB right (WBTR)   1 WB through (WBTR)   2 WB through (WBT)   3 WB left (WBL)
        4 NB right (NBTR)   5 NB through (NBTR)   6 NB left (NBL)
