@@ -67,7 +67,7 @@ def test_a_user_plan_file_drives_sumo(tmp_path, imap):
     assert set(rows["signal"]) <= {"G", "g", "r"}
 
 
-@pytest.mark.parametrize("name", ["long_cycle", "paper", "permissive_lefts"])
+@pytest.mark.parametrize("name", ["actuated", "long_cycle", "paper", "permissive_lefts"])
 def test_every_shipped_plan_loads_and_sumo_runs_it(name, imap):
     """Each plan beside paper.add.xml is valid for the network, and SUMO's signal timeline
     follows its phases."""
@@ -75,7 +75,36 @@ def test_every_shipped_plan_loads_and_sumo_runs_it(name, imap):
 
     assert name in plan_names()
     plan = load_plan(name, n_links=imap.n_links)
-    assert plan.program_id == name and plan.type == "static"
+    assert plan.program_id == name and plan.type == ("actuated" if name == "actuated"
+                                                     else "static")
     _, meta = record_ground_truth(Scenario(plan, 5, plan.cycle + 10.0), imap, progress=False)
     states = [state for _, state in meta["signal_timeline"]]
     assert states[:len(plan.phases)] == [p.state for p in plan.phases]
+
+
+def _phase_durations(timeline) -> list[tuple[str, int]]:
+    steps = [step for step, _ in timeline]
+    return [(state, b - a) for (a, state), b in zip(timeline, steps[1:])]
+
+
+def test_the_actuated_plan_follows_where_the_loop_puts_the_vehicles(imap):
+    """SUMO's actuated control sees the loop's vehicles: with the SUMO driver through the loop
+    its timeline is the plain ground truth's; with a driver that stops every vehicle where it
+    takes it over (upstream of the stop lines, on the approach lanes' detectors) the greens
+    run differently, each within its minDur..maxDur (steps of 0.1 s)."""
+    from adversarial import StandingStill
+
+    from inttrajsim.closed_loop import SumoDriver, simulate
+
+    plan = load_plan("actuated", n_links=imap.n_links)
+    scenario = Scenario(plan, 8, 300.0)
+    _, truth = record_ground_truth(scenario, imap, progress=False)
+    _, through_loop = simulate(scenario, SumoDriver(), imap, progress=False)
+    _, standing = simulate(scenario, StandingStill(seed=8), imap, progress=False)
+    assert through_loop["signal_timeline"] == truth["signal_timeline"]
+    durations = _phase_durations(standing["signal_timeline"])
+    assert durations != _phase_durations(truth["signal_timeline"])[:len(durations)]
+    bounds = {"rrrrrrrGGGG": (50, 200), "GGGgrrrGGGr": (100, 600), "rrrrGGGrrrr": (80, 400)}
+    for state, steps in durations:
+        low, high = bounds.get(state, (0, 10**6))
+        assert low <= steps <= high, (state, steps)
