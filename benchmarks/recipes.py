@@ -34,7 +34,9 @@ from inttrajsim.recording import read_recording  # noqa: E402
 
 #: label: (driver, checkpoint, rules). "as specified" is the committed recipe; "stop-and-go"
 #: adds the --random-stops recording to its training data; "recovery" also trains in the
-#: route frame with history perturbation (--frame route --perturb 0.3; README, "Realism").
+#: route frame with history perturbation (--frame route --perturb 0.3; README, "Realism");
+#: "stop-and-go + route frame" is the recovery recipe without the perturbation (an ablation,
+#: trained 4 epochs only).
 VARIANTS = {
     "inttrajsim as specified": ("inttrajsim", "results/paper/checkpoints/inttrajsim/best.pt", ()),
     "inttrajsim as specified + no_reverse": (
@@ -50,6 +52,8 @@ VARIANTS = {
     "inttrajsim recovery + no_reverse": (
         "inttrajsim", "results/paper/checkpoints_recovery/inttrajsim/best.pt", ("no_reverse",)),
     "earlier recovery": ("earlier", "results/paper/checkpoints_recovery/earlier/best.pt", ()),
+    "inttrajsim stop-and-go + route frame (4 epochs)": (
+        "inttrajsim", "results/paper/checkpoints_route_only/inttrajsim/best.pt", ()),
 }
 SHARES = ("Red Light Violation", "Mid-Intersection Stoppage", "Pre-Stopbar Stoppage",
           "Unsafe Deceleration", "Reversing")
