@@ -146,3 +146,12 @@ def claims_with_intervals(table: pd.DataFrame, plan: str = "paper", new: str = "
                         "seeds": diff["seeds"],
                         "verdict": verdict(diff["low"], diff["high"], diff["seeds"], better)})
     return pd.DataFrame.from_records(records)
+
+
+def markdown(table: pd.DataFrame, caption: str = "") -> str:
+    """A table of formatted cells (strings or numbers) as a Markdown table."""
+    lines = [f"{caption}\n"] if caption else []
+    lines += ["| " + " | ".join(map(str, table.columns)) + " |",
+              "|" + "|".join(["---"] * len(table.columns)) + "|"]
+    lines += ["| " + " | ".join(map(str, row)) + " |" for row in table.itertuples(index=False)]
+    return "\n".join(lines) + "\n"
