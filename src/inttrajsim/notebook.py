@@ -39,7 +39,7 @@ SWEEPS: dict[str, dict[str, dict]] = {
                                 "checkpoints_recovery/inttrajsim/best.pt",
                                 "earlier-recovery=earlier:results/paper/checkpoints_recovery/"
                                 "earlier/best.pt"],
-                    "plans": ["paper", "long_cycle", "permissive_lefts"],
+                    "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
                     "seeds": [42, 43, 44, 45, 46]},
     },
     "ci": {

@@ -238,8 +238,9 @@ def run_sweep(specs: list[RolloutSpec], out: str | Path, scale: str = "paper",
                 cluster, client = None, Client(scheduler)
             else:
                 n = workers or default_workers()
+                # ":0": a free port for its HTTP server, so that sweeps side by side do not clash
                 cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                       dashboard_address=None, silence_logs=40)
+                                       dashboard_address=":0", silence_logs=40)
                 client = Client(cluster)
             try:
                 slots = max(1, sum(client.nthreads().values()))
