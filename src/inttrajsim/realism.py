@@ -25,8 +25,7 @@ import numpy as np
 import pandas as pd
 
 from .intersection_map import IntersectionMap
-from .metrics import VEHICLE_WIDTH, rows_of, ttc_events, vehicle_metrics
-from .outcomes import vehicle_outcomes
+from .metrics import VEHICLE_WIDTH, Rows
 
 #: Per-step quantities and their bin edges (values beyond the ends fall in the end bins).
 QUANTITIES: dict[str, np.ndarray] = {
@@ -47,10 +46,11 @@ SMOOTHING = 0.5
 NEAREST_CAP_M = 50.0
 
 
-def step_quantities(frame: pd.DataFrame, meta: dict, imap: IntersectionMap
+def step_quantities(rows: Rows, vehicles: pd.DataFrame, imap: IntersectionMap
                     ) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """Per row: vehicle, the :data:`QUANTITIES`; per vehicle: the :data:`EVENTS` flags."""
-    rows = rows_of(frame, imap)
+    """Per row: vehicle, the :data:`QUANTITIES`; per vehicle: the :data:`EVENTS` flags. From
+    an evaluation's rows and vehicles (:func:`.evaluation.evaluate`: the per-vehicle flags and
+    ``exit`` are not computed again)."""
     f = rows.frame
     xy = f[["x", "y"]].to_numpy()
     nearest = np.full(len(f), NEAREST_CAP_M)
@@ -68,14 +68,11 @@ def step_quantities(frame: pd.DataFrame, meta: dict, imap: IntersectionMap
         "vehicle_id": f["vehicle_id"].to_numpy(), "speed_mps": rows.signed_speed,
         "accel_mps2": rows.smoothed_accel, "nearest_vehicle_m": nearest,
         "off_lane_m": imap.match(xy).distance})
-    events = ttc_events(f, rows.link, rows.reached_exit, imap)
-    vehicles = vehicle_metrics(rows, meta["signal_timeline"], imap, events)
-    outcome = vehicle_outcomes(rows, meta, imap)
     collided = per_row.groupby("vehicle_id")["nearest_vehicle_m"].min() < VEHICLE_WIDTH
     flags = pd.DataFrame({
         "vehicle_id": vehicles["vehicle_id"].to_numpy(),
         "red_light_violation": vehicles["red_light_violation"].to_numpy(),
-        "off_map": (outcome["exit"] == "off_map").to_numpy()}).set_index("vehicle_id")
+        "off_map": (vehicles["exit"] == "off_map").to_numpy()}).set_index("vehicle_id")
     flags["collision"] = collided.reindex(flags.index).fillna(False).astype(bool)
     return per_row, flags
 

@@ -145,7 +145,7 @@ def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> 
     import torch
 
     from .evaluation import evaluate, write_evaluation
-    from .fileio import atomic_write
+    from .fileio import atomic_write, atomic_write_text
     from .intersection_map import IntersectionMap
     from .pipeline import run_rollout
     from .realism import step_quantities
@@ -168,12 +168,12 @@ def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> 
     imap = IntersectionMap()
     result = evaluate(frame, meta, imap)
     write_evaluation(result, meta, folder, folder / "evaluation")
-    per_row, flags = step_quantities(frame, meta, imap)
+    per_row, flags = step_quantities(result.rows, result.vehicles, imap)
     atomic_write(folder / QUANTITIES_NAME, lambda p: per_row.to_parquet(p, index=False))
     atomic_write(folder / EVENTS_NAME, lambda p: flags.to_parquet(p))
     wall = time.perf_counter() - start
     rows = tidy_rows(result, meta, spec).assign(wall_s=wall)
-    atomic_write(spec_path, lambda p: p.write_text(key))
+    atomic_write_text(spec_path, key)
     atomic_write(rows_path, lambda p: rows.to_parquet(p, index=False))
     return {**_line(spec), "status": "finished", "wall_s": wall, "error": ""}
 
