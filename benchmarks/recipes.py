@@ -1,6 +1,6 @@
 """Training recipes and driver rules compared in the loop: the ablation table of the realism work.
 
-    python benchmarks/recipes.py --seeds 7 [--plan paper] [--workers 2]
+    python benchmarks/recipes.py --seeds 7 [--plan paper] [--workers 2] [--variants ...]
         [--out results/paper/recipes/validation.csv]
 
 Each variant (a checkpoint of a recipe, with or without named driver rules) takes the driving
@@ -27,34 +27,42 @@ import pandas as pd  # noqa: E402
 from inttrajsim.drivers import make_driver  # noqa: E402
 from inttrajsim.evaluation import evaluate  # noqa: E402
 from inttrajsim.exam import run_exam  # noqa: E402
+from inttrajsim.fileio import atomic_write_text  # noqa: E402
 from inttrajsim.intersection_map import IntersectionMap  # noqa: E402
 from inttrajsim.macro import compare_distributions  # noqa: E402
 from inttrajsim.pipeline import run_rollout  # noqa: E402
 from inttrajsim.recording import read_recording  # noqa: E402
 
-#: label: (driver, checkpoint, rules). "as specified" is the committed recipe; "stop-and-go"
+#: label: (driver, checkpoint, rules, replan steps). "as specified" is the committed recipe;
+#: "stop-and-go"
 #: adds the --random-stops recording to its training data; "recovery" also trains in the
 #: route frame with history perturbation (--frame route --perturb 0.3; README, "Realism");
 #: "stop-and-go + route frame" is the recovery recipe without the perturbation (an ablation,
 #: trained 4 epochs only).
 VARIANTS = {
-    "inttrajsim as specified": ("inttrajsim", "results/paper/checkpoints/inttrajsim/best.pt", ()),
+    "inttrajsim as specified": ("inttrajsim", "results/paper/checkpoints/inttrajsim/best.pt", (), 1),
     "inttrajsim as specified + no_reverse": (
-        "inttrajsim", "results/paper/checkpoints/inttrajsim/best.pt", ("no_reverse",)),
+        "inttrajsim", "results/paper/checkpoints/inttrajsim/best.pt", ("no_reverse",), 1),
     "inttrajsim stop-and-go": (
-        "inttrajsim", "results/paper/checkpoints_stopgo/inttrajsim/best.pt", ()),
+        "inttrajsim", "results/paper/checkpoints_stopgo/inttrajsim/best.pt", (), 1),
     "inttrajsim stop-and-go + no_reverse": (
-        "inttrajsim", "results/paper/checkpoints_stopgo/inttrajsim/best.pt", ("no_reverse",)),
-    "earlier as specified": ("earlier", "results/paper/checkpoints/earlier/best.pt", ()),
-    "earlier stop-and-go": ("earlier", "results/paper/checkpoints_stopgo/earlier/best.pt", ()),
+        "inttrajsim", "results/paper/checkpoints_stopgo/inttrajsim/best.pt", ("no_reverse",), 1),
+    "earlier as specified": ("earlier", "results/paper/checkpoints/earlier/best.pt", (), 1),
+    "earlier stop-and-go": ("earlier", "results/paper/checkpoints_stopgo/earlier/best.pt", (), 1),
     "inttrajsim recovery": (
-        "inttrajsim", "results/paper/checkpoints_recovery/inttrajsim/best.pt", ()),
+        "inttrajsim", "results/paper/checkpoints_recovery/inttrajsim/best.pt", (), 1),
     "inttrajsim recovery + no_reverse": (
-        "inttrajsim", "results/paper/checkpoints_recovery/inttrajsim/best.pt", ("no_reverse",)),
-    "earlier recovery": ("earlier", "results/paper/checkpoints_recovery/earlier/best.pt", ()),
+        "inttrajsim", "results/paper/checkpoints_recovery/inttrajsim/best.pt", ("no_reverse",), 1),
+    "earlier recovery": ("earlier", "results/paper/checkpoints_recovery/earlier/best.pt", (), 1),
     "inttrajsim stop-and-go + route frame (4 epochs)": (
-        "inttrajsim", "results/paper/checkpoints_route_only/inttrajsim/best.pt", ()),
+        "inttrajsim", "results/paper/checkpoints_route_only/inttrajsim/best.pt", (), 1),
 }
+#: The same checkpoints driving plans of 0.5 s and 1 s (``--replan-steps 5 / 10``) instead of
+#: one step of each plan (README, "Executing a plan").
+_PLANNED = ("inttrajsim as specified", "earlier as specified", "inttrajsim recovery",
+            "earlier recovery", "inttrajsim stop-and-go + route frame (4 epochs)")
+VARIANTS.update({f"{label}, {n / 10:g} s plans": (*VARIANTS[label][:3], n)
+                 for label in _PLANNED for n in (5, 10)})
 SHARES = ("Red Light Violation", "Mid-Intersection Stoppage", "Pre-Stopbar Stoppage",
           "Unsafe Deceleration", "Reversing")
 
@@ -97,20 +105,20 @@ def main() -> None:
     if unknown:
         parser.error(f"unknown variants {unknown}: use {list(VARIANTS)}")
     root, imap = Path(args.rollouts), IntersectionMap()
-    jobs = [("sumo", None, (), "SUMO", seed) for seed in args.seeds]
+    jobs = [("sumo", None, (), 1, "SUMO", seed) for seed in args.seeds]
     jobs += [(*VARIANTS[label], label, seed) for label in args.variants for seed in args.seeds]
 
     def roll(job):
-        driver, checkpoint, rules, label, seed = job
+        driver, checkpoint, rules, replan, label, seed = job
         folder = rollout_dir(root, label, seed, args.plan)
         run_rollout(folder, driver, checkpoint, "paper", seed, plan=args.plan, progress=False,
-                    rules=rules)
+                    rules=rules, replan_steps=replan)
         return folder
 
     with ThreadPoolExecutor(max_workers=args.workers) as pool:
         folders = list(pool.map(roll, jobs))
     truths, rows = {}, []
-    for (driver, checkpoint, rules, label, seed), folder in zip(jobs, folders):
+    for (driver, checkpoint, rules, replan, label, seed), folder in zip(jobs, folders):
         frame, meta = read_recording(folder)
         if driver == "sumo":
             result = evaluate(frame, meta, imap)
@@ -118,13 +126,23 @@ def main() -> None:
                             "travel": result.vehicles.groupby(["approach", "maneuver"])
                             ["travel_time_s"].mean()}
             continue
-        exam = run_exam(make_driver(driver, checkpoint, imap=imap, rules=rules), imap)
+        exam = run_exam(make_driver(driver, checkpoint, imap=imap, rules=rules,
+                                    replan_steps=replan), imap)
         rows.append({"variant": label, "seed": seed, "plan": args.plan,
                      "exam passed": f"{int(exam['passed'].sum())}/{len(exam)}",
                      **summarise(frame, meta, truths[seed], imap)})
     table = pd.DataFrame.from_records(rows)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    table.to_csv(args.out, index=False)
+    out = Path(args.out)
+    if out.exists():  # the other variants' and seeds' rows stay; these are replaced
+        earlier = pd.read_csv(out)
+        again = earlier.set_index(["variant", "seed", "plan"]).index.isin(
+            table.set_index(["variant", "seed", "plan"]).index)
+        order = {label: k for k, label in enumerate(VARIANTS)}
+        table = pd.concat([earlier[~again], table], ignore_index=True).sort_values(
+            ["seed", "variant"], key=lambda c: c.map(order) if c.name == "variant" else c,
+            kind="stable")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out, table.to_csv(index=False))
     with pd.option_context("display.width", 250, "display.max_columns", 40):
         print(table.to_string(index=False))
 

@@ -24,7 +24,7 @@ import torch
 from inttrajsim.dataset import recording_exemplars
 from inttrajsim.evaluate import exemplar_tensors, gather
 from inttrajsim.intersection_map import IntersectionMap
-from inttrajsim.model_driver import OnnxFirstStep
+from inttrajsim.model_driver import OnnxPlan
 from inttrajsim.models import MODELS, build_model
 from inttrajsim.recording import read_recording
 from inttrajsim.train import default_config, resolve_device
@@ -84,7 +84,7 @@ def bench_model(name: str, tensors: dict, device: torch.device, steps: int) -> N
         modes_rate = 1024 / (time.perf_counter() - start)
         loop = gather(tensors, rng.integers(0, n, LOOP_ACTORS), device)
         torch_ms = _per_call_ms(lambda: model.most_likely(loop, steps=1), sync)
-    graph = OnnxFirstStep(model.cpu(), sample=False, threads=torch.get_num_threads())
+    graph = OnnxPlan(model.cpu(), sample=False, threads=torch.get_num_threads())
     arrays = {k: v.cpu().numpy() for k, v in loop.items()}
     onnx_ms = _per_call_ms(lambda: graph(arrays), sync)
     print(f"{name}: training {train_rate:,.0f} exemplars/s (batch {config.batch_size}, "

@@ -286,13 +286,16 @@ def test_decoding_one_step_is_the_first_step_of_the_full_future(name, batch):
 @pytest.mark.parametrize("name", sorted(MODELS))
 @pytest.mark.parametrize("sample", [False, True], ids=["most-likely", "sample"])
 @pytest.mark.parametrize("frame", FRAMES)
-def test_the_loops_onnx_graph_computes_what_the_pytorch_model_does(name, sample, frame, batch):
-    """The closed loop runs the model's first step in ONNX Runtime: the same numbers as the
-    PyTorch methods, for every batch size, with or without any neighbour in the batch."""
-    from inttrajsim.model_driver import OnnxFirstStep
+@pytest.mark.parametrize("steps", [1, 5])
+def test_the_loops_onnx_graph_computes_what_the_pytorch_model_does(name, sample, frame, steps,
+                                                                   batch):
+    """The closed loop runs the model's plan (its first step, or the first ``steps``) in ONNX
+    Runtime: the same numbers as the PyTorch methods, for every batch size, with or without any
+    neighbour in the batch."""
+    from inttrajsim.model_driver import OnnxPlan
 
     model = make(name, frame=frame)
-    graph = OnnxFirstStep(model, sample, threads=1)
+    graph = OnnxPlan(model, sample, threads=1, steps=steps)
     rng = np.random.default_rng(0)
     no_neighbours = np.flatnonzero(~batch["neighbour_mask"].any(1).numpy())
     assert len(no_neighbours) >= 2
@@ -302,12 +305,54 @@ def test_the_loops_onnx_graph_computes_what_the_pytorch_model_does(name, sample,
         with torch.no_grad():
             if sample:
                 arrays["uniform"] = rng.random(len(rows), dtype=np.float32)
-                arrays["normal"] = rng.standard_normal((len(rows), 1, 2), dtype=np.float32)
+                arrays["normal"] = rng.standard_normal((len(rows), steps, 2), dtype=np.float32)
                 expected = model.sample_from_noise(
                     part, torch.from_numpy(arrays["uniform"]), torch.from_numpy(arrays["normal"]))
             else:
-                expected = model.most_likely(part, steps=1)
-        np.testing.assert_allclose(graph(arrays), expected[:, 0].numpy(), atol=1e-5, rtol=0)
+                expected = model.most_likely(part, steps=steps)
+        assert graph(arrays).shape == (len(rows), steps, 2)
+        np.testing.assert_allclose(graph(arrays), expected.numpy(), atol=1e-5, rtol=0)
+
+
+def test_a_driver_with_plans_drives_each_plan_then_plans_again(imap, tmp_path):
+    """``replan_steps`` N: the model is asked once per N steps for each vehicle, and the
+    vehicle drives that plan's positions; N = 1 is the paper's loop; bad N is refused."""
+    from inttrajsim.closed_loop import LiveScene
+    from inttrajsim.errors import InputError
+    from inttrajsim.drivers import make_driver
+    from inttrajsim.model_driver import ModelDriver
+
+    path = tmp_path / "best.pt"
+    save_checkpoint(path, make("inttrajsim"), default_config("inttrajsim", "ci"), "sha", 1,
+                    [], None)
+    link = imap.movements[("EB", "T")][0]
+    line = imap.links[link].centre_line
+    movement = imap.movement_code(np.array(["EB"]), np.array(["T"]))
+    for n in (1, 4):
+        driver = ModelDriver(path, imap, "inttrajsim", replan_steps=n)
+        calls = []
+        plan = driver.plan
+        driver.plan = lambda arrays, plan=plan: calls.append(1) or plan(arrays)
+        history = line.point_at(100.0 - 1.0 * np.arange(driver.history_steps)[::-1])[None]
+        driven = []
+        for k in range(8):
+            scene = LiveScene(step=k, signal_state="G" * imap.n_links, vehicle_ids=("a",),
+                              movement=movement, history=history.copy(),
+                              heading=np.zeros(1), controlled=np.array([True]))
+            if k % n == 0:
+                feats, current = driver.features(scene)
+                expected = current + plan(feats.arrays())[0]
+            nxt = driver.predict(scene)
+            np.testing.assert_allclose(nxt[0], expected[k % n], atol=1e-5)
+            driven.append(nxt[0])
+            history = np.concatenate([history[:, 1:], nxt[None]], axis=1)
+        assert len(calls) == 8 // n
+        assert driver.settings.get("replan_steps", 1) == n
+    for bad in (0, 21, 2.5, True):
+        with pytest.raises(InputError, match="replan steps"):
+            ModelDriver(path, imap, "inttrajsim", replan_steps=bad)
+    with pytest.raises(InputError, match="makes no plan"):
+        make_driver("sumo", replan_steps=5)
 
 
 def test_sampled_modes_follow_the_prior(batch):

@@ -28,7 +28,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
     run_rollout(args.out, args.driver, args.checkpoint, args.scale, args.seed, args.duration,
                 args.plan, args.sample, args.force, progress=not args.quiet,
-                rules=tuple(args.rule or ()))
+                rules=tuple(args.rule or ()), replan_steps=args.replan_steps)
     return 0
 
 
@@ -218,6 +218,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="a named rule on a learned driver's output (repeatable): hold_at_red "
                      "holds a car slower than 1 m/s still at a red or yellow, no_reverse drops "
                      "the backward part of a step; reported in the sidecar")
+    sim.add_argument("--replan-steps", type=int, default=1, metavar="N",
+                     help="a learned driver drives the first N steps (0.1 s each) of each plan "
+                     "before it plans again (default 1: every step, the paper's loop; 1-20)")
     sim.add_argument("--scale", default="paper", help=f"one of {', '.join(SCALES)} "
                      "(default paper: the 4000 s evaluation demand)")
     sim.add_argument("--seed", type=int, default=DEFAULT_SEED,

@@ -15,10 +15,11 @@ from .registry import LEARNED_DRIVERS
 
 def make_driver(name: str, checkpoint: str | None = None, sample: bool = False,
                 seed: int = 0, imap: IntersectionMap | None = None,
-                rules: tuple[str, ...] = ()) -> Driver:
+                rules: tuple[str, ...] = (), replan_steps: int = 1) -> Driver:
     """The driver called ``name``, its checkpoint loaded and checked before SUMO starts;
-    :class:`InputError` for an unknown name, a missing or mismatched checkpoint, a checkpoint
-    or rules (:data:`.model_driver.RULES`) given to a driver that takes none."""
+    ``replan_steps``: steps a learned driver drives of each plan (:class:`.ModelDriver`);
+    :class:`InputError` for an unknown name, a missing or mismatched checkpoint, a checkpoint,
+    rules (:data:`.model_driver.RULES`) or replanning given to a driver that takes none."""
     simple = {"sumo": SumoDriver, "constant-velocity": ConstantVelocityDriver}
     if name in simple:
         if checkpoint:
@@ -27,12 +28,15 @@ def make_driver(name: str, checkpoint: str | None = None, sample: bool = False,
         if rules:
             raise InputError(f"driver {name} takes no --rule: rules apply to the learned "
                              f"drivers inttrajsim and earlier")
+        if replan_steps != 1:
+            raise InputError(f"driver {name} makes no plan: --replan-steps is for the learned "
+                             f"drivers inttrajsim and earlier")
         return simple[name]()
     if name in LEARNED_DRIVERS:
         if not checkpoint:
             raise InputError(f"driver {name} needs --checkpoint: the best.pt written by "
                              f"`inttrajsim train --model {name}`")
         return ModelDriver(checkpoint, imap or IntersectionMap(), name, sample=sample, seed=seed,
-                           rules=tuple(rules))
+                           rules=tuple(rules), replan_steps=replan_steps)
     raise InputError(f"unknown driver {name!r}: use one of "
                      f"{', '.join([*simple, *LEARNED_DRIVERS])}")

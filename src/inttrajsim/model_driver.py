@@ -8,10 +8,15 @@ map-matches the current positions (as the Recording's annotation does), tracks e
 signal link from step to step (:func:`.features.carry_links`: the loop shows it every step of
 every scene, from each vehicle's entry), builds the features of the controlled vehicles with the
 same builder as training, and returns the first step of the predicted future: the most likely
-mode's mean, or with ``sample`` a draw from the mixture.
+mode's mean, or with ``sample`` a draw from the mixture. With ``replan_steps`` N > 1 a vehicle
+drives the first N steps of each plan before the model plans for it again (see
+docs/DESIGN.md, "Executing a plan"): replanning every step, the paper's loop, drives the first
+step of each plan only, and the first step of a plan never brakes or accelerates by much (a
+change of speed that SUMO's drivers make at an unpredictable step is, from any one step, most
+likely a step or more away), so the deceleration that every plan holds is never driven.
 
-The whole inference step (scene encoder, prior, mode choice, one GRU step) runs in ONNX Runtime
-(:class:`OnnxFirstStep`): the checkpoint's own PyTorch methods, exported once, at the driver's
+The whole inference step (scene encoder, prior, mode choice, N GRU steps) runs in ONNX Runtime
+(:class:`OnnxPlan`): the checkpoint's own PyTorch methods, exported once, at the driver's
 first prediction, in float32 like all inference. A loop step predicts about ten vehicles; at such batch
 sizes PyTorch's per-call costs (oneDNN LSTM set-up, module dispatch) outweigh the arithmetic,
 and ONNX Runtime runs the same graph about twice as fast. Sampling takes its random numbers as
@@ -46,29 +51,32 @@ from .train import load_checkpoint
 _EXPORT_LOCK = threading.Lock()
 
 
-class _FirstStep(torch.nn.Module):
-    """Features (and, to sample, the noise) -> the first predicted step (B, 2), for the export."""
+class _Plan(torch.nn.Module):
+    """Features (and, to sample, the noise) -> the first ``steps`` predicted positions
+    (B, steps, 2), for the export."""
 
-    def __init__(self, model: TrajectoryModel, sample: bool) -> None:
+    def __init__(self, model: TrajectoryModel, sample: bool, steps: int) -> None:
         super().__init__()
-        self.model, self.sample = model, sample
+        self.model, self.sample, self.steps = model, sample, steps
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         n = len(Features.names())
         batch = dict(zip(Features.names(), inputs[:n]))
         if self.sample:
             uniform, normal = inputs[n:]
-            return self.model.sample_from_noise(batch, uniform, normal)[:, 0]
-        return self.model.most_likely(batch, steps=1)[:, 0]
+            return self.model.sample_from_noise(batch, uniform, normal)
+        return self.model.most_likely(batch, steps=self.steps)
 
 
-class OnnxFirstStep:
-    """A model's first predicted step, most likely mode or sampled, exported to ONNX and run by
-    ONNX Runtime with ``threads`` intra-op threads (float32, the batch dimension dynamic)."""
+class OnnxPlan:
+    """A model's first ``steps`` predicted positions, most likely mode or sampled, exported to
+    ONNX and run by ONNX Runtime with ``threads`` intra-op threads (float32, the batch
+    dimension dynamic)."""
 
-    def __init__(self, model: TrajectoryModel, sample: bool, threads: int) -> None:
+    def __init__(self, model: TrajectoryModel, sample: bool, threads: int, steps: int = 1
+                 ) -> None:
         names = [*Features.names(), *(("uniform", "normal") if sample else ())]
-        shapes = [*feature_shapes().values(), *((((), np.float32), ((1, 2), np.float32))
+        shapes = [*feature_shapes().values(), *((((), np.float32), ((steps, 2), np.float32))
                                                  if sample else ())]
         example = tuple(torch.from_numpy(np.zeros((2, *shape), dtype)) for shape, dtype in shapes)
         graph = io.BytesIO()
@@ -78,8 +86,8 @@ class OnnxFirstStep:
         # callers such as the benchmark scripts make drivers side by side).
         with _EXPORT_LOCK, torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
-            torch.onnx.export(_FirstStep(model, sample), example, graph, dynamo=False,
-                              input_names=names, output_names=["step"],
+            torch.onnx.export(_Plan(model, sample, steps), example, graph, dynamo=False,
+                              input_names=names, output_names=["plan"],
                               dynamic_axes={name: {0: "batch"} for name in names})
         model.train(was_training)
         options = onnxruntime.SessionOptions()
@@ -91,8 +99,8 @@ class OnnxFirstStep:
         self.inputs = tuple(i.name for i in self.session.get_inputs())
 
     def __call__(self, arrays: dict[str, np.ndarray]) -> np.ndarray:
-        """The first step (B, 2) float32 relative to each actor's position, from the feature
-        arrays (and ``uniform`` (B,), ``normal`` (B, 1, 2) to sample)."""
+        """The planned positions (B, steps, 2) float32 relative to each actor's position, from
+        the feature arrays (and ``uniform`` (B,), ``normal`` (B, steps, 2) to sample)."""
         feed = {name: np.ascontiguousarray(arrays[name]) for name in self.inputs}
         return self.session.run(None, feed)[0]
 
@@ -106,6 +114,16 @@ class OnnxFirstStep:
 RULES = ("hold_at_red", "no_reverse")
 #: Speed (m/s) below which ``hold_at_red`` holds a car still.
 HOLD_SPEED = 1.0
+#: Most steps of a plan a learned driver may drive before it plans again: the horizon.
+MAX_REPLAN_STEPS = 20
+
+
+def check_replan_steps(replan_steps: int) -> None:
+    """:class:`InputError` unless 1 <= ``replan_steps`` <= :data:`MAX_REPLAN_STEPS`."""
+    if isinstance(replan_steps, bool) or not isinstance(replan_steps, int) or not (
+            1 <= replan_steps <= MAX_REPLAN_STEPS):
+        raise InputError(f"replan steps {replan_steps!r} is not a whole number from 1 (plan "
+                         f"every step, the paper's loop) to {MAX_REPLAN_STEPS} (the 2 s horizon)")
 
 
 class ModelDriver:
@@ -115,11 +133,14 @@ class ModelDriver:
     moves_vehicles = True
 
     def __init__(self, checkpoint: str | Path, imap: IntersectionMap, name: str,
-                 sample: bool = False, seed: int = 0, rules: tuple[str, ...] = ()) -> None:
+                 sample: bool = False, seed: int = 0, rules: tuple[str, ...] = (),
+                 replan_steps: int = 1) -> None:
         unknown = sorted(set(rules) - set(RULES))
         if unknown:
             raise InputError(f"unknown driver rule {', '.join(unknown)}: use "
                              f"{', '.join(RULES)} (or none)")
+        check_replan_steps(replan_steps)
+        self.replan_steps = replan_steps
         self.rules = tuple(sorted(set(rules)))
         self.model, ckpt = load_checkpoint(checkpoint, expected_model=name)
         self._threads = torch.get_num_threads()
@@ -132,19 +153,25 @@ class ModelDriver:
         #: rollout made otherwise is not kept for this one).
         self.settings = {"sample": sample, "seed": seed,
                          "inference": f"onnxruntime {onnxruntime.__version__} float32",
-                         **({"rules": list(self.rules)} if self.rules else {})}
+                         **({"rules": list(self.rules)} if self.rules else {}),
+                         **({"replan_steps": replan_steps} if replan_steps != 1 else {})}
         self._links: dict[str, tuple[int, bool]] = {}
+        #: Each controlled vehicle's steps still to drive of its last plan (replan_steps > 1).
+        self._plans: dict[str, list[np.ndarray]] = {}
         #: Seconds spent building features and running the model (the closed-loop benchmark).
         self.timing_s = {"features": 0.0, "model": 0.0}
 
     @cached_property
-    def first_step(self) -> OnnxFirstStep:
+    def plan(self) -> OnnxPlan:
         """The exported inference graph, made at the first prediction: a driver made only to
         check its checkpoint and settings (the parent of a watched rollout) exports nothing."""
-        return OnnxFirstStep(self.model, self.sample, threads=self._threads)
+        return OnnxPlan(self.model, self.sample, threads=self._threads, steps=self.replan_steps)
 
-    def features(self, scene: LiveScene) -> tuple[Features, np.ndarray]:
-        """Track the links of every scene vehicle one step on; the controlled ones' features.
+    def features(self, scene: LiveScene, replanned: np.ndarray | None = None
+                 ) -> tuple[Features, np.ndarray]:
+        """Track the links of every scene vehicle one step on; the features of the controlled
+        ones (of those of them where ``replanned``, a mask over the controlled vehicles, is
+        true: the ones the model predicts for this step).
 
         Returns the features and the current positions (n_controlled, 2) of the controlled
         vehicles, in the scene's order.
@@ -167,21 +194,37 @@ class ModelDriver:
         live = Scene.single(positions, valid, movement, link, reached, scene.signal_state)
         self._actor_signal = np.array([scene.signal_state[k] if k >= 0 and not r else ""
                                        for k, r in zip(link[actors], reached[actors])])
-        return build_features(self.fmap, live, actors), current[actors]
+        chosen = actors if replanned is None else actors[replanned]
+        return build_features(self.fmap, live, chosen), current[actors]
 
     def predict(self, scene: LiveScene) -> np.ndarray:
-        """Next positions (n_controlled, 2) of the controlled vehicles."""
+        """Next positions (n_controlled, 2) of the controlled vehicles.
+
+        The model plans the next :attr:`replan_steps` steps of every controlled vehicle that
+        has no step of its last plan left; each vehicle drives the next step of its plan (one
+        step: the paper's loop, replanning every step).
+        """
         start = time.perf_counter()
-        feats, current = self.features(scene)
+        ids = [v for v, c in zip(scene.vehicle_ids, scene.controlled) if c]
+        self._plans = {v: self._plans[v] for v in ids if self._plans.get(v)}
+        replanned = np.array([v not in self._plans for v in ids], dtype=bool)
+        feats, current = self.features(scene, replanned)
         built = time.perf_counter()
         self.timing_s["features"] += built - start
         if len(current) == 0:
             return np.empty((0, 2))
-        arrays = feats.arrays()
-        if self.sample:
-            arrays["uniform"] = self.rng.random(len(current), dtype=np.float32)
-            arrays["normal"] = self.rng.standard_normal((len(current), 1, 2), dtype=np.float32)
-        step = self.first_step(arrays).astype(np.float64)
+        n_new = int(replanned.sum())
+        if n_new:
+            arrays = feats.arrays()
+            if self.sample:
+                arrays["uniform"] = self.rng.random(n_new, dtype=np.float32)
+                arrays["normal"] = self.rng.standard_normal((n_new, self.replan_steps, 2),
+                                                            dtype=np.float32)
+            # Planned positions relative to now -> the step each vehicle drives, one by one.
+            steps = np.diff(self.plan(arrays).astype(np.float64), axis=1, prepend=0.0)
+            for k, v in zip(np.flatnonzero(replanned), steps):
+                self._plans[ids[k]] = list(v)
+        step = np.stack([self._plans[v].pop(0) for v in ids])
         if self.rules:
             step = self._apply_rules(step, current, scene.movement[scene.controlled])
         self.timing_s["model"] += time.perf_counter() - built

@@ -117,9 +117,10 @@ def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
                 scale: str = "paper", seed: int = DEFAULT_SEED, duration: float | None = None,
                 plan: str = "paper", sample: bool = False, force: bool = False,
                 progress: bool = True, rules: tuple[str, ...] = (),
-                driver_seed: int | None = None) -> Path:
+                driver_seed: int | None = None, replan_steps: int = 1) -> Path:
     """Simulation-in-the-loop on the scale's evaluation demand (seed + 1000), into ``out``;
-    ``rules``: named rules of a learned driver (:data:`.model_driver.RULES`); ``driver_seed``:
+    ``rules``: named rules of a learned driver (:data:`.model_driver.RULES`);
+    ``replan_steps``: steps a learned driver drives of each plan; ``driver_seed``:
     the seed of a sampling driver's draws (default ``seed``; a sweep's repetitions of one
     demand differ in it).
 
@@ -140,7 +141,7 @@ def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
     imap = IntersectionMap()
     driver_seed = seed if driver_seed is None else driver_seed
     the_driver = make_driver(driver, checkpoint, sample=sample, seed=driver_seed, imap=imap,
-                             rules=rules)
+                             rules=rules, replan_steps=replan_steps)
     scenario = Scenario(load_plan(plan, n_links=imap.n_links), eval_seed(seed),
                         duration if duration is not None else sizes.eval_duration)
     expected = {"scenario": scenario.to_json(), "driver": the_driver.name,
@@ -154,7 +155,7 @@ def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
         job = {"out": str(folder), "driver": driver, "checkpoint": checkpoint, "sample": sample,
                "seed": driver_seed, "plan": str(plan), "scenario_seed": scenario.seed,
                "duration": scenario.duration, "scale": sizes.name, "progress": progress,
-               "rules": list(rules)}
+               "rules": list(rules), "replan_steps": replan_steps}
         result = _watch_rollout(folder, job)
     print(result)
     return folder
@@ -228,7 +229,8 @@ def rollout_child() -> None:
     try:
         imap = IntersectionMap()
         driver = make_driver(job["driver"], job["checkpoint"], sample=job["sample"],
-                             seed=job["seed"], imap=imap, rules=tuple(job["rules"]))
+                             seed=job["seed"], imap=imap, rules=tuple(job["rules"]),
+                             replan_steps=job["replan_steps"])
         scenario = Scenario(load_plan(job["plan"], n_links=imap.n_links), job["scenario_seed"],
                             job["duration"])
         frame, meta = simulate(scenario, driver, imap, progress=job["progress"],
@@ -246,7 +248,7 @@ def rollout_child() -> None:
 
 
 def driver_exam(driver: str, checkpoint: str | None, out: str | Path,
-                rules: tuple[str, ...] = ()) -> pd.DataFrame:
+                rules: tuple[str, ...] = (), replan_steps: int = 1) -> pd.DataFrame:
     """The driving exam (:mod:`.exam`) of a driver, written to ``out/exam.csv``; its results."""
     from .drivers import make_driver
     from .exam import run_exam
@@ -254,7 +256,8 @@ def driver_exam(driver: str, checkpoint: str | None, out: str | Path,
     from .intersection_map import IntersectionMap
 
     imap = IntersectionMap()
-    the_driver = make_driver(driver, checkpoint, imap=imap, rules=rules)
+    the_driver = make_driver(driver, checkpoint, imap=imap, rules=rules,
+                             replan_steps=replan_steps)
     if not the_driver.moves_vehicles:
         raise InputError(f"driver {driver} moves no vehicle: the exam is for drivers that do")
     results = run_exam(the_driver, imap)
