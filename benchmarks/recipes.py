@@ -61,8 +61,12 @@ VARIANTS = {
 #: one step of each plan (README, "Executing a plan").
 _PLANNED = ("inttrajsim as specified", "earlier as specified", "inttrajsim recovery",
             "earlier recovery", "inttrajsim stop-and-go + route frame (4 epochs)")
-VARIANTS.update({f"{label}, {n / 10:g} s plans": (*VARIANTS[label][:3], n)
+VARIANTS.update({f"{label} + {n / 10:g} s plans": (*VARIANTS[label][:3], n)
                  for label in _PLANNED for n in (5, 10)})
+VARIANTS.update({f"inttrajsim recovery + {n / 10:g} s plans": (
+    *VARIANTS["inttrajsim recovery"][:3], n) for n in (3, 20)})
+VARIANTS.update({f"inttrajsim recovery + {n / 10:g} s plans + no_reverse": (
+    *VARIANTS["inttrajsim recovery + no_reverse"][:3], n) for n in (5, 10)})
 SHARES = ("Red Light Violation", "Mid-Intersection Stoppage", "Pre-Stopbar Stoppage",
           "Unsafe Deceleration", "Reversing")
 

@@ -27,7 +27,7 @@ from inttrajsim.intersection_map import IntersectionMap
 from inttrajsim.model_driver import OnnxPlan
 from inttrajsim.models import MODELS, build_model
 from inttrajsim.recording import read_recording
-from inttrajsim.train import default_config, resolve_device
+from inttrajsim.checkpoint import default_config, resolve_device
 
 #: Actors per call in the closed-loop timing: about the vehicles a model drives at once
 #: (9 on average in the paper-scale IntTrajSim rollout).

@@ -149,7 +149,7 @@ def tiny_checkpoint(tmp_path_factory):
     import torch
 
     from inttrajsim.models import ModelConfig, build_model
-    from inttrajsim.train import default_config, save_checkpoint
+    from inttrajsim.checkpoint import default_config, save_checkpoint
 
     torch.manual_seed(0)
     config = default_config("inttrajsim", "ci",

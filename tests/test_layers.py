@@ -44,7 +44,7 @@ LAYERS = (
     ("scenario", "intersection_map"),
     ("features", "recording"),
     ("groundtruth", "dataset"),
-    ("models", "perturbation", "evaluate", "train"),
+    ("models", "checkpoint", "perturbation", "evaluate", "train"),
     ("closed_loop", "model_driver", "drivers"),
     ("metrics", "outcomes", "macro", "ssm", "realism", "tables", "evaluation", "exam"),
     ("intervals", "what_if", "figures"),

@@ -15,8 +15,9 @@ from inttrajsim.evaluate import exemplar_tensors, gather
 from inttrajsim.models import (FRAMES, MODELS, IntTrajSim, ModelConfig, build_model, rotate,
                                to_batch)
 from inttrajsim.recording import write_recording
-from inttrajsim.train import (LAST_NAME, default_config, load_checkpoint, read_checkpoint,
-                              save_checkpoint, train)
+from inttrajsim.checkpoint import (LAST_NAME, default_config, load_checkpoint,
+                                   read_checkpoint, save_checkpoint)
+from inttrajsim.train import train
 
 #: A small model for the tests that train: the architecture of docs/DESIGN.md at width 32.
 TINY = dict(hidden=32, future_hidden=16)

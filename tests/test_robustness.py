@@ -134,7 +134,7 @@ def test_a_corrupted_sidecar_is_named_not_a_traceback(tmp_path, capsys, recordin
 @pytest.fixture(scope="module")
 def small_checkpoint(tmp_path_factory):
     from inttrajsim.models import ModelConfig, build_model
-    from inttrajsim.train import default_config, save_checkpoint
+    from inttrajsim.checkpoint import default_config, save_checkpoint
 
     torch.manual_seed(0)
     config = default_config("inttrajsim", "ci", model_config=ModelConfig(hidden=32,
@@ -148,7 +148,7 @@ def small_checkpoint(tmp_path_factory):
 
 def test_checkpoints_without_config_or_with_nan_weights_are_refused(tmp_path, small_checkpoint):
     from inttrajsim.drivers import make_driver
-    from inttrajsim.train import read_checkpoint
+    from inttrajsim.checkpoint import read_checkpoint
 
     path, _, _ = small_checkpoint
     payload = torch.load(path, weights_only=True)
@@ -168,7 +168,8 @@ def test_checkpoints_without_config_or_with_nan_weights_are_refused(tmp_path, sm
 
 
 def test_resume_with_another_thread_count_is_refused(tmp_path, small_checkpoint):
-    from inttrajsim.train import resume_config, train
+    from inttrajsim.checkpoint import resume_config
+    from inttrajsim.train import train
 
     path, _, _ = small_checkpoint
     recorded = torch.load(path, weights_only=True)["threads"]

@@ -65,7 +65,8 @@ def _ssm_check(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace) -> int:
     from .pipeline import check_run_arguments
     from .models import FRAMES, ModelConfig
-    from .train import default_config, resume_config, train
+    from .checkpoint import default_config, resume_config
+    from .train import train
 
     if args.epochs is not None and args.epochs < 1:
         raise InputError(f"--epochs {args.epochs} is not positive: pass at least 1")
@@ -260,8 +261,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "folders OUT/rollouts/LABEL/PLAN/seedS-repR. Finished rollouts are kept: "
                     "rerun the same command to resume a killed sweep.")
     sw.add_argument("--driver", action="append", required=True,
-                    help="[LABEL=]DRIVER[:CHECKPOINT], repeatable: sumo, constant-velocity, "
-                    "inttrajsim:PATH, earlier:PATH; LABEL tells checkpoints of one model apart")
+                    help="[LABEL=]DRIVER[:CHECKPOINT][@N], repeatable: sumo, constant-velocity, "
+                    "inttrajsim:PATH, earlier:PATH; LABEL tells checkpoints of one model apart; "
+                    "@N: a learned driver drives N steps of each plan (simulate --replan-steps)")
     sw.add_argument("--plan", action="append", help="signal plan name or file, repeatable "
                     "(default paper)")
     sw.add_argument("--seeds", type=int, nargs="+", required=True,

@@ -9,8 +9,8 @@ signal link from step to step (:func:`.features.carry_links`: the loop shows it 
 every scene, from each vehicle's entry), builds the features of the controlled vehicles with the
 same builder as training, and returns the first step of the predicted future: the most likely
 mode's mean, or with ``sample`` a draw from the mixture. With ``replan_steps`` N > 1 a vehicle
-drives the first N steps of each plan before the model plans for it again (see
-docs/DESIGN.md, "Executing a plan"): replanning every step, the paper's loop, drives the first
+drives the first N steps of each plan before the model plans for it again (docs/DESIGN.md
+section 7, "Executing a plan"): replanning every step, the paper's loop, drives the first
 step of each plan only, and the first step of a plan never brakes or accelerates by much (a
 change of speed that SUMO's drivers make at an unpredictable step is, from any one step, most
 likely a step or more away), so the deceleration that every plan holds is never driven.
@@ -45,7 +45,7 @@ from .features import (WINDOW, FeatureMap, Features, Scene, build_features, carr
 from .intersection_map import IntersectionMap
 from .scenario import STEP_LENGTH
 from .models import TrajectoryModel
-from .train import load_checkpoint
+from .checkpoint import load_checkpoint
 
 
 _EXPORT_LOCK = threading.Lock()

@@ -303,7 +303,7 @@ def evaluate_open_loop(checkpoints: list[str | Path], data_dir: str | Path, out_
     from .dataset import load_exemplars
     from .evaluate import (CONSTANT_VELOCITY, constant_velocity_metrics, exemplar_tensors,
                            open_loop_metrics, write_table)
-    from .train import load_checkpoint, resolve_device
+    from .checkpoint import load_checkpoint, resolve_device
 
     dev = resolve_device(device)
     models = [(Path(c), *load_checkpoint(c, device=dev)) for c in checkpoints]  # fail early

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from .errors import InputError
 
@@ -18,17 +18,35 @@ MAX_SEED = 2**31 - 1 - EVAL_SEED_OFFSET
 
 @dataclass(frozen=True)
 class Scale:
-    """Sizes of one scale. Durations are the demand horizons in simulated seconds."""
+    """Sizes of one scale. Durations are the demand horizons in simulated seconds;
+    ``training``: the defaults of a training run (:class:`.checkpoint.TrainConfig` fields; the
+    CLI's --epochs and --seed override them)."""
 
     name: str
     train_duration: float
     eval_duration: float
     description: str
+    training: dict = field(default_factory=dict)
 
 
+#: ``paper`` training: 1,344,177 training exemplars (6 h recording, the last 10 % of its time
+#: held out: 151,103 validation exemplars, of which an evenly spaced 10,000 validate each
+#: epoch). An epoch presents a fresh random 700,000 training exemplars (consecutive steps of
+#: one vehicle are nearly identical, so a subsample loses little and gives more frequent
+#: validation and checkpoints); 10 epochs = 7M exemplars, about 5.2 passes over the data.
+#: Measured on the 2-core development machine (paper data, batch 512): IntTrajSim trains at
+#: ~3,200 exemplars/s and validates in ~13 s, i.e. ~3.9 min per epoch and ~40 min per run; the
+#: earlier model at ~3,700/s, ~3.4 min per epoch, ~35 min. The committed checkpoints were
+#: trained this way with the two models side by side, one core each. On a GPU: minutes.
 SCALES: dict[str, Scale] = {
-    "ci": Scale("ci", 600.0, 300.0, "plumbing only: minutes on 2 cores, numbers not meaningful"),
-    "paper": Scale("paper", 21600.0, 4000.0, "the paper's sizes: 6 h training, 4000 s evaluation"),
+    "ci": Scale("ci", 600.0, 300.0, "plumbing only: minutes on 2 cores, numbers not meaningful",
+                dict(epochs=2, batch_size=256, exemplars_per_epoch=None, learning_rate=1e-3,
+                     lr_decay=0.9, grad_clip=5.0, beta_max=1.0, anneal_epochs=1.0,
+                     val_fraction=0.1, val_exemplars=2_000)),
+    "paper": Scale("paper", 21600.0, 4000.0, "the paper's sizes: 6 h training, 4000 s evaluation",
+                   dict(epochs=10, batch_size=512, exemplars_per_epoch=700_000,
+                        learning_rate=1e-3, lr_decay=0.85, grad_clip=5.0, beta_max=1.0,
+                        anneal_epochs=2.0, val_fraction=0.1, val_exemplars=10_000)),
 }
 
 

@@ -66,6 +66,7 @@ class RolloutSpec:
     seed: int
     repetition: int = 0
     sample: bool = False
+    replan_steps: int = 1  # steps a learned driver drives of each plan (1: the paper's loop)
 
     @property
     def name(self) -> str:
@@ -77,14 +78,22 @@ class RolloutSpec:
         return self.seed + REPETITION_SEED_STRIDE * self.repetition
 
 
-def parse_driver(text: str) -> tuple[str, str, str | None]:
-    """``[LABEL=]DRIVER[:CHECKPOINT]`` -> (label, driver, checkpoint)."""
+def parse_driver(text: str) -> tuple[str, str, str | None, int]:
+    """``[LABEL=]DRIVER[:CHECKPOINT][@N]`` -> (label, driver, checkpoint, replan steps N, by
+    default 1)."""
     label, _, rest = text.rpartition("=") if "=" in text else ("", "", text)
+    replan = 1
+    head, at, tail = rest.rpartition("@")
+    if at:
+        if not tail.isdigit():
+            raise InputError(f"--driver {text!r}: after @ comes the number of steps the driver "
+                             f"drives of each plan, e.g. inttrajsim:PATH@5")
+        rest, replan = head, int(tail)
     driver, _, checkpoint = rest.partition(":")
     if not driver:
-        raise InputError(f"--driver {text!r}: write [LABEL=]DRIVER[:CHECKPOINT], e.g. sumo or "
-                         f"inttrajsim:results/paper/checkpoints/inttrajsim/best.pt")
-    return label or driver, driver, checkpoint or None
+        raise InputError(f"--driver {text!r}: write [LABEL=]DRIVER[:CHECKPOINT][@N], e.g. sumo "
+                         f"or inttrajsim:results/paper/checkpoints/inttrajsim/best.pt")
+    return label or driver, driver, checkpoint or None, replan
 
 
 def plan_sweep(drivers: list[str], plans: list[str], seeds: list[int], repetitions: int = 1,
@@ -109,17 +118,17 @@ def plan_sweep(drivers: list[str], plans: list[str], seeds: list[int], repetitio
     for plan in plans:
         load_plan(plan, n_links=imap.n_links)
     parsed = [parse_driver(d) for d in drivers]
-    labels = [label for label, _, _ in parsed]
+    labels = [label for label, *_ in parsed]
     if len(set(labels)) != len(labels):
         raise InputError(f"driver labels {', '.join(labels)} repeat: name each checkpoint "
                          f"apart with LABEL=, e.g. route=inttrajsim:PATH")
-    for label, driver, checkpoint in parsed:
+    for label, driver, checkpoint, replan in parsed:
         if "/" in label or label in (".", ".."):
             raise InputError(f"driver label {label!r} is no folder name: use letters, digits, "
                              f"'-' and '_'")
-        make_driver(driver, checkpoint, sample=sample, imap=imap)
-    return [RolloutSpec(label, driver, checkpoint, plan, seed, r, sample)
-            for label, driver, checkpoint in parsed for plan in plans for seed in seeds
+        make_driver(driver, checkpoint, sample=sample, imap=imap, replan_steps=replan)
+    return [RolloutSpec(label, driver, checkpoint, plan, seed, r, sample, replan)
+            for label, driver, checkpoint, replan in parsed for plan in plans for seed in seeds
             for r in range(repetitions if sample and driver in LEARNED_DRIVERS else 1)]
 
 
@@ -154,7 +163,10 @@ def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> 
     torch.set_num_threads(1)  # one core per worker; the rollout's child takes its own
     folder = Path(out) / ROLLOUTS_DIR / spec.name
     rows_path = folder / ROWS_NAME
-    key = json.dumps({**asdict(spec), "scale": scale, "duration": duration}, sort_keys=True)
+    settings = asdict(spec)
+    if spec.replan_steps == 1:  # the paper's loop: the key of rollouts from before the option
+        del settings["replan_steps"]
+    key = json.dumps({**settings, "scale": scale, "duration": duration}, sort_keys=True)
     spec_path = folder / SPEC_NAME
     if rows_path.exists() and spec_path.exists() and spec_path.read_text() == key:
         wall = float(pd.read_parquet(rows_path, columns=["wall_s"])["wall_s"].iloc[0])
@@ -163,7 +175,7 @@ def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> 
     start = time.perf_counter()
     run_rollout(folder, spec.driver, spec.checkpoint, scale=scale, seed=spec.seed,
                 duration=duration, plan=spec.plan, sample=spec.sample, progress=False,
-                driver_seed=spec.driver_seed)
+                driver_seed=spec.driver_seed, replan_steps=spec.replan_steps)
     frame, meta = read_recording(folder)
     imap = IntersectionMap()
     result = evaluate(frame, meta, imap)

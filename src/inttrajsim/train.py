@@ -7,9 +7,8 @@ posterior first learns to use z, then the prior learns to match it), gradient-no
 validation (:func:`.evaluate.open_loop_metrics` on a fixed, evenly spaced subset of the
 validation period) after every epoch.
 
-Output folder: ``best.pt`` (the epoch of lowest validation NLL: weights, full config, feature
-version, data hash, metrics so far; small), ``last.pt`` (the same plus the optimizer state, for
-``--resume``), ``metrics.csv`` (one row per epoch) and ``config.json``; every file is written
+Output folder: ``best.pt`` and ``last.pt`` (:mod:`.checkpoint`), ``metrics.csv`` (one row per
+epoch) and ``config.json``; every file is written
 to a temporary name and renamed into place, so an interruption never leaves half a file.
 
 Reproducibility: the weights are initialised after ``torch.manual_seed(seed)``; epoch e draws
@@ -17,8 +16,8 @@ its exemplars and its Gumbel noise from generators seeded with ``seed`` and e al
 resumed from ``last.pt`` after epoch e continues exactly as the uninterrupted run would, and
 the same seed gives the same result on the same device (and thread count).
 
-Scales (:data:`SCALE_DEFAULTS`): ``ci`` is plumbing (2 epochs over the ci recording);
-``paper`` is sized for about 90 minutes per model on 2 CPU cores (see its entry).
+Scales (:attr:`.scales.Scale.training`): ``ci`` is plumbing (2 epochs over the ci
+recording); ``paper`` is sized for about 90 minutes per model on 2 CPU cores (see its entry).
 """
 
 from __future__ import annotations
@@ -26,204 +25,29 @@ from __future__ import annotations
 import csv
 import json
 import math
-import pickle
 import time
-import zipfile
-from dataclasses import asdict, dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from .checkpoint import (BEST_NAME, CONFIG_NAME, LAST_NAME, METRICS_NAME, TrainConfig,
+                         read_checkpoint, resolve_device, save_checkpoint)
 from .errors import InputError
 from .evaluate import exemplar_tensors, gather, open_loop_metrics
 from .features import FEATURE_VERSION
 from .fileio import atomic_write
-from .models import MODELS, ModelConfig, TrajectoryModel, build_model
+from .models import build_model
 from .perturbation import perturb
 from .recording import code_version
 
-#: Bumped when the checkpoint layout changes.
-CHECKPOINT_FORMAT = 1
-BEST_NAME, LAST_NAME = "best.pt", "last.pt"
-METRICS_NAME, CONFIG_NAME = "metrics.csv", "config.json"
 #: Epoch e's generators are seeded with ``seed * EPOCH_SEED_STRIDE + e`` (+1 for the Gumbel
 #: noise): distinct for every (seed, epoch) pair of any realistic run.
 EPOCH_SEED_STRIDE = 100_003
 #: Offset of the history perturbation's generator within an epoch's seeds.
 PERTURBATION_SEED_OFFSET = 50_001
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Everything that determines a training run besides the data and the device."""
-
-    model: ModelConfig
-    scale: str
-    epochs: int
-    batch_size: int
-    exemplars_per_epoch: int | None  # None: every training exemplar, every epoch
-    learning_rate: float
-    lr_decay: float  # learning rate multiplied by this after every epoch
-    grad_clip: float  # maximal gradient norm
-    beta_max: float
-    anneal_epochs: float
-    val_fraction: float
-    val_exemplars: int
-    seed: int
-    # Share of every batch whose history is perturbed (:mod:`.perturbation`); 0 in the paper's
-    # recipe and in checkpoints from before the option.
-    perturb_share: float = 0.0
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> TrainConfig:
-        return cls(**{**d, "model": ModelConfig(**d["model"])})
-
-
-#: Per-scale defaults of the training run (the CLI's --epochs and --seed override them).
-#:
-#: ``paper``: 1,344,177 training exemplars (6 h recording, the last 10 % of its time held out:
-#: 151,103 validation exemplars, of which an evenly spaced 10,000 validate each epoch). An
-#: epoch presents a fresh random 700,000 training exemplars (consecutive steps of one vehicle
-#: are nearly identical, so a subsample loses little and gives more frequent validation and
-#: checkpoints); 10 epochs = 7M exemplars, about 5.2 passes over the data. Measured on the
-#: 2-core development machine (paper data, batch 512): IntTrajSim trains at ~3,200
-#: exemplars/s and validates in ~13 s, i.e. ~3.9 min per epoch and ~40 min per run; the
-#: earlier model at ~3,700/s, ~3.4 min per epoch, ~35 min. The committed checkpoints were
-#: trained this way with the two models side by side, one core each. On a GPU: minutes.
-SCALE_DEFAULTS: dict[str, dict] = {
-    "ci": dict(epochs=2, batch_size=256, exemplars_per_epoch=None, learning_rate=1e-3,
-               lr_decay=0.9, grad_clip=5.0, beta_max=1.0, anneal_epochs=1.0,
-               val_fraction=0.1, val_exemplars=2_000),
-    "paper": dict(epochs=10, batch_size=512, exemplars_per_epoch=700_000, learning_rate=1e-3,
-                  lr_decay=0.85, grad_clip=5.0, beta_max=1.0, anneal_epochs=2.0,
-                  val_fraction=0.1, val_exemplars=10_000),
-}
-
-
-def default_config(model: str, scale: str, seed: int = 0, epochs: int | None = None,
-                   **overrides) -> TrainConfig:
-    """The scale's training configuration for ``model`` (``overrides``: any other field)."""
-    if model not in MODELS:
-        raise InputError(f"unknown model {model!r}: use one of {', '.join(MODELS)}")
-    if scale not in SCALE_DEFAULTS:
-        raise InputError(f"unknown scale {scale!r}: use one of {', '.join(SCALE_DEFAULTS)}")
-    fields = {**SCALE_DEFAULTS[scale], **overrides}
-    if epochs is not None:
-        fields["epochs"] = epochs
-    model_config = fields.pop("model_config", ModelConfig(model=model))
-    return TrainConfig(model=model_config, scale=scale, seed=seed, **fields)
-
-
-def resume_config(checkpoint: str | Path, model: str, epochs: int | None = None
-                  ) -> TrainConfig:
-    """The configuration of the run in ``checkpoint``, with ``epochs`` raised if given."""
-    config = TrainConfig.from_dict(read_checkpoint(checkpoint, model)["config"])
-    return config if epochs is None else replace(config, epochs=epochs)
-
-
-def resolve_device(device: str | torch.device) -> torch.device:
-    """``auto`` is CUDA when available, else CPU; asking for an absent CUDA is an error."""
-    if isinstance(device, torch.device):
-        return device
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device == "cuda" and not torch.cuda.is_available():
-        raise InputError("--device cuda but no CUDA GPU is available: use --device cpu or auto")
-    if device not in ("cpu", "cuda"):
-        raise InputError(f"unknown device {device!r}: use auto, cpu or cuda")
-    return torch.device(device)
-
-
-# --------------------------------------------------------------------------- checkpoints
-
-
-
-def save_checkpoint(path: Path, model: TrajectoryModel, config: TrainConfig, data_sha256: str,
-                    epoch: int, metrics: list[dict], optimizer: torch.optim.Optimizer | None
-                    ) -> None:
-    """Write a checkpoint atomically; ``optimizer`` only into the one that resumes."""
-    payload = {
-        "format": CHECKPOINT_FORMAT, "model": config.model.model,
-        "config": config.to_dict(), "feature_version": FEATURE_VERSION,
-        "data_sha256": data_sha256, "epoch": epoch, "metrics": metrics,
-        "code_version": code_version(), "torch_version": str(torch.__version__),
-        "threads": torch.get_num_threads(),
-        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-    }
-    if optimizer is not None:
-        payload["optimizer"] = optimizer.state_dict()
-    atomic_write(path, lambda tmp: torch.save(payload, tmp))
-
-
-def read_checkpoint(path: str | Path, expected_model: str | None = None) -> dict:
-    """The checkpoint's contents, checked; :class:`InputError` naming the problem otherwise."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"no checkpoint at {path}: train one with `inttrajsim train --out DIR`")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError,
-            zipfile.BadZipFile) as exc:
-        raise InputError(f"checkpoint {path} is truncated, corrupted or no checkpoint "
-                         f"({type(exc).__name__}): use another checkpoint or train again"
-                         ) from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise InputError(f"{path} is not an inttrajsim checkpoint of format "
-                         f"{CHECKPOINT_FORMAT}: train again")
-    if ckpt.get("model") not in MODELS:
-        raise InputError(f"checkpoint {path} is of unknown model {ckpt.get('model')!r}")
-    if expected_model is not None and ckpt["model"] != expected_model:
-        raise InputError(f"checkpoint {path} is of model {ckpt['model']!r}, not "
-                         f"{expected_model!r}: pass a checkpoint of {expected_model!r}")
-    missing = [key for key in ("config", "state_dict", "data_sha256", "epoch", "metrics")
-               if key not in ckpt]
-    if missing:
-        raise InputError(f"checkpoint {path} is corrupted (no {', '.join(missing)}): use "
-                         f"another checkpoint or train again")
-    try:
-        TrainConfig.from_dict(ckpt["config"])
-    except (TypeError, KeyError, AttributeError, ValueError) as exc:
-        raise InputError(f"checkpoint {path} has a corrupted config ({type(exc).__name__}: "
-                         f"{exc}): use another checkpoint or train again") from None
-    weights = ckpt["state_dict"]
-    if not isinstance(weights, dict) or not all(isinstance(w, torch.Tensor)
-                                                for w in weights.values()):
-        raise InputError(f"checkpoint {path} has corrupted weights: use another checkpoint "
-                         f"or train again")
-    bad = [name for name, w in weights.items()
-           if w.is_floating_point() and not bool(torch.isfinite(w).all())]
-    if bad:
-        raise InputError(f"checkpoint {path} has NaN or infinite weights ({', '.join(bad[:3])}"
-                         f"{' ...' if len(bad) > 3 else ''}): it cannot drive; use another "
-                         f"checkpoint or train again")
-    if ckpt.get("feature_version") != FEATURE_VERSION:
-        raise InputError(f"checkpoint {path} was trained on feature version "
-                         f"{ckpt.get('feature_version')}, this code builds version "
-                         f"{FEATURE_VERSION}: retrain the model")
-    return ckpt
-
-
-def load_checkpoint(path: str | Path, expected_model: str | None = None,
-                    device: str | torch.device = "cpu") -> tuple[TrajectoryModel, dict]:
-    """The model of a checkpoint, in eval mode on ``device``, and the checkpoint's contents.
-
-    Raises :class:`InputError` for a missing, truncated or corrupted file, a checkpoint of
-    another model than ``expected_model``, or of another feature version.
-    """
-    ckpt = read_checkpoint(path, expected_model)
-    config = TrainConfig.from_dict(ckpt["config"])
-    model = build_model(config.model)
-    try:
-        model.load_state_dict(ckpt["state_dict"])
-    except (RuntimeError, KeyError) as exc:
-        raise InputError(f"checkpoint {path} does not fit its model's architecture ({exc}): "
-                         f"train again") from None
-    return model.to(resolve_device(device)).eval(), ckpt
 
 
 def _write_metrics(path: Path, metrics: list[dict]) -> None:

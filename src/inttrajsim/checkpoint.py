@@ -1,0 +1,175 @@
+"""Checkpoints of the two models: the training configuration they record, writing, reading
+and checking them, and loading a model from one (for training, evaluation and the drivers).
+
+A checkpoint (``best.pt``: the epoch of lowest validation NLL; ``last.pt``: the same plus the
+optimizer state, for ``--resume``) holds the weights, the full :class:`TrainConfig`, the
+feature version, the training data's hash, the metrics so far, the code and torch versions and
+the thread count. Reading one checks all of it and names the problem and the fix
+(:class:`.errors.InputError`) for a missing, truncated or corrupted file, another model, NaN
+weights or another feature version.
+"""
+
+from __future__ import annotations
+
+import pickle
+import zipfile
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import torch
+
+from .errors import InputError
+from .features import FEATURE_VERSION
+from .fileio import atomic_write
+from .models import MODELS, ModelConfig, TrajectoryModel, build_model
+from .recording import code_version
+from .scales import get_scale
+
+#: Bumped when the checkpoint layout changes.
+CHECKPOINT_FORMAT = 1
+BEST_NAME, LAST_NAME = "best.pt", "last.pt"
+METRICS_NAME, CONFIG_NAME = "metrics.csv", "config.json"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that determines a training run besides the data and the device."""
+
+    model: ModelConfig
+    scale: str
+    epochs: int
+    batch_size: int
+    exemplars_per_epoch: int | None  # None: every training exemplar, every epoch
+    learning_rate: float
+    lr_decay: float  # learning rate multiplied by this after every epoch
+    grad_clip: float  # maximal gradient norm
+    beta_max: float
+    anneal_epochs: float
+    val_fraction: float
+    val_exemplars: int
+    seed: int
+    # Share of every batch whose history is perturbed (:mod:`.perturbation`); 0 in the paper's
+    # recipe and in checkpoints from before the option.
+    perturb_share: float = 0.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        return cls(**{**d, "model": ModelConfig(**d["model"])})
+
+
+def default_config(model: str, scale: str, seed: int = 0, epochs: int | None = None,
+                   **overrides) -> TrainConfig:
+    """The scale's training configuration for ``model`` (``overrides``: any other field)."""
+    if model not in MODELS:
+        raise InputError(f"unknown model {model!r}: use one of {', '.join(MODELS)}")
+    fields = {**get_scale(scale).training, **overrides}
+    if epochs is not None:
+        fields["epochs"] = epochs
+    model_config = fields.pop("model_config", ModelConfig(model=model))
+    return TrainConfig(model=model_config, scale=scale, seed=seed, **fields)
+
+
+def resume_config(checkpoint: str | Path, model: str, epochs: int | None = None
+                  ) -> TrainConfig:
+    """The configuration of the run in ``checkpoint``, with ``epochs`` raised if given."""
+    config = TrainConfig.from_dict(read_checkpoint(checkpoint, model)["config"])
+    return config if epochs is None else replace(config, epochs=epochs)
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    """``auto`` is CUDA when available, else CPU; asking for an absent CUDA is an error."""
+    if isinstance(device, torch.device):
+        return device
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise InputError("--device cuda but no CUDA GPU is available: use --device cpu or auto")
+    if device not in ("cpu", "cuda"):
+        raise InputError(f"unknown device {device!r}: use auto, cpu or cuda")
+    return torch.device(device)
+
+
+def save_checkpoint(path: Path, model: TrajectoryModel, config: TrainConfig, data_sha256: str,
+                    epoch: int, metrics: list[dict], optimizer: torch.optim.Optimizer | None
+                    ) -> None:
+    """Write a checkpoint atomically; ``optimizer`` only into the one that resumes."""
+    payload = {
+        "format": CHECKPOINT_FORMAT, "model": config.model.model,
+        "config": config.to_dict(), "feature_version": FEATURE_VERSION,
+        "data_sha256": data_sha256, "epoch": epoch, "metrics": metrics,
+        "code_version": code_version(), "torch_version": str(torch.__version__),
+        "threads": torch.get_num_threads(),
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+    }
+    if optimizer is not None:
+        payload["optimizer"] = optimizer.state_dict()
+    atomic_write(path, lambda tmp: torch.save(payload, tmp))
+
+
+def read_checkpoint(path: str | Path, expected_model: str | None = None) -> dict:
+    """The checkpoint's contents, checked; :class:`InputError` naming the problem otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"no checkpoint at {path}: train one with `inttrajsim train --out DIR`")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError,
+            zipfile.BadZipFile) as exc:
+        raise InputError(f"checkpoint {path} is truncated, corrupted or no checkpoint "
+                         f"({type(exc).__name__}): use another checkpoint or train again"
+                         ) from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise InputError(f"{path} is not an inttrajsim checkpoint of format "
+                         f"{CHECKPOINT_FORMAT}: train again")
+    if ckpt.get("model") not in MODELS:
+        raise InputError(f"checkpoint {path} is of unknown model {ckpt.get('model')!r}")
+    if expected_model is not None and ckpt["model"] != expected_model:
+        raise InputError(f"checkpoint {path} is of model {ckpt['model']!r}, not "
+                         f"{expected_model!r}: pass a checkpoint of {expected_model!r}")
+    missing = [key for key in ("config", "state_dict", "data_sha256", "epoch", "metrics")
+               if key not in ckpt]
+    if missing:
+        raise InputError(f"checkpoint {path} is corrupted (no {', '.join(missing)}): use "
+                         f"another checkpoint or train again")
+    try:
+        TrainConfig.from_dict(ckpt["config"])
+    except (TypeError, KeyError, AttributeError, ValueError) as exc:
+        raise InputError(f"checkpoint {path} has a corrupted config ({type(exc).__name__}: "
+                         f"{exc}): use another checkpoint or train again") from None
+    weights = ckpt["state_dict"]
+    if not isinstance(weights, dict) or not all(isinstance(w, torch.Tensor)
+                                                for w in weights.values()):
+        raise InputError(f"checkpoint {path} has corrupted weights: use another checkpoint "
+                         f"or train again")
+    bad = [name for name, w in weights.items()
+           if w.is_floating_point() and not bool(torch.isfinite(w).all())]
+    if bad:
+        raise InputError(f"checkpoint {path} has NaN or infinite weights ({', '.join(bad[:3])}"
+                         f"{' ...' if len(bad) > 3 else ''}): it cannot drive; use another "
+                         f"checkpoint or train again")
+    if ckpt.get("feature_version") != FEATURE_VERSION:
+        raise InputError(f"checkpoint {path} was trained on feature version "
+                         f"{ckpt.get('feature_version')}, this code builds version "
+                         f"{FEATURE_VERSION}: retrain the model")
+    return ckpt
+
+
+def load_checkpoint(path: str | Path, expected_model: str | None = None,
+                    device: str | torch.device = "cpu") -> tuple[TrajectoryModel, dict]:
+    """The model of a checkpoint, in eval mode on ``device``, and the checkpoint's contents.
+
+    Raises :class:`InputError` for a missing, truncated or corrupted file, a checkpoint of
+    another model than ``expected_model``, or of another feature version.
+    """
+    ckpt = read_checkpoint(path, expected_model)
+    config = TrainConfig.from_dict(ckpt["config"])
+    model = build_model(config.model)
+    try:
+        model.load_state_dict(ckpt["state_dict"])
+    except (RuntimeError, KeyError) as exc:
+        raise InputError(f"checkpoint {path} does not fit its model's architecture ({exc}): "
+                         f"train again") from None
+    return model.to(resolve_device(device)).eval(), ckpt
