@@ -9,7 +9,8 @@ import pandas as pd
 import pytest
 
 from inttrajsim.cli import main
-from inttrajsim.intervals import paired_difference, seed_intervals, t_interval, verdict
+from inttrajsim.intervals import (goal_table, paired_difference, seed_intervals, t_interval,
+                                  verdict)
 from inttrajsim.scenario import plans_dir
 from inttrajsim.sweep import ROLLOUTS_DIR, ROWS_NAME, plan_sweep, run_sweep
 
@@ -82,12 +83,46 @@ def test_a_failing_rollout_is_reported_and_the_others_finish(tmp_path):
     (["--driver", "sumo", "--seeds", "-4"], "out of range"),
     (["--driver", "sumo", "--driver", "sumo", "--seeds", "1"], "labels"),
     (["--driver", "sumo", "--seeds", "1", "--repetitions", "0"], "not positive"),
+    (["--driver", "sumo@5", "--seeds", "1"], "makes no plan"),
+    (["--driver", "inttrajsim:x.pt@five", "--seeds", "1"], "after @"),
 ])
 def test_bad_sweeps_are_refused_before_anything_runs(argv, message, tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["sweep", *argv, "--scale", "ci", "--out", str(out)]) == 2
     assert message in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_goal_table_known_answers():
+    """Two seeds of a driver against SUMO: every goal's measured mean and verdict by hand."""
+    rows = []
+    for seed, (exit_lane, back, red, mid, tt) in enumerate(
+            [(99, 0, 3, 2, 33.0), (97, 0, 5, 4, 36.0)]):
+        for label, values in (("m", dict(exit_lane=exit_lane, back=back, red=red, mid=mid,
+                                          tt=tt)),
+                              ("sumo", dict(exit_lane=100, back=0, red=0, mid=1, tt=30.0))):
+            def add(source, cluster, metric, value):
+                rows.append({"label": label, "plan": "paper", "seed": seed, "repetition": 0,
+                             "source": source, "cluster": cluster, "metric": metric,
+                             "value": float(value)})
+            add("outcomes", "all", "vehicles", 100)
+            add("outcomes", "all", "exit_lane", values["exit_lane"])
+            add("outcomes", "all", "back_across_entry", values["back"])
+            for metric in ("Reversing", "Unsafe Deceleration", "Pre-Stopbar Stoppage"):
+                add("table", "Total", metric, 0)
+            add("table", "Total", "Red Light Violation", values["red"])
+            add("table", "Total", "Mid-Intersection Stoppage", values["mid"])
+            add("macro", "movement EB T", "travel_time_mean_s", values["tt"])
+            add("macro", "movement EB L", "travel_time_mean_s", 50.0)
+    goals = goal_table(pd.DataFrame(rows), "m").set_index("goal")
+    assert goals.loc["no vehicle leaves backwards", "met"] == "yes"
+    assert goals.loc["leave through an exit lane (%)", "measured"].startswith("98.0")
+    assert goals.loc["leave through an exit lane (%)", "met"] == "yes"
+    assert goals.loc["Red Light Violation (%)", "measured"].startswith("4.0")
+    assert goals.loc["Red Light Violation (%)", "met"] == "yes"
+    assert goals.loc["Mid-Intersection Stoppage (%)", "met"] == "no"  # 3 % > 2 x 1 %
+    travel = goals.loc["mean travel time of every movement vs sumo (worst: EB T, %)"]
+    assert travel["measured"].startswith("15.0") and travel["met"] == "no"  # +10 %, +20 %
 
 
 def test_t_interval_known_answer():

@@ -155,3 +155,56 @@ def markdown(table: pd.DataFrame, caption: str = "") -> str:
               "|" + "|".join(["---"] * len(table.columns)) + "|"]
     lines += ["| " + " | ".join(map(str, row)) + " |" for row in table.itertuples(index=False)]
     return "\n".join(lines) + "\n"
+
+
+#: The realism goals of a recipe in the loop (docs/loop.md, "Goals"): the Total row's share
+#: (%) of a metric at most a bound, or at most a multiple of the reference driver's share.
+SHARE_BOUNDS = {"Reversing": 2.5, "Unsafe Deceleration": 1.1, "Red Light Violation": 5.0}
+SHARE_MULTIPLES = {"Mid-Intersection Stoppage": 2.0, "Pre-Stopbar Stoppage": 2.0}
+MIN_EXIT_LANE_PCT = 97.0
+MAX_TRAVEL_TIME_OFF = 0.10
+
+
+def goal_table(table: pd.DataFrame, label: str, reference: str = "sumo", plan: str = "paper"
+               ) -> pd.DataFrame:
+    """``label``'s goals on ``plan``, each as mean [t interval] over seeds against its target
+    and met or not (by the mean; "no backward exit" in every seed): no vehicle back across its
+    entry, exit-lane share, the :data:`SHARE_BOUNDS` and :data:`SHARE_MULTIPLES` of the Total
+    row's shares, and the mean travel time of every movement within
+    :data:`MAX_TRAVEL_TIME_OFF` of the reference's on the same demands (the worst movement's
+    mean relative difference over seeds)."""
+    def values(who: str, source: str, cluster: str, metric: str) -> pd.Series:
+        return _seed_values(table, who, plan, source, cluster, metric)
+
+    vehicles = values(label, "outcomes", "all", "vehicles")
+    rows = []
+
+    def add(goal: str, target: str, series: pd.Series, met: bool, digits: int = 1) -> None:
+        rows.append({"goal": goal, "target": target, "seeds": len(series),
+                     "measured": format_interval(*t_interval(series.to_numpy()), digits),
+                     "met": "yes" if met else "no"})
+
+    back = values(label, "outcomes", "all", "back_across_entry")
+    add("no vehicle leaves backwards", "0 in every seed", back, bool((back == 0).all()), 0)
+    exit_share = 100 * values(label, "outcomes", "all", "exit_lane") / vehicles
+    add("leave through an exit lane (%)", f">= {MIN_EXIT_LANE_PCT:g}", exit_share,
+        exit_share.mean() >= MIN_EXIT_LANE_PCT)
+    ref_vehicles = values(reference, "outcomes", "all", "vehicles")
+    for metric, bound in SHARE_BOUNDS.items():
+        share = 100 * values(label, "table", "Total", metric) / vehicles
+        add(f"{metric} (%)", f"<= {bound:g}", share, share.mean() <= bound)
+    for metric, factor in SHARE_MULTIPLES.items():
+        share = 100 * values(label, "table", "Total", metric) / vehicles
+        ref = 100 * values(reference, "table", "Total", metric) / ref_vehicles
+        add(f"{metric} (%)", f"<= {factor:g} x {reference} ({ref.mean():.1f})", share,
+            share.mean() <= factor * ref.mean())
+    movements = sorted(c for c in table.loc[table["source"] == "macro", "cluster"].unique()
+                       if c.startswith("movement ") and c != "movement all")
+    off = {m: (values(label, "macro", m, "travel_time_mean_s")
+               / values(reference, "macro", m, "travel_time_mean_s") - 1).dropna()
+           for m in movements}
+    worst = max(off, key=lambda m: abs(off[m].mean()))
+    add(f"mean travel time of every movement vs {reference} (worst: {worst[9:]}, %)",
+        f"within +-{100 * MAX_TRAVEL_TIME_OFF:g}", 100 * off[worst],
+        all(abs(s.mean()) <= MAX_TRAVEL_TIME_OFF for s in off.values()))
+    return pd.DataFrame.from_records(rows)

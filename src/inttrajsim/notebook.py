@@ -18,7 +18,8 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 NOTEBOOKS = ("01_data", "02_train", "03_closed_loop", "04_paper", "05_sweep", "06_what_if")
 MODELS = LEARNED_DRIVERS
 DRIVERS = tuple(ALL_DRIVERS)
-#: The sweeps of notebooks 05_sweep (``paper``: Tables I-III over seeds) and 06_what_if
+#: The sweeps of notebooks 05_sweep (``paper``: Tables I-III over seeds; ``plans``, where a
+#: scale has it: the recovery recipe driving plans) and 06_what_if
 #: (``what_if``: the plans), per scale: `inttrajsim sweep` driver specs (checkpoints relative
 #: to the repository), plans and seeds. Both sweep into results/SCALE/sweep and share its
 #: finished rollouts. The evaluation seeds are not the validation seed (7) that chose the
@@ -41,6 +42,14 @@ SWEEPS: dict[str, dict[str, dict]] = {
                                 "earlier/best.pt"],
                     "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
                     "seeds": [42, 43, 44, 45, 46]},
+        # The recovery checkpoints driving 0.5 s plans (@5: docs/DESIGN.md section 7; N
+        # chosen on the validation seed 7, benchmarks/recipes.py).
+        "plans": {"drivers": ["sumo",
+                              "inttrajsim-recovery-plans=inttrajsim:results/paper/"
+                              "checkpoints_recovery/inttrajsim/best.pt@5",
+                              "earlier-recovery-plans=earlier:results/paper/"
+                              "checkpoints_recovery/earlier/best.pt@5"],
+                  "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
     },
     "ci": {
         "paper": {"drivers": ["sumo", "inttrajsim:results/ci/checkpoints/inttrajsim/best.pt",
