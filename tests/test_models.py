@@ -466,3 +466,24 @@ def test_history_perturbation_moves_every_relative_input_consistently(batch):
     from inttrajsim.models import route_rotation
     along = (d * route_rotation(batch)).sum(-1)
     assert along.abs().max() < 1e-5
+
+
+def test_sigma_floor_bounds_every_step_and_old_configs_keep_the_papers(batch):
+    """``sigma_floor_m`` floors each step's standard deviation; configs without the key (older
+    checkpoints) are the paper's 1 cm; a floor outside (0, 20 m) is refused."""
+    import math
+
+    from inttrajsim.checkpoint import TrainConfig
+
+    for floor in (0.01, 0.001):
+        model = make("inttrajsim", sigma_floor_m=floor)
+        with torch.no_grad():
+            log_sigma = model.mixture(batch).log_sigma
+        assert float(log_sigma.min()) >= math.log(floor) - 1e-6
+    old = default_config("inttrajsim", "ci").to_dict()
+    del old["model"]["sigma_floor_m"], old["drop_forced_stops"]
+    config = TrainConfig.from_dict(old)
+    assert config.model.sigma_floor_m == 0.01 and not config.drop_forced_stops
+    for bad in (0.0, -1.0, 25.0):
+        with pytest.raises(ValueError, match="sigma floor"):
+            ModelConfig(sigma_floor_m=bad)

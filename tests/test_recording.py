@@ -177,3 +177,34 @@ def test_random_stops_make_vehicles_stand_on_a_free_road(imap, paper_plan):
     last = f.groupby("vehicle_id").tail(1).set_index("vehicle_id")
     assert (last.loc[sorted(leaving), "lane_id"].map(lambda lane: imap.lanes[lane].kind)
             == "exit").all()
+    # The sidecar's forced stops are SUMO's standing at the stop: no progress along the lane
+    # (a lane change under way may still slide the car sideways; checked where the stop lies
+    # inside the study area: up to 55 m before the line it may not).
+    forced = meta["forced_stops"]
+    along = pd.Series(rows.along, index=pd.MultiIndex.from_frame(f[["vehicle_id", "step"]]))
+    checked = 0
+    for vid, (first, last_step) in forced.items():
+        standing = along.loc[vid].loc[first:last_step] if vid in along.index else []
+        if len(standing) == last_step - first + 1:
+            assert np.ptp(standing.to_numpy()) < 0.05, vid
+            checked += 1
+    assert checked >= 3
+
+
+def test_forced_stop_exemplars_known_answer():
+    """The exemplars whose future is a forced stop, by hand; none without random stops; a
+    stop-and-go recording without the record is refused."""
+    from inttrajsim.dataset import (FORCED_KEEP_STEPS, FORCED_LEAD_STEPS, ExemplarSet,
+                                    forced_stop_exemplars)
+
+    steps = np.arange(0, 400)
+    ex = ExemplarSet({"vehicle": np.r_[np.zeros(400, int), np.ones(400, int)],
+                      "step": np.r_[steps, steps]}, {"vehicle_ids": ["a", "b"]})
+    meta = {"random_stops": {"fraction": 0.3}, "forced_stops": {"a": [200, 300]}}
+    mask = forced_stop_exemplars(ex, meta, "rec")
+    expected = np.r_[(steps >= 200 - FORCED_LEAD_STEPS) & (steps < 300 - FORCED_KEEP_STEPS),
+                     np.zeros(400, bool)]
+    np.testing.assert_array_equal(mask, expected)
+    assert not forced_stop_exemplars(ex, {"random_stops": None}, "rec").any()
+    with pytest.raises(InputError, match="regenerate it"):
+        forced_stop_exemplars(ex, {"random_stops": {"fraction": 0.3}}, "rec")

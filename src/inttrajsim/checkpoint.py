@@ -51,6 +51,9 @@ class TrainConfig:
     # Share of every batch whose history is perturbed (:mod:`.perturbation`); 0 in the paper's
     # recipe and in checkpoints from before the option.
     perturb_share: float = 0.0
+    # Leave out the exemplars whose future is a forced stop of a stop-and-go recording
+    # (:func:`.dataset.forced_stop_exemplars`); False in checkpoints from before the option.
+    drop_forced_stops: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)

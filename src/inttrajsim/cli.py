@@ -92,8 +92,13 @@ def _train(args: argparse.Namespace) -> int:
                              f"to 1")
         if args.frame not in FRAMES:
             raise InputError(f"--frame {args.frame!r}: use one of {', '.join(FRAMES)}")
+        if not 0.0 < args.sigma_floor < 20.0:
+            raise InputError(f"--sigma-floor {args.sigma_floor} m: pass a standard deviation "
+                             f"above 0 and below 20 m (the paper's: 0.01)")
         overrides["perturb_share"] = args.perturb
-        overrides["model_config"] = ModelConfig(model=args.model, frame=args.frame)
+        overrides["drop_forced_stops"] = args.drop_forced_stops
+        overrides["model_config"] = ModelConfig(model=args.model, frame=args.frame,
+                                                sigma_floor_m=args.sigma_floor)
         config = default_config(args.model, args.scale, seed=args.seed, epochs=args.epochs,
                                 **overrides)
     last = train(config, data, args.out, device=args.device, resume=args.resume,
@@ -185,6 +190,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "and target rotated into each vehicle's route direction")
     tr.add_argument("--perturb", type=float, default=0.0, help="share of each batch whose "
                     "history is perturbed (lateral drift or creep; default 0, the paper's)")
+    tr.add_argument("--drop-forced-stops", action="store_true", help="leave out the exemplars "
+                    "whose future is a forced stop of a --random-stops recording")
+    tr.add_argument("--sigma-floor", type=float, default=0.01, metavar="M", help="floor of "
+                    "each predicted step's standard deviation in m (default 0.01, the paper's)")
     tr.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
     tr.add_argument("--threads", type=int, help="torch CPU threads (default: torch's, or with "
                     "--resume the checkpoint's); results depend on it and it is recorded")

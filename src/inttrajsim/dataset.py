@@ -219,6 +219,38 @@ def load_exemplars(rec_dir: str | Path, imap: IntersectionMap | None = None,
     return _load_cached(build_cached(key, build))
 
 
+#: A stop-and-go recording's forced stop covers the exemplars from this many steps before
+#: SUMO reports the vehicle standing at its stop (its braking towards the stop enters the 2 s
+#: future) to this many steps before it moves off (the future is then the start from rest).
+FORCED_LEAD_STEPS = 60
+FORCED_KEEP_STEPS = 5
+
+
+def forced_stop_exemplars(ex: ExemplarSet, meta: dict, rec_dir: str | Path) -> np.ndarray:
+    """Mask (len(ex),) of the exemplars whose future is a forced stop (``vehicle.setStop`` of
+    :class:`.groundtruth.RandomStops`), from the recording's sidecar ``meta``: nothing in a
+    recording without random stops. Such a future (braking for no reason, then standing on a
+    free road for 2-20 s) is no driving to learn; the start from rest after it is.
+    """
+    if not meta.get("random_stops"):
+        return np.zeros(len(ex), dtype=bool)
+    stops = meta.get("forced_stops")
+    if stops is None:
+        raise InputError(f"recording {rec_dir} has random stops but no record of when each "
+                         f"vehicle stood (made before it was recorded): regenerate it with "
+                         f"`inttrajsim generate --random-stops SHARE --force`, or train "
+                         f"without --drop-forced-stops")
+    index = {v: i for i, v in enumerate(ex.meta["vehicle_ids"])}
+    never = 2**40  # a step no recording reaches
+    first, last = np.full(len(index), never), np.full(len(index), -never)
+    for vid, (a, b) in stops.items():
+        if vid in index:
+            first[index[vid]], last[index[vid]] = a, b
+    vehicle, step = ex.arrays["vehicle"], ex.arrays["step"]
+    return ((step >= first[vehicle] - FORCED_LEAD_STEPS)
+            & (step < last[vehicle] - FORCED_KEEP_STEPS))
+
+
 def time_split(steps: np.ndarray, val_fraction: float = VAL_FRACTION
                ) -> tuple[np.ndarray, np.ndarray]:
     """Indices of training and validation exemplars, split by time, not by random rows.

@@ -173,14 +173,16 @@ class RandomStops:
                 "duration_s": list(self.duration_s)}
 
     def apply(self, vid: str, rng: np.random.Generator, imap: IntersectionMap,
-              movement: tuple[str, str]) -> None:
+              movement: tuple[str, str]) -> bool:
+        """Draw whether ``vid`` stops and where; True if it was given a stop."""
         if rng.uniform() >= self.fraction:
-            return
+            return False
         link = imap.links[rng.choice(imap.movements[movement])]
         lane = imap.lanes[link.from_lane]
         position = lane.centre_line.length - rng.uniform(*self.distance_m)
         libsumo.vehicle.setStop(vid, lane.edge_id, position, lane.index,
                                 float(rng.uniform(*self.duration_s)))
+        return True
 
 
 def record_ground_truth(scenario: Scenario, imap: IntersectionMap | None = None,
@@ -192,21 +194,30 @@ def record_ground_truth(scenario: Scenario, imap: IntersectionMap | None = None,
     With ``diagnostics`` the table also holds SUMO's own speed, acceleration, lane and lateral
     offset (columns :data:`DIAGNOSTIC_COLUMNS`), which the writer drops. ``extra_options`` are
     appended to SUMO's command line (measurement devices such as SSM). With ``stops``, vehicles
-    are made to stop at random places (:class:`RandomStops`); the sidecar says so.
+    are made to stop at random places (:class:`RandomStops`); the sidecar says so, and its
+    ``forced_stops`` gives each stopped vehicle's first and last step standing at its stop.
     """
     imap = imap or IntersectionMap()
     variables = _TRACKED + (_DIAGNOSTIC if diagnostics else ())
     run = SumoRun(scenario, imap, variables, progress, extra_options)
     rows: list[tuple] = []
     rng = np.random.default_rng(scenario.seed)
-    stopped: set[str] = set()
+    drawn: set[str] = set()
+    pending: set[str] = set()  # given a stop that has not ended yet
+    forced: dict[str, list[int]] = {}  # first and last step SUMO reports the vehicle stopped
     for step, results in run.steps():
         index = run.vehicle_index
         if stops is not None:
             for vid in results:  # in departure order: the draws are reproducible
-                if vid not in stopped:
-                    stops.apply(vid, rng, imap, run.movements[index[vid]])
-                    stopped.add(vid)
+                if vid not in drawn:
+                    if stops.apply(vid, rng, imap, run.movements[index[vid]]):
+                        pending.add(vid)
+                    drawn.add(vid)
+            for vid in sorted(pending & results.keys()):
+                if libsumo.vehicle.isStopped(vid):
+                    forced.setdefault(vid, [step, step])[1] = step
+                elif vid in forced:
+                    pending.discard(vid)
         for vid, values in results.items():
             rows.append((index[vid], step, *values[_TRACKED[0]], values[_TRACKED[1]], 0,
                          *(values[v] for v in variables[2:])))
@@ -214,8 +225,9 @@ def record_ground_truth(scenario: Scenario, imap: IntersectionMap | None = None,
         rows, columns=[*RAW_COLUMNS, *(DIAGNOSTIC_COLUMNS if diagnostics else ())])
     frame = to_recording(raw, list(run.vehicle_index), run.movements, imap, run.timeline,
                          ("sumo",), diagnostics)
+    extra = {"forced_stops": dict(sorted(forced.items()))} if stops is not None else {}
     return frame, run.metadata("ground_truth", "sumo", frame, checkpoint_sha256=None,
-                               random_stops=stops.to_json() if stops else None)
+                               random_stops=stops.to_json() if stops else None, **extra)
 
 
 def to_recording(raw: pd.DataFrame, ids: list[str], movements: list[tuple[str, str]],

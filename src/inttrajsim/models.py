@@ -62,9 +62,10 @@ VELOCITY_SCALE = 10.0
 ACCELERATION_SCALE = 5.0
 #: Absolute positions (earlier model) are scaled by the study area's half width.
 INTERSECTION_SCALE = STUDY_HALF_WIDTH
-#: Bounds of each step's log standard deviation (m): 1 cm to 20 m. The floor keeps the
-#: likelihood of SUMO's very regular motion finite; the ceiling exceeds any 2 s error.
-LOG_SIGMA_MIN = math.log(0.01)
+#: Bounds of each step's standard deviation (m): by default 1 cm (:attr:`ModelConfig.
+#: sigma_floor_m`) to 20 m. The floor keeps the likelihood of SUMO's very regular motion
+#: finite; the ceiling exceeds any 2 s error.
+SIGMA_FLOOR_M = 0.01
 LOG_SIGMA_MAX = math.log(20.0)
 #: |correlation| of each step's Gaussian stays below this, keeping its covariance invertible.
 RHO_LIMIT = 0.95
@@ -100,10 +101,16 @@ class ModelConfig:
     # "world" (the paper's recipe) or "route" (the module docstring); checkpoints from before
     # the option have no such key and are "world".
     frame: str = "world"
+    # Floor (m) of each step's standard deviation. At the paper's 1 cm a standing vehicle's
+    # mean may drift by millimetres per step at almost no cost in likelihood, and the loop
+    # then counts it as reversing; checkpoints from before the option have 1 cm.
+    sigma_floor_m: float = SIGMA_FLOOR_M
 
     def __post_init__(self) -> None:
         if self.frame not in FRAMES:
             raise ValueError(f"frame {self.frame!r}: one of {FRAMES}")
+        if not 0.0 < self.sigma_floor_m < math.exp(LOG_SIGMA_MAX):
+            raise ValueError(f"sigma floor {self.sigma_floor_m!r} m: above 0 and below 20 m")
 
 
 def _encoder_autocast(precision: str, device: torch.device, training: bool) -> torch.autocast:
@@ -331,6 +338,7 @@ class LatentDecoder(nn.Module):
         h, k = config.hidden, config.modes
         self.modes, self.hidden, self.horizon = k, h, config.horizon
         self.precision = config.encoder_precision
+        self.log_sigma_min = math.log(config.sigma_floor_m)
         self.future_encoder = nn.LSTM(2, config.future_hidden, batch_first=True,
                                       bidirectional=True)
         self.prior = _mlp(enc_dim, h, k)
@@ -371,7 +379,7 @@ class LatentDecoder(nn.Module):
             out = self.head(state)
             y = y + out[:, :2]
             means.append(y)
-            log_sigmas.append(out[:, 2:4].clamp(LOG_SIGMA_MIN, LOG_SIGMA_MAX))
+            log_sigmas.append(out[:, 2:4].clamp(self.log_sigma_min, LOG_SIGMA_MAX))
             rhos.append(RHO_LIMIT * torch.tanh(out[:, 4]))
         return torch.stack(means, 1), torch.stack(log_sigmas, 1), torch.stack(rhos, 1)
 

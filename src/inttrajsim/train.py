@@ -96,7 +96,8 @@ def train(config: TrainConfig, data_dir: str | Path | list, out_dir: str | Path,
 def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
            device: str | torch.device,
            resume: str | Path | None, progress: bool, threads: int | None) -> dict:
-    from .dataset import load_exemplars, time_split
+    from .dataset import forced_stop_exemplars, load_exemplars, time_split
+    from .recording import read_metadata
 
     dev = resolve_device(device)
     if resume is None and (out / LAST_NAME).exists():
@@ -133,6 +134,9 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
     # the first recording's last 10 % alone, comparable with a run on that recording only.
     offsets = np.cumsum([0, *(len(ex) for ex in sets)])
     splits = [time_split(ex.arrays["step"], config.val_fraction) for ex in sets]
+    if config.drop_forced_stops:
+        splits = [(train[~forced_stop_exemplars(ex, read_metadata(d), d)[train]], val)
+                  for (train, val), ex, d in zip(splits, sets, dirs)]
     train_idx = np.concatenate([train + off for (train, _), off in zip(splits, offsets)])
     val_idx = splits[0][1]
     if len(train_idx) == 0 or len(val_idx) == 0:
