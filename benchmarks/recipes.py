@@ -67,6 +67,15 @@ VARIANTS.update({f"inttrajsim recovery + {n / 10:g} s plans": (
     *VARIANTS["inttrajsim recovery"][:3], n) for n in (3, 20)})
 VARIANTS.update({f"inttrajsim recovery + {n / 10:g} s plans + no_reverse": (
     *VARIANTS["inttrajsim recovery + no_reverse"][:3], n) for n in (5, 10)})
+#: The recovery recipe trained without the exemplars whose future is a forced stop
+#: (--drop-forced-stops), and with a 1 mm floor on each step's standard deviation
+#: (--sigma-floor 0.001), each driving first steps and 0.5 s plans.
+for _label, _folder in (("inttrajsim recovery, forced stops dropped", "stops_dropped"),
+                        ("inttrajsim recovery, forced stops dropped, 1 mm floor",
+                         "stops_dropped_floor")):
+    for _n in (1, 5):
+        VARIANTS[_label + (f" + {_n / 10:g} s plans" if _n > 1 else "")] = (
+            "inttrajsim", f"results/paper/checkpoints_{_folder}/inttrajsim/best.pt", (), _n)
 SHARES = ("Red Light Violation", "Mid-Intersection Stoppage", "Pre-Stopbar Stoppage",
           "Unsafe Deceleration", "Reversing")
 

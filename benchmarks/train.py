@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from inttrajsim.dataset import recording_exemplars
-from inttrajsim.evaluate import exemplar_tensors, gather
+from inttrajsim.open_loop import exemplar_tensors, gather
 from inttrajsim.intersection_map import IntersectionMap
 from inttrajsim.model_driver import OnnxPlan
 from inttrajsim.models import MODELS, build_model

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from inttrajsim.groundtruth import kinematics
+from inttrajsim.sumo_run import kinematics
 from inttrajsim.intersection_map import IntersectionMap
 from inttrajsim.recording import COLUMNS, annotate
 

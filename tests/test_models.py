@@ -11,7 +11,7 @@ import torch
 from inttrajsim.cli import main
 from inttrajsim.dataset import recording_exemplars
 from inttrajsim.errors import InputError
-from inttrajsim.evaluate import exemplar_tensors, gather
+from inttrajsim.open_loop import exemplar_tensors, gather
 from inttrajsim.models import (FRAMES, MODELS, IntTrajSim, ModelConfig, build_model, rotate,
                                to_batch)
 from inttrajsim.recording import write_recording

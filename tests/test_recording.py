@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from inttrajsim.errors import InputError
-from inttrajsim.groundtruth import DIAGNOSTIC_COLUMNS
+from inttrajsim.sumo_run import DIAGNOSTIC_COLUMNS
 from inttrajsim.intersection_map import STUDY_HALF_WIDTH
 from inttrajsim.recording import COLUMNS, SCHEMA, read_recording, write_recording
 

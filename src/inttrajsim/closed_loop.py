@@ -44,7 +44,7 @@ import numpy as np
 import pandas as pd
 
 from .features import HEADING_MIN_STEP
-from .groundtruth import RAW_COLUMNS, SumoRun, to_recording
+from .sumo_run import RAW_COLUMNS, SumoRun, to_recording
 from .intersection_map import IntersectionMap
 from .scenario import STEP_LENGTH, Scenario
 
@@ -243,7 +243,7 @@ class _Stopwatch:
 
 
 def _raw_frame(steps: list[tuple[np.ndarray, ...]]) -> pd.DataFrame:
-    """The raw rows (:data:`.groundtruth.RAW_COLUMNS`) of the loop's steps, each step given as
+    """The raw rows (:data:`.sumo_run.RAW_COLUMNS`) of the loop's steps, each step given as
     its column arrays."""
     columns = zip(*steps) if steps else [[np.empty(0)]] * len(RAW_COLUMNS)
     return pd.DataFrame({name: np.concatenate(parts) for name, parts in zip(RAW_COLUMNS, columns)})

@@ -19,6 +19,10 @@ import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # annotations only: writing a table needs no pandas import here
+    import pandas as pd
 
 from .errors import InputError
 
@@ -54,6 +58,11 @@ def atomic_write(path: str | Path, write: Callable[[Path], None]) -> Path:
 
 def atomic_write_text(path: str | Path, text: str) -> Path:
     return atomic_write(path, lambda tmp: tmp.write_text(text))
+
+
+def atomic_write_csv(path: str | Path, table: pd.DataFrame, index: bool = False) -> Path:
+    """``table.to_csv`` through :func:`atomic_write` (the notebooks' tables)."""
+    return atomic_write(path, lambda tmp: table.to_csv(tmp, index=index))
 
 
 def check_output_folder(folder: str | Path, option: str = "--out") -> Path:

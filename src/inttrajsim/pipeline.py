@@ -301,7 +301,7 @@ def evaluate_open_loop(checkpoints: list[str | Path], data_dir: str | Path, out_
     import numpy as np
 
     from .dataset import load_exemplars
-    from .evaluate import (CONSTANT_VELOCITY, constant_velocity_metrics, exemplar_tensors,
+    from .open_loop import (CONSTANT_VELOCITY, constant_velocity_metrics, exemplar_tensors,
                            open_loop_metrics, write_table)
     from .checkpoint import load_checkpoint, resolve_device
 

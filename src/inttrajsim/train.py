@@ -4,7 +4,7 @@ One run trains one model on the exemplars of a training Recording (:mod:`.datase
 time: the last 10 % validates). Adam with a per-epoch exponential learning-rate decay, beta
 annealed linearly from 0 to ``beta_max`` over the first ``anneal_epochs`` epochs (so that the
 posterior first learns to use z, then the prior learns to match it), gradient-norm clipping,
-validation (:func:`.evaluate.open_loop_metrics` on a fixed, evenly spaced subset of the
+validation (:func:`.open_loop.open_loop_metrics` on a fixed, evenly spaced subset of the
 validation period) after every epoch.
 
 Output folder: ``best.pt`` and ``last.pt`` (:mod:`.checkpoint`), ``metrics.csv`` (one row per
@@ -36,7 +36,7 @@ from tqdm import tqdm
 from .checkpoint import (BEST_NAME, CONFIG_NAME, LAST_NAME, METRICS_NAME, TrainConfig,
                          read_checkpoint, resolve_device, save_checkpoint)
 from .errors import InputError
-from .evaluate import exemplar_tensors, gather, open_loop_metrics
+from .open_loop import exemplar_tensors, gather, open_loop_metrics
 from .features import FEATURE_VERSION
 from .fileio import atomic_write
 from .models import build_model
