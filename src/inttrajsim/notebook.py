@@ -43,12 +43,15 @@ SWEEPS: dict[str, dict[str, dict]] = {
                     "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
                     "seeds": [42, 43, 44, 45, 46]},
         # The recovery checkpoints driving 0.5 s plans (@5: docs/DESIGN.md section 7; N
-        # chosen on the validation seed 7, benchmarks/recipes.py).
+        # chosen on the validation seed 7, benchmarks/recipes.py), and IntTrajSim trained
+        # without the forced-stop exemplars (train --drop-forced-stops), chosen there too.
         "plans": {"drivers": ["sumo",
                               "inttrajsim-recovery-plans=inttrajsim:results/paper/"
                               "checkpoints_recovery/inttrajsim/best.pt@5",
                               "earlier-recovery-plans=earlier:results/paper/"
-                              "checkpoints_recovery/earlier/best.pt@5"],
+                              "checkpoints_recovery/earlier/best.pt@5",
+                              "inttrajsim-stops-dropped-plans=inttrajsim:results/paper/"
+                              "checkpoints_stops_dropped/inttrajsim/best.pt@5"],
                   "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
     },
     "ci": {
