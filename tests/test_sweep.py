@@ -121,8 +121,8 @@ def test_goal_table_known_answers():
     assert goals.loc["Red Light Violation (%)", "measured"].startswith("4.0")
     assert goals.loc["Red Light Violation (%)", "met"] == "yes"
     assert goals.loc["Mid-Intersection Stoppage (%)", "met"] == "no"  # 3 % > 2 x 1 %
-    travel = goals.loc["mean travel time of every movement vs sumo (worst: EB T, %)"]
-    assert travel["measured"].startswith("15.0") and travel["met"] == "no"  # +10 %, +20 %
+    travel = goals.loc["mean travel time of every movement vs sumo (the worst one, %)"]
+    assert travel["measured"].startswith("EB T: 15.0") and travel["met"] == "no"  # +10, +20 %
 
 
 def test_t_interval_known_answer():

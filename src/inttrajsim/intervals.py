@@ -179,9 +179,10 @@ def goal_table(table: pd.DataFrame, label: str, reference: str = "sumo", plan: s
     vehicles = values(label, "outcomes", "all", "vehicles")
     rows = []
 
-    def add(goal: str, target: str, series: pd.Series, met: bool, digits: int = 1) -> None:
+    def add(goal: str, target: str, series: pd.Series, met: bool, digits: int = 1,
+            where: str = "") -> None:
         rows.append({"goal": goal, "target": target, "seeds": len(series),
-                     "measured": format_interval(*t_interval(series.to_numpy()), digits),
+                     "measured": where + format_interval(*t_interval(series.to_numpy()), digits),
                      "met": "yes" if met else "no"})
 
     back = values(label, "outcomes", "all", "back_across_entry")
@@ -204,7 +205,7 @@ def goal_table(table: pd.DataFrame, label: str, reference: str = "sumo", plan: s
                / values(reference, "macro", m, "travel_time_mean_s") - 1).dropna()
            for m in movements}
     worst = max(off, key=lambda m: abs(off[m].mean()))
-    add(f"mean travel time of every movement vs {reference} (worst: {worst[9:]}, %)",
+    add(f"mean travel time of every movement vs {reference} (the worst one, %)",
         f"within +-{100 * MAX_TRAVEL_TIME_OFF:g}", 100 * off[worst],
-        all(abs(s.mean()) <= MAX_TRAVEL_TIME_OFF for s in off.values()))
+        all(abs(s.mean()) <= MAX_TRAVEL_TIME_OFF for s in off.values()), where=f"{worst[9:]}: ")
     return pd.DataFrame.from_records(rows)
