@@ -1,6 +1,7 @@
 """Benchmark of simulation-in-the-loop against the plain SUMO recording of the same demand.
 
     python benchmarks/closed_loop.py [--driver NAME] [--checkpoint CKPT] [--duration S]
+        [--replan-steps N]
 
 Runs, in one process, the ground-truth recorder and the closed loop on the paper-scale
 evaluation demand (4000 s, seed 1042 unless --duration/--seed say otherwise) and prints both
@@ -29,12 +30,14 @@ def main() -> None:
     parser.add_argument("--checkpoint")
     parser.add_argument("--duration", type=float, default=SCALES["paper"].eval_duration)
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED)
+    parser.add_argument("--replan-steps", type=int, default=1,
+                        help="a learned driver drives N steps of each plan (simulate's option)")
     args = parser.parse_args()
     imap = IntersectionMap()
     scenario = Scenario(load_plan("paper", n_links=imap.n_links), eval_seed(args.seed),
                         args.duration)
     generate_demand(scenario.seed, scenario.duration)
-    driver = make_driver(args.driver, args.checkpoint)
+    driver = make_driver(args.driver, args.checkpoint, replan_steps=args.replan_steps)
 
     start = time.perf_counter()
     truth, _ = record_ground_truth(scenario, imap, progress=False)
@@ -49,7 +52,7 @@ def main() -> None:
     parts = getattr(driver, "timing_s", None)
     print(f"plain SUMO recording: {simulated:g} s simulated in {plain:.1f} s "
           f"({simulated / plain:.0f}x real time, {len(truth):,} rows)")
-    print(f"closed loop, driver {driver.name}: {loop:.1f} s ({simulated / loop:.0f}x real time, "
+    print(f"closed loop, driver {driver.name} (replan steps {args.replan_steps}): {loop:.1f} s ({simulated / loop:.0f}x real time, "
           f"{loop / plain:.1f}x plain SUMO, {meta['vehicles']['driven_by_driver']} vehicles "
           f"driven, {len(frame):,} rows)")
     for name, seconds in timing.items():

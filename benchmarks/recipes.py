@@ -76,6 +76,10 @@ for _label, _folder in (("inttrajsim recovery, forced stops dropped", "stops_dro
     for _n in (1, 5):
         VARIANTS[_label + (f" + {_n / 10:g} s plans" if _n > 1 else "")] = (
             "inttrajsim", f"results/paper/checkpoints_{_folder}/inttrajsim/best.pt", (), _n)
+#: The earlier model with the same recipe, stopped after 4 of 8 epochs for the session's time.
+VARIANTS.update({f"earlier recovery, forced stops dropped (4 epochs){suffix}": (
+    "earlier", "results/paper/checkpoints_stops_dropped/earlier/best.pt", (), n)
+    for n, suffix in ((1, ""), (5, " + 0.5 s plans"))})
 SHARES = ("Red Light Violation", "Mid-Intersection Stoppage", "Pre-Stopbar Stoppage",
           "Unsafe Deceleration", "Reversing")
 
