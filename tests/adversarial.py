@@ -10,7 +10,7 @@ import zlib
 
 import numpy as np
 
-from inttrajsim.closed_loop import WARMUP_STEPS, LiveScene
+from inttrajsim.driver_base import WARMUP_STEPS, LiveScene
 
 
 class _Adversary:

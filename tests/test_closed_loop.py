@@ -6,8 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from inttrajsim.closed_loop import (WARMUP_STEPS, ConstantVelocityDriver, SumoDriver, _Fleet,
-                                    simulate)
+from inttrajsim.closed_loop import _Fleet, simulate
+from inttrajsim.driver_base import WARMUP_STEPS, ConstantVelocityDriver, SumoDriver
 from inttrajsim.drivers import make_driver
 from inttrajsim.errors import InputError
 from inttrajsim.evaluation import evaluate

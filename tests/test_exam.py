@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from inttrajsim.closed_loop import ConstantVelocityDriver
+from inttrajsim.driver_base import ConstantVelocityDriver
 from inttrajsim.exam import (START_DISTANCES_M, exam_summary, run_exam, situations)
 
 

@@ -10,10 +10,11 @@ import pytest
 from inttrajsim.dataset import count_exemplars, load_exemplars, recording_exemplars, time_split
 from inttrajsim.features import (ATTENTION_RADIUS, FUTURE_STEPS, HISTORY_STEPS, SIGNAL_CLASSES,
                                  WINDOW, FeatureMap, Features, Scene, build_features,
-                                 carry_links, feature_shapes, observed_links)
-from inttrajsim.intersection_map import Polyline
+                                 feature_shapes)
+from inttrajsim.geometry import Polyline
+from inttrajsim.links import LinkRule, carry_links, observed_links
 from inttrajsim.recording import write_recording
-from inttrajsim.scenario import STEP_LENGTH
+from inttrajsim.constants import STEP_LENGTH
 
 #: A state with every link protected green (only the geometry matters in most tests).
 ALL_GREEN = "G" * 11
@@ -45,7 +46,8 @@ def scene_of(imap, fmap, vehicles, state=ALL_GREEN):
     cur = positions[:, -1]
     heading = np.arctan2(*(cur - positions[:, -2]).T[::-1])
     match = imap.match(cur, heading, movement)
-    link, on_exit = observed_links(fmap, match.lane_index, match.in_junction, movement)
+    link, on_exit = observed_links(LinkRule.from_map(imap), match.lane_index, match.in_junction,
+                                   movement)
     n = len(vehicles)
     link, reached = carry_links(link, on_exit, np.full(n, -1), np.zeros(n, bool))
     return Scene.single(positions, valid, movement, link, reached, state)

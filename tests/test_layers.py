@@ -40,12 +40,12 @@ def test_no_import_cycle():
 
 #: docs/DESIGN.md section 11, bottom first: a module may import from its own layer and below.
 LAYERS = (
-    ("__init__", "errors", "scales", "registry", "fileio"),
-    ("scenario", "intersection_map"),
+    ("__init__", "errors", "constants", "scales", "registry", "fileio", "geometry"),
+    ("scenario", "intersection_map", "links"),
     ("features", "recording"),
     ("sumo_run", "groundtruth", "dataset"),
     ("models", "checkpoint", "perturbation", "open_loop", "train"),
-    ("closed_loop", "model_driver", "drivers"),
+    ("driver_base", "model_driver", "drivers", "closed_loop"),
     ("metrics", "outcomes", "macro", "ssm", "realism", "tables", "evaluation", "exam"),
     ("intervals", "what_if", "figures"),
     ("pipeline", "sweep", "notebook", "cli"),

@@ -318,7 +318,7 @@ def test_the_loops_onnx_graph_computes_what_the_pytorch_model_does(name, sample,
 def test_a_driver_with_plans_drives_each_plan_then_plans_again(imap, tmp_path):
     """``replan_steps`` N: the model is asked once per N steps for each vehicle, and the
     vehicle drives that plan's positions; N = 1 is the paper's loop; bad N is refused."""
-    from inttrajsim.closed_loop import LiveScene
+    from inttrajsim.driver_base import LiveScene
     from inttrajsim.errors import InputError
     from inttrajsim.drivers import make_driver
     from inttrajsim.model_driver import ModelDriver

@@ -7,7 +7,8 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from inttrajsim.intersection_map import STUDY_HALF_WIDTH, Polyline, PolylineSet
+from inttrajsim.geometry import Polyline, PolylineSet
+from inttrajsim.intersection_map import STUDY_HALF_WIDTH
 from inttrajsim.scenario import compile_network
 
 EXPECTED_LABELS = {

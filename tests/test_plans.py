@@ -94,7 +94,8 @@ def test_the_actuated_plan_follows_where_the_loop_puts_the_vehicles(imap):
     run differently, each within its minDur..maxDur (steps of 0.1 s)."""
     from adversarial import StandingStill
 
-    from inttrajsim.closed_loop import SumoDriver, simulate
+    from inttrajsim.closed_loop import simulate
+    from inttrajsim.driver_base import SumoDriver
 
     plan = load_plan("actuated", n_links=imap.n_links)
     scenario = Scenario(plan, 8, 300.0)

@@ -1,9 +1,9 @@
 """Simulation-in-the-loop (paper section VI.B, docs/DESIGN.md section 7).
 
 SUMO inserts the demand and runs the signal plan. Each vehicle is driven by SUMO upstream and
-for its first :data:`WARMUP_STEPS` steps inside the study area, then by a :class:`Driver`:
-every step all driver-controlled vehicles are predicted in one batch and each next position
-is appended to the vehicle's own history. The Recording of the run holds the driver's own
+for its first :data:`.driver_base.WARMUP_STEPS` steps inside the study area, then by a
+:class:`.driver_base.Driver`: every step all driver-controlled vehicles are predicted in one
+batch and each next position is appended to the vehicle's own history. The Recording of the run holds the driver's own
 positions (never SUMO's) in the same schema as the ground truth.
 
 How SUMO learns where the driver put a vehicle (so that the vehicles SUMO drives react to
@@ -35,22 +35,19 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
 
 import libsumo
 import numpy as np
 import pandas as pd
 
+from .constants import STEP_LENGTH
+from .driver_base import WARMUP_STEPS, Driver, LiveScene
 from .features import HEADING_MIN_STEP
-from .sumo_run import RAW_COLUMNS, SumoRun, to_recording
 from .intersection_map import IntersectionMap
-from .scenario import STEP_LENGTH, Scenario
+from .scenario import Scenario
+from .sumo_run import RAW_COLUMNS, SumoRun, to_recording
 
-#: SUMO drives a vehicle for this many steps inside the study area before the driver takes
-#: over (the paper: "starting 20 timesteps"); it is also the history the models need.
-WARMUP_STEPS = 20
 #: A driver-controlled vehicle farther than this (m) from every lane centre line has left the map.
 OFF_MAP_DISTANCE_M = 5.0
 #: Longest time (s) a driver may control one vehicle; longer is reported as ``lifetime_cap``
@@ -105,61 +102,6 @@ class PlacementLog:
         return int(header[1]), pd.DataFrame({
             "step": kept["step"], "vehicle_id": [v.decode() for v in kept["vehicle_id"]],
             "x": kept["x"], "y": kept["y"]})
-
-
-@dataclass(frozen=True)
-class LiveScene:
-    """The live state a driver sees at one step: every vehicle inside the study area.
-
-    ``history[i]`` holds vehicle i's last positions inside the study area, oldest first
-    (the last one is its position now), NaN where it was not yet inside; ``controlled`` marks
-    the vehicles the driver must move, in the order its output must follow.
-    """
-
-    step: int
-    signal_state: str
-    vehicle_ids: tuple[str, ...]
-    movement: np.ndarray  # (n,) int: imap.movement_code of each vehicle's approach, maneuver
-    history: np.ndarray  # (n, history_steps, 2)
-    heading: np.ndarray  # (n,) radians
-    controlled: np.ndarray  # (n,) bool
-
-
-class Driver(Protocol):
-    """Anything that drives: given the scene, the next positions of the controlled vehicles.
-
-    ``predict`` returns an array (n_controlled, 2). A driver with ``moves_vehicles`` False
-    never takes a vehicle over: SUMO keeps driving.
-    """
-
-    name: str
-    history_steps: int
-    moves_vehicles: bool
-
-    def predict(self, scene: LiveScene) -> np.ndarray | None: ...
-
-
-class SumoDriver:
-    """SUMO keeps driving: the ground truth through the same loop."""
-
-    name = "sumo"
-    history_steps = WARMUP_STEPS
-    moves_vehicles = False
-
-    def predict(self, scene: LiveScene) -> np.ndarray | None:
-        return None
-
-
-class ConstantVelocityDriver:
-    """Physics baseline with no parameters: the last step's displacement, repeated."""
-
-    name = "constant-velocity"
-    history_steps = WARMUP_STEPS
-    moves_vehicles = True
-
-    def predict(self, scene: LiveScene) -> np.ndarray:
-        last = scene.history[scene.controlled, -1]
-        return last + (last - scene.history[scene.controlled, -2])
 
 
 class _Fleet:

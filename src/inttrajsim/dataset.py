@@ -4,8 +4,8 @@ The Recording's steps are its scenes: :func:`recording_exemplars` stacks all of 
 the one feature builder (:func:`.features.build_features`) on chunks of whole steps, so a
 training sample is exactly what the closed loop will compute from live state. A vehicle's
 positions come only from its own rows (the Recording's view), its signal link is tracked along
-its track with :func:`.features.observed_links` and the carry rule of
-:func:`.features.carry_links`, and the state strings come from the sidecar's signal timeline.
+its track with :func:`.links.observed_links` and the carry rule of
+:func:`.links.carry_links`, and the state strings come from the sidecar's signal timeline.
 
 :func:`load_exemplars` builds this once per recording and caches it under
 ``$INTTRAJSIM_CACHE/features-<key>/`` (one ``.npy`` per array, plus ``meta.json``), keyed by the
@@ -27,8 +27,9 @@ from tqdm import tqdm
 
 from .errors import InputError
 from .features import (EXTRA_PAST, FEATURE_VERSION, FUTURE_STEPS, WINDOW, FeatureMap, Features,
-                       Scene, build_features, feature_shapes, future_targets, observed_links)
+                       Scene, build_features, feature_shapes, future_targets)
 from .intersection_map import IntersectionMap
+from .links import LinkRule, observed_links
 from .recording import check_data, read_metadata, read_recording, states_at
 from .scenario import build_cached, digest, cache_dir, network_hash
 
@@ -98,7 +99,7 @@ def recording_exemplars(frame: pd.DataFrame, meta: dict, imap: IntersectionMap,
                                   frame["maneuver"].to_numpy()[order][starts])[vehicle]
     lane_index = np.asarray(pd.Categorical(frame["lane_id"].to_numpy()[order],
                                            categories=imap.lane_ids).codes, dtype=np.int64)
-    obs_link, on_exit = observed_links(fmap, lane_index,
+    obs_link, on_exit = observed_links(LinkRule.from_map(imap), lane_index,
                                        frame["in_junction"].to_numpy(bool)[order], movement)
     last = _carry_forward(obs_link >= 0, first_row)
     link = np.where(last >= 0, obs_link[np.clip(last, 0, None)], -1)

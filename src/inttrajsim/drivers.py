@@ -1,12 +1,11 @@
 """The drivers by name: what `inttrajsim simulate --driver`, the notebooks and the benchmarks
-build a driver with. It sits above the loop (:mod:`.closed_loop`: the Driver protocol, SUMO
-and constant velocity) and the learned driver (:mod:`.model_driver`), so neither imports the
-other's layer upwards.
+build a driver with. It sits above the Driver protocol and the drivers without parameters
+(:mod:`.driver_base`) and the learned driver (:mod:`.model_driver`).
 """
 
 from __future__ import annotations
 
-from .closed_loop import ConstantVelocityDriver, Driver, SumoDriver
+from .driver_base import ConstantVelocityDriver, Driver, SumoDriver
 from .errors import InputError
 from .intersection_map import IntersectionMap
 from .model_driver import ModelDriver

@@ -24,9 +24,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from .closed_loop import Driver, LiveScene
+from .driver_base import Driver, LiveScene
 from .intersection_map import IntersectionMap
-from .scenario import STEP_LENGTH
+from .constants import STEP_LENGTH
 from .metrics import VEHICLE_LENGTH, VEHICLE_WIDTH, boxes_overlap
 
 #: Distances (m) before the stop line from which a standing vehicle must move off at green.

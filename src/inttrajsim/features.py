@@ -10,7 +10,7 @@ What a scene must hold (the *Recording's view* of the traffic): for every vehicl
 its positions at steps t-21..t as far as the Recording has them (a vehicle that entered the
 study area 5 steps ago has 5 valid positions; the closed loop must not add SUMO's positions from
 before the study area, since training never saw them), its movement, and its signal link as
-tracked by :func:`observed_links` / :func:`carry_links`; plus the signal state string at t.
+tracked by :func:`.links.observed_links` / :func:`.links.carry_links`; plus the signal state string at t.
 
 Features of actor i at time t (all float32, SI units, translation invariant):
 
@@ -45,9 +45,9 @@ from dataclasses import dataclass, field, fields
 import numba
 import numpy as np
 
-from .intersection_map import (MANEUVERS, IntersectionMap, Polyline, PolylineSet,
-                               point_along, project_point)
-from .scenario import STEP_LENGTH
+from .constants import STEP_LENGTH
+from .geometry import Polyline, PolylineSet, point_along, project_point
+from .intersection_map import IntersectionMap
 
 #: Bumped whenever the meaning, order or computation of any feature changes; caches and
 #: checkpoints built for another version are refused.
@@ -88,12 +88,10 @@ SIGNAL_FEATURES = 4 + len(SIGNAL_CLASSES)
 #: Width of the absolute-position feature: x, y, cos, sin.
 POSITION_FEATURES = 4
 
-_KIND_CODES = {"approach": 0, "internal": 1, "exit": 2}
 #: Class index of each ASCII character (-1: not a signal class; the last entry stands for every
 #: character beyond ASCII).
 _SIGNAL_CLASS_OF_CODE = np.full(129, -1, dtype=np.int64)
 _SIGNAL_CLASS_OF_CODE[[ord(c) for c in SIGNAL_CLASSES]] = np.arange(len(SIGNAL_CLASSES))
-_OFF_LANE = 3
 
 
 @dataclass(frozen=True)
@@ -109,9 +107,6 @@ class FeatureMap:
     stop_lines: np.ndarray  # (n_links, 2, 2): ends (left, right) of each link's stop line
     origin: np.ndarray  # (2,): the intersection frame's origin, the junction centre
     lane_half_width: float  # half the lane width: the neighbour corridor around the actor
-    lane_kind: np.ndarray  # (n_lanes + 1,) int: approach 0, internal 1, exit 2, off-lane 3
-    link_table: np.ndarray  # (n_lanes + 1, n_maneuvers): IntersectionMap.approach_link_table
-    movement_maneuver: np.ndarray  # (n_movements + 1,) maneuver index of each movement code
     route_set: PolylineSet = field(init=False, repr=False)  # the routes, projected onto at once
 
     def __post_init__(self) -> None:
@@ -123,59 +118,15 @@ class FeatureMap:
         if len(widths) != 1:
             raise ValueError(f"lanes of several widths {sorted(widths)}: the neighbour corridor "
                              f"assumes one lane width")
-        kind = np.array([*(_KIND_CODES[imap.lanes[i].kind] for i in imap.lane_ids), _OFF_LANE])
-        maneuver = np.array([*(MANEUVERS.index(m) for _, m in imap.movement_keys), -1])
-        table = np.vstack([imap.approach_link_table[:len(imap.lane_ids)],
-                           np.full((1, len(MANEUVERS)), -1)])
         return cls(
             routes=tuple(link.centre_line for link in imap.links),
             stop_lines=np.stack([imap.stop_lines[link.from_lane] for link in imap.links]),
             origin=np.zeros(2),  # the network is built with the junction centre at (0, 0)
-            lane_half_width=widths.pop() / 2.0,
-            lane_kind=kind, link_table=table, movement_maneuver=maneuver)
+            lane_half_width=widths.pop() / 2.0)
 
     @property
     def n_links(self) -> int:
         return len(self.routes)
-
-
-# --------------------------------------------------------------------------- signal links
-
-
-def observed_links(fmap: FeatureMap, lane_index: np.ndarray, in_junction: np.ndarray,
-                   movement: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """What the current position alone says of each vehicle's signal link.
-
-    Returns ``(link, on_exit)``: the link its lane leads to for its maneuver (the nearest lane
-    that serves it while it still has to change lanes), or the link of the junction lane it is
-    on; -1 where the position does not tell (inside the junction off the junction lanes,
-    off-lane, on the exit lane). ``on_exit``: on an exit lane outside the junction. The same
-    rule as the Recording's ``signal`` column. ``lane_index`` indexes ``imap.lane_ids`` (-1
-    off-lane); ``movement`` is a code from ``imap.movement_code`` (-1 unknown).
-    """
-    lane_index = np.asarray(lane_index, dtype=np.int64)
-    movement = np.asarray(movement, dtype=np.int64)
-    in_junction = np.asarray(in_junction, dtype=bool)
-    kind = fmap.lane_kind[lane_index]
-    maneuver = fmap.movement_maneuver[movement]
-    link = fmap.link_table[lane_index, np.clip(maneuver, 0, None)]
-    known = ((kind == _KIND_CODES["internal"])
-             | ((kind == _KIND_CODES["approach"]) & ~in_junction)) & (maneuver >= 0)
-    on_exit = (kind == _KIND_CODES["exit"]) & ~in_junction
-    return np.where(known, link, -1), on_exit
-
-
-def carry_links(observed: np.ndarray, on_exit: np.ndarray, previous_link: np.ndarray,
-                previous_exit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """One step of link tracking for the closed loop: ``(link, reached_exit)`` per vehicle.
-
-    The last known link is carried where the position does not tell (so after the stop line
-    it is the link the vehicle crossed on), and reaching the exit lane is for good. A vehicle
-    new to the scene starts with ``previous_link = -1``, ``previous_exit = False``. The
-    training set applies the same rule along each recorded track (:mod:`.dataset`).
-    """
-    return (np.where(observed >= 0, observed, previous_link),
-            np.asarray(previous_exit, dtype=bool) | on_exit)
 
 
 # --------------------------------------------------------------------------- scene and output

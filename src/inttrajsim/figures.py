@@ -17,6 +17,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.patches import FancyArrowPatch, FancyBboxPatch, Polygon  # noqa: E402
 
+from .constants import STEP_LENGTH  # noqa: E402
 from .fileio import atomic_write  # noqa: E402
 from .intersection_map import STUDY_HALF_WIDTH, IntersectionMap  # noqa: E402
 from .metrics import METRIC_COLUMNS, rows_of  # noqa: E402
@@ -368,8 +369,6 @@ def animate_replay(imap: IntersectionMap, recordings: dict[str, tuple[pd.DataFra
     head is a dot at its stop line in its state's colour. One frame per 1/fps s of simulated
     time (every 10 steps at fps 10: real time)."""
     from PIL import Image
-
-    from .scenario import STEP_LENGTH
 
     first = int(round(start_s / STEP_LENGTH))
     stride = max(1, int(round(1.0 / (fps * STEP_LENGTH))))

@@ -13,7 +13,7 @@ import pandas as pd
 
 from .intersection_map import IntersectionMap
 from .metrics import STOP_SPEED, Rows
-from .scenario import STEP_LENGTH
+from .constants import STEP_LENGTH
 
 #: Fixed histogram bins (edges). Values outside are counted in the first or last bin, so every
 #: row or vehicle is in some bin and histograms of different recordings are comparable.

@@ -14,8 +14,8 @@ import numpy as np
 import pandas as pd
 
 from .intersection_map import IntersectionMap
-from .recording import vehicle_links
-from .scenario import STEP_LENGTH
+from .links import vehicle_links
+from .constants import STEP_LENGTH
 
 # ----------------------------------------------------------------------------- thresholds
 #: A vehicle is stopped below this speed (m/s), for both stoppage metrics (ref. [Ranjan2025PAKDD]).
@@ -125,7 +125,7 @@ class Rows:
     frame: pd.DataFrame
     group_start: np.ndarray  # first row of each vehicle
     vehicle_code: np.ndarray  # 0..n_vehicles-1 per row
-    link: np.ndarray  # signal link of the row's vehicle (recording.vehicle_links)
+    link: np.ndarray  # signal link of the row's vehicle (links.vehicle_links)
     reached_exit: np.ndarray
     along: np.ndarray  # signed distance (m) of the front past its approach's stop line
     lateral: np.ndarray  # lateral position (m) in the stop-line frame, left > 0

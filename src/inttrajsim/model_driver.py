@@ -5,7 +5,7 @@ live scene: every vehicle inside the study area with its last :attr:`history_ste
 there (NaN before it entered, i.e. exactly the Recording's view that training saw), its heading,
 movement code, the signal state string, and which vehicles the driver moves. The driver
 map-matches the current positions (as the Recording's annotation does), tracks each vehicle's
-signal link from step to step (:func:`.features.carry_links`: the loop shows it every step of
+signal link from step to step (:func:`.links.carry_links`: the loop shows it every step of
 every scene, from each vehicle's entry), builds the features of the controlled vehicles with the
 same builder as training, and returns the first step of the predicted future: the most likely
 mode's mean, or with ``sample`` a draw from the mixture. With ``replan_steps`` N > 1 a vehicle
@@ -38,12 +38,12 @@ import numpy as np
 import onnxruntime
 import torch
 
-from .closed_loop import LiveScene
+from .driver_base import LiveScene
 from .errors import InputError
-from .features import (WINDOW, FeatureMap, Features, Scene, build_features, carry_links,
-                       feature_shapes, observed_links)
+from .features import WINDOW, FeatureMap, Features, Scene, build_features, feature_shapes
 from .intersection_map import IntersectionMap
-from .scenario import STEP_LENGTH
+from .links import LinkRule, carry_links, observed_links
+from .constants import STEP_LENGTH
 from .models import TrajectoryModel
 from .checkpoint import load_checkpoint
 
@@ -147,6 +147,7 @@ class ModelDriver:
         self.name = name
         self.checkpoint_sha256 = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()
         self.imap, self.fmap = imap, FeatureMap.from_map(imap)
+        self.link_rule = LinkRule.from_map(imap)
         self.sample = sample
         self.rng = np.random.default_rng(seed)
         #: What, besides the checkpoint, decides this driver's predictions (in the sidecar: a
@@ -182,7 +183,7 @@ class ModelDriver:
         movement = scene.movement
         current = positions[:, -1]
         match = self.imap.match(current, scene.heading, movement)
-        observed, on_exit = observed_links(self.fmap, match.lane_index, match.in_junction,
+        observed, on_exit = observed_links(self.link_rule, match.lane_index, match.in_junction,
                                            movement)
         previous = [self._links.get(v, (-1, False)) for v in scene.vehicle_ids]
         link, reached = carry_links(observed, on_exit,

@@ -27,7 +27,7 @@ from tqdm import tqdm
 from .features import FUTURE_STEPS, Features
 from .fileio import atomic_write
 from .models import Batch, TrajectoryModel
-from .scenario import STEP_LENGTH
+from .constants import STEP_LENGTH
 
 #: Exemplars per forward pass when all 25 modes are decoded (25 x this many sequences).
 EVAL_BATCH = 1024

@@ -29,7 +29,7 @@ import pandas as pd
 
 from .intersection_map import STUDY_HALF_WIDTH, IntersectionMap
 from .metrics import STOP_SPEED, Rows
-from .scenario import STEP_LENGTH
+from .constants import STEP_LENGTH
 
 #: How a vehicle can leave, in the order of the tables.
 EXIT_KINDS = ("exit_lane", "back_across_entry", "other_boundary", "off_map", "lifetime_cap",

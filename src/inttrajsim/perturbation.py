@@ -26,7 +26,7 @@ import torch
 
 from .features import HISTORY_STEPS
 from .models import Batch, rotate, route_rotation
-from .scenario import STEP_LENGTH
+from .constants import STEP_LENGTH
 
 #: Largest lateral offset (m) of the drift: a third of a 3.2 m lane, the size of the loop's
 #: lateral errors before a vehicle is lost.

@@ -172,7 +172,8 @@ def _watch_rollout(folder: Path, job: dict, command: list[str] | None = None) ->
 
     from .closed_loop import PlacementLog
     from .errors import SimulationCrashed
-    from .scenario import STEP_LENGTH, die_with_parent
+    from .constants import STEP_LENGTH
+    from .scenario import die_with_parent
 
     log, result = folder / _PLACEMENT_LOG, folder / _CHILD_RESULT
     result.unlink(missing_ok=True)

@@ -40,8 +40,8 @@ import pyarrow.parquet as pq
 from . import __version__
 from .errors import InputError
 from .fileio import atomic_write, atomic_write_text
-from .features import FeatureMap, observed_links
 from .intersection_map import IntersectionMap
+from .links import vehicle_links
 
 #: Bumped whenever the meaning of a column or of the sidecar changes.
 RECORDING_VERSION = 1
@@ -96,30 +96,6 @@ def states_at(timeline: list[list], steps: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- annotation
-
-
-def vehicle_links(frame: pd.DataFrame, imap: IntersectionMap) -> tuple[np.ndarray, np.ndarray]:
-    """The signal link of each row's vehicle and whether it has reached its exit lane.
-
-    ``frame`` holds ``vehicle_id, lane_id, in_junction, approach, maneuver`` with steps
-    increasing within each vehicle; the rule per position is :func:`.features.observed_links`. The link is the one the vehicle's lane leads to for its maneuver (the nearest
-    lane that serves it while the vehicle still has to change lanes) or the link of the junction
-    lane it is on; where the position alone does not tell (inside the junction off the junction
-    lanes, off-lane, on the exit lane) the last known link is carried forward, so after the stop
-    line it is the link the vehicle crossed on. -1 where the vehicle never showed one.
-    """
-    observed, on_exit = observed_links(
-        FeatureMap.from_map(imap), imap.lane_index_of(frame["lane_id"].to_numpy()),
-        frame["in_junction"].to_numpy(bool),
-        imap.movement_code(frame["approach"].to_numpy(), frame["maneuver"].to_numpy()))
-    by_vehicle = frame["vehicle_id"].to_numpy()
-    # the features carry links forward only (causal); here a vehicle's first rows before any
-    # telling position also take its first known link, for the metrics' route direction
-    link = (pd.Series(np.where(observed >= 0, observed, np.nan), index=frame.index)
-            .groupby(by_vehicle, sort=False).ffill().groupby(by_vehicle, sort=False).bfill())
-    on_exit = pd.Series(on_exit, index=frame.index)
-    reached_exit = on_exit.groupby(by_vehicle, sort=False).cummax().to_numpy()
-    return link.fillna(-1).to_numpy().astype(np.int64), reached_exit
 
 
 def annotate(frame: pd.DataFrame, imap: IntersectionMap, timeline: list[list]) -> pd.DataFrame:

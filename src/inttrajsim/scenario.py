@@ -24,10 +24,9 @@ from pathlib import Path
 import sumo
 
 from .errors import InputError
+from .constants import STEP_LENGTH
 from .fileio import locked_build, user_umask
 
-#: SUMO simulation step (s); the Recording holds one row per vehicle per step.
-STEP_LENGTH = 0.1
 #: Traffic-light id of the junction in the network sources.
 TLS_ID = "C"
 #: Options of netconvert (docs/DESIGN.md section 3): no U-turns, keep our coordinates (centre at 0, 0).

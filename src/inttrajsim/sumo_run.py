@@ -20,7 +20,8 @@ from tqdm import tqdm
 
 from .intersection_map import IntersectionMap
 from .recording import COLUMNS, annotate, code_version, compress_timeline
-from .scenario import STEP_LENGTH, TLS_ID, Scenario
+from .constants import STEP_LENGTH
+from .scenario import TLS_ID, Scenario
 
 #: Seconds the run may go on after the demand horizon for the last vehicles to leave.
 DRAIN_CAP_S = 600.0
