@@ -40,10 +40,11 @@ def main() -> None:
     driver = make_driver(args.driver, args.checkpoint, replan_steps=args.replan_steps)
 
     start = time.perf_counter()
-    truth, _ = record_ground_truth(scenario, imap, progress=False)
+    truth = record_ground_truth(scenario, imap, progress=False).frame
     plain = time.perf_counter() - start
     start = time.perf_counter()
-    frame, meta = simulate(scenario, driver, imap, progress=False)
+    rollout = simulate(scenario, driver, imap, progress=False)
+    frame, meta = rollout.frame, rollout.meta
     loop = time.perf_counter() - start
 
     simulated = meta["end_time_s"]

@@ -24,10 +24,11 @@ from inttrajsim.scenario import Scenario, generate_demand, load_plan
 def bench(name: str, scenario: Scenario, imap: IntersectionMap) -> None:
     generate_demand(scenario.seed, scenario.duration)  # cached: not part of the timing
     start = time.perf_counter()
-    frame, meta = record_ground_truth(scenario, imap, progress=False)
+    recording = record_ground_truth(scenario, imap, progress=False)
+    frame, meta = recording.frame, recording.meta
     simulated = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        write_recording(frame, meta, tmp)
+        write_recording(recording, tmp)
     wall = time.perf_counter() - start
     sim_s = meta["end_time_s"]
     print(f"{name}: {scenario.duration:g} s demand ({sim_s:g} s simulated), "

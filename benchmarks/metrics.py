@@ -19,12 +19,13 @@ import pandas as pd
 
 from inttrajsim.evaluation import evaluate
 from inttrajsim.intersection_map import IntersectionMap
-from inttrajsim.recording import read_recording
+from inttrajsim.recording import Recording, read_recording
 
 
-def bench(name: str, frame: pd.DataFrame, meta: dict, imap: IntersectionMap) -> None:
+def bench(name: str, recording: Recording, imap: IntersectionMap) -> None:
+    frame = recording.frame
     start = time.perf_counter()
-    result = evaluate(frame, meta, imap)
+    result = evaluate(recording, imap)
     wall = time.perf_counter() - start
     print(f"{name}: {len(frame):,} rows, {frame['vehicle_id'].nunique()} vehicles, "
           f"{len(result.events)} TTC events | {wall:.1f} s | {len(frame) / wall:,.0f} rows/s")
@@ -32,14 +33,16 @@ def bench(name: str, frame: pd.DataFrame, meta: dict, imap: IntersectionMap) -> 
 
 def main() -> None:
     rec = sys.argv[1] if len(sys.argv) > 1 else "data/paper/eval"
-    frame, meta = read_recording(rec)
+    recording = read_recording(rec)
     imap = IntersectionMap()
-    bench(rec, frame, meta, imap)
+    bench(rec, recording, imap)
+    frame = recording.frame
     twin = frame.copy()
     twin["vehicle_id"] = twin["vehicle_id"] + "_twin"
     normal = np.column_stack([-np.sin(twin["heading"]), np.cos(twin["heading"])])
     twin[["x", "y"]] = twin[["x", "y"]].to_numpy() + 3.5 * normal
-    bench(f"{rec} + side-by-side twins", pd.concat([frame, twin], ignore_index=True), meta, imap)
+    bench(f"{rec} + side-by-side twins",
+          Recording(pd.concat([frame, twin], ignore_index=True), recording.meta), imap)
 
 
 if __name__ == "__main__":

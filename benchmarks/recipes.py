@@ -30,6 +30,7 @@ from inttrajsim.exam import run_exam  # noqa: E402
 from inttrajsim.fileio import atomic_write_text  # noqa: E402
 from inttrajsim.intersection_map import IntersectionMap  # noqa: E402
 from inttrajsim.macro import compare_distributions  # noqa: E402
+from inttrajsim.metrics import METRIC_COLUMNS  # noqa: E402
 from inttrajsim.pipeline import run_rollout  # noqa: E402
 from inttrajsim.recording import read_recording  # noqa: E402
 
@@ -76,20 +77,23 @@ for _label, _folder in (("inttrajsim recovery, forced stops dropped", "stops_dro
     for _n in (1, 5):
         VARIANTS[_label + (f" + {_n / 10:g} s plans" if _n > 1 else "")] = (
             "inttrajsim", f"results/paper/checkpoints_{_folder}/inttrajsim/best.pt", (), _n)
-#: The earlier model with the same recipe, stopped after 4 of 8 epochs for the session's time.
-VARIANTS.update({f"earlier recovery, forced stops dropped (4 epochs){suffix}": (
+#: The earlier model with the same recipe (8 epochs), and IntTrajSim's with the ``no_reverse``
+#: rule on its 0.5 s plans (a named rule, reported beside the model without it).
+VARIANTS.update({f"earlier recovery, forced stops dropped{suffix}": (
     "earlier", "results/paper/checkpoints_stops_dropped/earlier/best.pt", (), n)
     for n, suffix in ((1, ""), (5, " + 0.5 s plans"))})
-SHARES = ("Red Light Violation", "Mid-Intersection Stoppage", "Pre-Stopbar Stoppage",
-          "Unsafe Deceleration", "Reversing")
+VARIANTS["inttrajsim recovery, forced stops dropped + 0.5 s plans + no_reverse"] = (
+    "inttrajsim", "results/paper/checkpoints_stops_dropped/inttrajsim/best.pt", ("no_reverse",),
+    5)
+SHARES = METRIC_COLUMNS
 
 
 def rollout_dir(root: Path, label: str, seed: int, plan: str) -> Path:
     return root / f"{label.replace(' ', '_').replace('+', 'with')}-seed{seed}-{plan}"
 
 
-def summarise(frame, meta, truth, imap) -> dict:
-    result = evaluate(frame, meta, imap)
+def summarise(recording, truth, imap) -> dict:
+    result = evaluate(recording, imap)
     total = result.table.set_index("Trajectory Cluster").loc["Total"]
     outcome = result.outcomes.iloc[0]
     n = int(outcome["vehicles"])
@@ -136,9 +140,9 @@ def main() -> None:
         folders = list(pool.map(roll, jobs))
     truths, rows = {}, []
     for (driver, checkpoint, rules, replan, label, seed), folder in zip(jobs, folders):
-        frame, meta = read_recording(folder)
+        recording = read_recording(folder)
         if driver == "sumo":
-            result = evaluate(frame, meta, imap)
+            result = evaluate(recording, imap)
             truths[seed] = {"distributions": result.distributions,
                             "travel": result.vehicles.groupby(["approach", "maneuver"])
                             ["travel_time_s"].mean()}
@@ -147,7 +151,7 @@ def main() -> None:
                                     replan_steps=replan), imap)
         rows.append({"variant": label, "seed": seed, "plan": args.plan,
                      "exam passed": f"{int(exam['passed'].sum())}/{len(exam)}",
-                     **summarise(frame, meta, truths[seed], imap)})
+                     **summarise(recording, truths[seed], imap)})
     table = pd.DataFrame.from_records(rows)
     out = Path(args.out)
     if out.exists():  # the other variants' and seeds' rows stay; these are replaced

@@ -37,10 +37,11 @@ LOOP_CALLS = 200
 
 
 def bench_features(data: str) -> dict[str, np.ndarray]:
-    frame, meta = read_recording(data)
+    recording = read_recording(data)
+    frame = recording.frame
     imap = IntersectionMap()
     start = time.perf_counter()
-    ex = recording_exemplars(frame, meta, imap)
+    ex = recording_exemplars(recording, imap)
     wall = time.perf_counter() - start
     print(f"features: {len(frame):,} rows -> {len(ex):,} exemplars in {wall:.1f} s | "
           f"{len(ex) / wall:,.0f} exemplars/s")

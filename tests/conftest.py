@@ -40,6 +40,5 @@ def short_recording(imap, paper_plan):
     from inttrajsim.groundtruth import record_ground_truth
     from inttrajsim.scenario import Scenario
 
-    frame, meta = record_ground_truth(Scenario(paper_plan, 1, 400.0), imap, progress=False,
-                                      diagnostics=True)
-    return frame, meta
+    return record_ground_truth(Scenario(paper_plan, 1, 400.0), imap, progress=False,
+                               diagnostics=True)

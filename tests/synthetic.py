@@ -12,7 +12,7 @@ import pandas as pd
 
 from inttrajsim.sumo_run import kinematics
 from inttrajsim.intersection_map import IntersectionMap
-from inttrajsim.recording import COLUMNS, annotate
+from inttrajsim.recording import COLUMNS, Recording, annotate
 
 ALL_RED = "r" * 11
 
@@ -67,7 +67,7 @@ def vehicle(imap: IntersectionMap, vid: str, link: int, s: np.ndarray, start_ste
 
 def recording(imap: IntersectionMap, vehicles: list[pd.DataFrame],
               timeline: list[list] | None = None) -> tuple[pd.DataFrame, dict]:
-    """A Recording table and a minimal sidecar from synthetic vehicles."""
+    """A Recording (table and a minimal sidecar) from synthetic vehicles."""
     timeline = timeline or [[0, ALL_RED]]
     frame = pd.concat(vehicles, ignore_index=True).sort_values(["vehicle_id", "step"])
     frame = frame.reset_index(drop=True)
@@ -81,4 +81,4 @@ def recording(imap: IntersectionMap, vehicles: list[pd.DataFrame],
     meta = {"signal_timeline": timeline, "driver": "synthetic",
             "scenario": {"seed": 0, "duration_s": float(frame["time"].max() + 0.1),
                          "plan": {"name": "synthetic", "cycle_s": 92.0, "offset": 0.0}}}
-    return frame, meta
+    return Recording(frame, meta)

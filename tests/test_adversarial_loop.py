@@ -23,11 +23,11 @@ def outcomes(meta) -> list[str]:
             + v["still_in_network_at_end"] + [i for ids in v["removed"].values() for i in ids])
 
 
-def check_accounted(frame, meta, driver_name):
-    ids = outcomes(meta)
-    assert len(ids) == len(set(ids)) == meta["vehicles"]["inserted"]
-    assert meta["vehicles"]["driven_by_driver"] > 0
-    assert set(frame["controller"]) <= {"sumo", driver_name}
+def check_accounted(recording, driver_name):
+    ids = outcomes(recording.meta)
+    assert len(ids) == len(set(ids)) == recording.vehicles["inserted"]
+    assert recording.vehicles["driven_by_driver"] > 0
+    assert set(recording.frame["controller"]) <= {"sumo", driver_name}
 
 
 @pytest.mark.parametrize("plan", PLANS)
@@ -35,17 +35,17 @@ def check_accounted(frame, meta, driver_name):
 def test_each_adversary_cannot_crash_the_loop(adversary, plan, imap):
     for seed in (21, 22, 23):
         driver = adversary(seed=seed)
-        frame, meta = simulate(Scenario(load_plan(plan, n_links=imap.n_links), seed, DURATION),
-                               driver, imap, progress=False)
-        check_accounted(frame, meta, driver.name)
+        recording = simulate(Scenario(load_plan(plan, n_links=imap.n_links), seed, DURATION),
+                             driver, imap, progress=False)
+        check_accounted(recording, driver.name)
 
 
 @pytest.mark.parametrize("plan", PLANS)
 @pytest.mark.parametrize("seed", [31, 32, 33, 34])
 def test_a_mixture_of_adversaries_over_demand_seeds(seed, plan, imap):
     driver = Mixture(seed=seed)
-    frame, meta = simulate(Scenario(load_plan(plan, n_links=imap.n_links), seed, 2 * DURATION),
-                           driver, imap, progress=False)
-    check_accounted(frame, meta, driver.name)
-    removed = meta["vehicles"]["removed"]
+    recording = simulate(Scenario(load_plan(plan, n_links=imap.n_links), seed, 2 * DURATION),
+                         driver, imap, progress=False)
+    check_accounted(recording, driver.name)
+    removed = recording.vehicles["removed"]
     assert removed.get("invalid_prediction") and removed.get("off_map")

@@ -82,17 +82,16 @@ def test_fleet_slots_grow_keep_windows_and_are_reset_on_reuse():
 def test_sumo_driver_through_the_loop_is_the_ground_truth(scenario, imap):
     from inttrajsim.groundtruth import record_ground_truth
 
-    truth, truth_meta = record_ground_truth(scenario, imap, progress=False)
-    loop, loop_meta = simulate(scenario, SumoDriver(), imap, progress=False)
-    pd.testing.assert_frame_equal(truth, loop)
-    pd.testing.assert_frame_equal(evaluate(truth, truth_meta, imap).table,
-                                  evaluate(loop, loop_meta, imap).table)
-    assert loop_meta["vehicles"]["driven_by_driver"] == 0
-    assert accounted(loop_meta) == loop_meta["vehicles"]["inserted"]
+    truth = record_ground_truth(scenario, imap, progress=False)
+    loop = simulate(scenario, SumoDriver(), imap, progress=False)
+    pd.testing.assert_frame_equal(truth.frame, loop.frame)
+    pd.testing.assert_frame_equal(evaluate(truth, imap).table, evaluate(loop, imap).table)
+    assert loop.vehicles["driven_by_driver"] == 0
+    assert accounted(loop.meta) == loop.vehicles["inserted"]
 
 
 def test_every_inserted_vehicle_is_accounted_for(cv_run):
-    frame, meta = cv_run
+    frame, meta = cv_run.frame, cv_run.meta
     v = meta["vehicles"]
     assert v["inserted"] > 30 and v["driven_by_driver"] > 0
     assert accounted(meta) == v["inserted"]
@@ -104,18 +103,18 @@ def test_every_inserted_vehicle_is_accounted_for(cv_run):
 
 
 def test_warmup_then_driver_and_same_seed_same_table(cv_run, scenario, imap):
-    frame, meta = cv_run
+    frame = cv_run.frame
     first_rows = frame.sort_values("step").groupby("vehicle_id").head(WARMUP_STEPS)
     assert set(first_rows["controller"]) == {"sumo"}
-    again, again_meta = simulate(scenario, ConstantVelocityDriver(), imap, progress=False)
-    pd.testing.assert_frame_equal(frame, again)
-    pd.testing.assert_frame_equal(evaluate(frame, meta, imap).table,
-                                  evaluate(again, again_meta, imap).table)
+    again = simulate(scenario, ConstantVelocityDriver(), imap, progress=False)
+    pd.testing.assert_frame_equal(frame, again.frame)
+    pd.testing.assert_frame_equal(evaluate(cv_run, imap).table, evaluate(again, imap).table)
 
 
 def test_recording_holds_exactly_what_the_driver_returned(scenario, imap):
     driver = LoggingDriver(poison=3)
-    frame, meta = simulate(scenario, driver, imap, progress=False)
+    recording = simulate(scenario, driver, imap, progress=False)
+    frame, meta = recording.frame, recording.meta
     driven = frame[frame["controller"] == driver.name]
     assert len(driven) > 100
     for row in driven.itertuples():
@@ -167,11 +166,11 @@ def test_a_learned_driver_in_the_loop_is_accounted_for_and_seeded(sample, imap, 
     short = Scenario(paper_plan, 11, 90.0)
     runs = [simulate(short, make_driver("inttrajsim", tiny_checkpoint, sample=sample, seed=5,
                                         imap=imap), imap, progress=False) for _ in range(2)]
-    (frame, meta), (again, _) = runs
-    assert (frame["controller"] == "inttrajsim").sum() > 50
-    assert accounted(meta) == meta["vehicles"]["inserted"]
-    assert meta["driver_settings"]["sample"] is sample
-    pd.testing.assert_frame_equal(frame, again)
+    first, again = runs
+    assert (first.frame["controller"] == "inttrajsim").sum() > 50
+    assert accounted(first.meta) == first.vehicles["inserted"]
+    assert first.meta["driver_settings"]["sample"] is sample
+    pd.testing.assert_frame_equal(first.frame, again.frame)
 
 
 def test_a_rollout_is_kept_only_for_the_same_driver_settings(tiny_checkpoint, tmp_path, capsys):

@@ -13,11 +13,11 @@ from inttrajsim.scenario import Scenario, generate_demand
 
 
 def test_same_seed_same_table_other_seed_other_table(short_recording, imap, paper_plan):
-    frame, _ = short_recording
-    again, _ = record_ground_truth(Scenario(paper_plan, 1, 400.0), imap, progress=False,
-                                   diagnostics=True)
+    frame = short_recording.frame
+    again = record_ground_truth(Scenario(paper_plan, 1, 400.0), imap, progress=False,
+                                diagnostics=True).frame
     pd.testing.assert_frame_equal(frame, again)
-    other, _ = record_ground_truth(Scenario(paper_plan, 2, 400.0), imap, progress=False)
+    other = record_ground_truth(Scenario(paper_plan, 2, 400.0), imap, progress=False).frame
     assert len(other) != len(frame) or not other[["x", "y"]].equals(frame[["x", "y"]])
 
 

@@ -18,8 +18,7 @@ from inttrajsim.tables import paper_table, side_by_side, to_latex, to_markdown
 
 @pytest.fixture(scope="module")
 def evaluated(short_recording, imap):
-    frame, meta = short_recording
-    return evaluate(frame, meta, imap)
+    return evaluate(short_recording, imap)
 
 
 def test_divergences_on_known_distributions():
@@ -45,7 +44,7 @@ def test_distributions_compare_to_themselves_as_zero(evaluated):
 
 
 def test_macro_statistics(evaluated, short_recording):
-    frame, _ = short_recording
+    frame = short_recording.frame
     m = evaluated.macro
     movement = m[m["scope"] == "movement"].pivot(index="key", columns="statistic", values="value")
     assert movement.loc["all", "vehicles"] == frame["vehicle_id"].nunique()
@@ -76,9 +75,9 @@ def test_table_writers(evaluated):
 
 
 def test_evaluate_command_writes_every_file(short_recording, tmp_path, capsys):
-    frame, meta = short_recording
+    frame = short_recording.frame
     rec = tmp_path / "rec"
-    write_recording(frame, meta, rec)
+    write_recording(short_recording, rec)
     out = tmp_path / "eval"
     assert main(["evaluate", str(rec), "--out", str(out)]) == 0
     names = {p.name for p in out.iterdir()}
@@ -95,8 +94,7 @@ def test_evaluate_command_writes_every_file(short_recording, tmp_path, capsys):
 
 
 def test_ssm_cross_check_reruns_the_same_traffic(short_recording, imap):
-    frame, meta = short_recording
-    pairs, summary = ttc_cross_check(frame, meta, imap)
+    pairs, summary = ttc_cross_check(short_recording, imap)
     assert list(summary.columns) == ["movement_pair", "ssm_conflicts", "our_events",
                                      "ssm_min_ttc_s", "our_min_ttc_s"]
     assert (pairs["ssm_min_ttc_s"].dropna() < 1.0).all()

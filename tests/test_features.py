@@ -13,7 +13,7 @@ from inttrajsim.features import (ATTENTION_RADIUS, FUTURE_STEPS, HISTORY_STEPS, 
                                  feature_shapes)
 from inttrajsim.geometry import Polyline
 from inttrajsim.links import LinkRule, carry_links, observed_links
-from inttrajsim.recording import write_recording
+from inttrajsim.recording import Recording, write_recording
 from inttrajsim.constants import STEP_LENGTH
 
 #: A state with every link protected green (only the geometry matters in most tests).
@@ -27,8 +27,7 @@ def fmap(imap):
 
 @pytest.fixture(scope="module")
 def exemplars(short_recording, imap, fmap):
-    frame, meta = short_recording
-    return recording_exemplars(frame, meta, imap, fmap)
+    return recording_exemplars(short_recording, imap, fmap)
 
 
 def track(end_xy, velocity, n_valid=WINDOW):
@@ -80,7 +79,7 @@ def test_history_is_relative_and_causal_with_masks(imap, fmap):
 
 
 def test_translating_the_whole_scene_changes_no_feature(short_recording, imap, fmap, exemplars):
-    frame, meta = short_recording
+    frame = short_recording.frame
     d = np.array([1234.5, -678.25])
     moved = frame.copy()
     moved["x"] += d[0]
@@ -88,7 +87,7 @@ def test_translating_the_whole_scene_changes_no_feature(short_recording, imap, f
     moved_map = dataclasses.replace(
         fmap, routes=tuple(Polyline(r.points + d) for r in fmap.routes),
         stop_lines=fmap.stop_lines + d, origin=fmap.origin + d)
-    other = recording_exemplars(moved, meta, imap, moved_map)
+    other = recording_exemplars(Recording(moved, short_recording.meta), imap, moved_map)
     assert len(other) == len(exemplars)
     for name, arr in exemplars.arrays.items():
         if arr.dtype == np.float32:
@@ -99,14 +98,14 @@ def test_translating_the_whole_scene_changes_no_feature(short_recording, imap, f
 
 
 def test_no_input_feature_sees_the_future(short_recording, imap, fmap, exemplars):
-    frame, meta = short_recording
+    frame = short_recording.frame
     t0 = int(np.median(frame["step"]))
     later = frame["step"] > t0
     changed = frame.copy()
     rng = np.random.default_rng(0)
     changed.loc[later, "x"] += rng.normal(0, 5, later.sum())
     changed.loc[later, "y"] += rng.normal(0, 5, later.sum())
-    other = recording_exemplars(changed, meta, imap, fmap)
+    other = recording_exemplars(Recording(changed, short_recording.meta), imap, fmap)
     upto = exemplars.arrays["step"] <= t0
     assert upto.sum() > 1000
     for name in Features.names():
@@ -211,7 +210,7 @@ def test_polylines_follow_the_route_through_the_junction(imap, fmap):
 
 
 def test_signal_one_hot_and_kinematics_agree_with_the_recording(short_recording, exemplars):
-    frame, _ = short_recording
+    frame = short_recording.frame
     rows = frame.set_index(["vehicle_id", "step"])
     ids = np.asarray(exemplars.meta["vehicle_ids"])[exemplars.arrays["vehicle"]]
     recorded = rows.loc[list(zip(ids, exemplars.arrays["step"]))]
@@ -224,12 +223,12 @@ def test_signal_one_hot_and_kinematics_agree_with_the_recording(short_recording,
 
 
 def test_dataset_count_cache_and_time_split(short_recording, imap, tmp_path, monkeypatch):
-    frame, meta = short_recording
+    frame = short_recording.frame
     per_vehicle = frame.groupby("vehicle_id").size()
     expected = int(np.clip(per_vehicle - (HISTORY_STEPS - 1) - FUTURE_STEPS, 0, None).sum())
     assert count_exemplars(frame) == expected
     rec = tmp_path / "rec"
-    write_recording(frame, meta, rec)
+    write_recording(short_recording, rec)
     monkeypatch.setenv("INTTRAJSIM_CACHE", str(tmp_path / "cache"))
     first = load_exemplars(rec, imap, progress=False)
     assert len(first) == expected

@@ -40,7 +40,7 @@ def test_no_import_cycle():
 
 #: docs/DESIGN.md section 11, bottom first: a module may import from its own layer and below.
 LAYERS = (
-    ("__init__", "errors", "constants", "scales", "registry", "fileio", "geometry"),
+    ("__init__", "errors", "constants", "provenance", "scales", "registry", "fileio", "geometry"),
     ("scenario", "intersection_map", "links"),
     ("features", "recording"),
     ("sumo_run", "groundtruth", "dataset"),

@@ -9,13 +9,13 @@ import pytest
 
 from inttrajsim.metrics import (TTC_THRESHOLD_S, UNSAFE_DECEL, VEHICLE_LENGTH, VEHICLE_WIDTH,
                                 boxes_overlap, cluster_table, rows_of, vehicle_metrics)
+from inttrajsim.recording import Recording
 from synthetic import (braking, constant_speed, link_of, recording, stop_line_s,
                        vehicle)
 
 
 def metrics_of(imap, vehicles, timeline=None):
-    frame, meta = recording(imap, vehicles, timeline)
-    result = vehicle_metrics(rows_of(frame, imap), meta["signal_timeline"], imap)
+    result = vehicle_metrics(rows_of(recording(imap, vehicles, timeline), imap), imap)
     return result.set_index("vehicle_id")
 
 
@@ -178,8 +178,7 @@ def test_cluster_table_rows_total_and_unreached(imap):
     stop = stop_line_s(imap, ebt)
     runs = vehicle(imap, "runs", ebt, constant_speed(stop - 30, 10.0, 60))
     stops = vehicle(imap, "stops", ebt, np.minimum(constant_speed(stop - 30, 10.0, 60), stop - 1))
-    frame, meta = recording(imap, [runs, stops])
-    vehicles = vehicle_metrics(rows_of(frame, imap), meta["signal_timeline"], imap)
+    vehicles = vehicle_metrics(rows_of(recording(imap, [runs, stops]), imap), imap)
     table = cluster_table(vehicles, imap).set_index("Trajectory Cluster")
     assert list(table.index[:11]) == ["L on EBL", "L on NBL", "L on WBL", "R on EBTR", "R on NBTR",
                                       "R on WBTR", "T on EBT", "T on EBTR", "T on NBTR",
@@ -196,9 +195,8 @@ def test_sumo_ground_truth_is_clean(short_recording, imap):
     """SUMO's Krauss drivers on plan `paper`: no red-light running, pre-stopbar stoppage, unsafe
     deceleration or reversing; every vehicle crosses its stop line on a lane that serves its
     maneuver; only the permissive WB left stops inside the junction."""
-    frame, meta = short_recording
-    rows = rows_of(frame, imap)
-    v = vehicle_metrics(rows, meta["signal_timeline"], imap)
+    rows = rows_of(short_recording, imap)
+    v = vehicle_metrics(rows, imap)
     for flag in ("red_light_violation", "pre_stopbar_stoppage", "unsafe_deceleration",
                  "reversing"):
         assert not v[flag].any(), flag
@@ -212,8 +210,8 @@ def test_sumo_ground_truth_is_clean(short_recording, imap):
 
 
 def test_metrics_do_not_depend_on_row_order_or_controller(short_recording, imap):
-    frame, meta = short_recording
-    a = vehicle_metrics(rows_of(frame, imap), meta["signal_timeline"], imap)
-    shuffled = frame.sample(frac=1.0, random_state=0).assign(controller="some-model")
-    b = vehicle_metrics(rows_of(shuffled, imap), meta["signal_timeline"], imap)
+    a = vehicle_metrics(rows_of(short_recording, imap), imap)
+    shuffled = short_recording.frame.sample(frac=1.0, random_state=0).assign(
+        controller="some-model")
+    b = vehicle_metrics(rows_of(Recording(shuffled, short_recording.meta), imap), imap)
     pd.testing.assert_frame_equal(a.drop(columns="controller"), b.drop(columns="controller"))

@@ -14,7 +14,7 @@ from inttrajsim.errors import InputError
 from inttrajsim.open_loop import exemplar_tensors, gather
 from inttrajsim.models import (FRAMES, MODELS, IntTrajSim, ModelConfig, build_model, rotate,
                                to_batch)
-from inttrajsim.recording import write_recording
+from inttrajsim.recording import Recording, write_recording
 from inttrajsim.checkpoint import (LAST_NAME, default_config, load_checkpoint,
                                    read_checkpoint, save_checkpoint)
 from inttrajsim.train import train
@@ -25,8 +25,7 @@ TINY = dict(hidden=32, future_hidden=16)
 
 @pytest.fixture(scope="module")
 def tensors(short_recording, imap):
-    frame, meta = short_recording
-    return exemplar_tensors(recording_exemplars(frame, meta, imap).arrays)
+    return exemplar_tensors(recording_exemplars(short_recording, imap).arrays)
 
 
 @pytest.fixture(scope="module")
@@ -39,11 +38,11 @@ def batch(tensors):
 @pytest.fixture(scope="module")
 def recordings(short_recording, tmp_path_factory):
     """The short recording as a training folder, and its first 100 s as an evaluation one."""
-    frame, meta = short_recording
+    frame = short_recording.frame
     root = tmp_path_factory.mktemp("recordings")
-    write_recording(frame, meta, root / "train")
+    write_recording(short_recording, root / "train")
     early = frame[frame["step"] < frame["step"].min() + 1000]
-    write_recording(early, meta, root / "eval")
+    write_recording(Recording(early, short_recording.meta), root / "eval")
     return root
 
 
@@ -230,7 +229,7 @@ def test_model_driver_sees_what_training_saw(short_recording, imap, tmp_path):
     from inttrajsim.model_driver import ModelDriver
     from inttrajsim.recording import states_at
 
-    frame, meta = short_recording
+    frame = short_recording.frame
     path = tmp_path / "best.pt"
     save_checkpoint(path, make("inttrajsim"), default_config("inttrajsim", "ci"), "sha", 1,
                     [], None)
@@ -251,14 +250,14 @@ def test_model_driver_sees_what_training_saw(short_recording, imap, tmp_path):
         present = np.flatnonzero(np.isfinite(grid[:, step, 0]))
         window = grid[present, step - WINDOW + 1:step + 1]
         scene = SimpleNamespace(
-            step=step, signal_state="".join(states_at(meta["signal_timeline"], [step])[0]),
+            step=step, signal_state="".join(states_at(short_recording.timeline, [step])[0]),
             vehicle_ids=tuple(ids[present]), movement=codes[present], history=window,
             heading=heading[present, step],
             controlled=np.isfinite(window[:, -20:, 0]).all(axis=1))
         if step < steps[-1]:
             driver.features(scene)
     feats, current = driver.features(scene)
-    ex = recording_exemplars(frame, meta, imap)
+    ex = recording_exemplars(short_recording, imap)
     here = np.flatnonzero(ex.arrays["step"] == steps[-1])
     names = np.asarray(ex.meta["vehicle_ids"])[ex.arrays["vehicle"][here]]
     controlled = np.array(scene.vehicle_ids)[scene.controlled]

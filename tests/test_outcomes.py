@@ -12,9 +12,8 @@ from synthetic import constant_speed, link_of, recording, stop_line_s, vehicle
 
 
 def outcomes_of(imap, vehicles, timeline=None, removed=None):
-    frame, meta = recording(imap, vehicles, timeline)
-    meta["vehicles"] = {"removed": removed or {}}
-    return vehicle_outcomes(rows_of(frame, imap), meta, imap).set_index("vehicle_id")
+    rec = recording(imap, vehicles, timeline).with_meta(vehicles={"removed": removed or {}})
+    return vehicle_outcomes(rows_of(rec, imap), imap).set_index("vehicle_id")
 
 
 def test_exit_lane_back_across_entry_and_removals(imap):
@@ -47,8 +46,8 @@ def test_queue_start_up_time(imap):
     leader = vehicle(imap, "leader", ebt, s)
     red, green = "r" * imap.n_links, "".join(
         "G" if k in imap.movements[("EB", "T")] else "r" for k in range(imap.n_links))
-    frame, meta = recording(imap, [leader], [[0, red], [green_step, green]])
-    table = queue_startup(rows_of(frame, imap), meta, imap).set_index("approach")
+    rec = recording(imap, [leader], [[0, red], [green_step, green]])
+    table = queue_startup(rows_of(rec, imap), imap).set_index("approach")
     assert table.loc["EB", "green onsets with a queue"] == 1
     assert table.loc["EB", "median start-up (s)"] == pytest.approx(2.0, abs=0.15)
     assert table.loc["EB", "never started"] == 0
@@ -56,12 +55,11 @@ def test_queue_start_up_time(imap):
 
 
 def test_sumo_vehicles_all_leave_on_exit_lanes_and_start_promptly(short_recording, imap):
-    frame, meta = short_recording
-    rows = rows_of(frame, imap)
-    out = vehicle_outcomes(rows, meta, imap)
-    leaving = out[~out["vehicle_id"].isin(meta["vehicles"]["still_in_network_at_end"])]
+    rows = rows_of(short_recording, imap)
+    out = vehicle_outcomes(rows, imap)
+    leaving = out[~out["vehicle_id"].isin(short_recording.vehicles["still_in_network_at_end"])]
     assert (leaving["exit"] == "exit_lane").all()
     assert out["max_backward_m"].max() < 0.05
-    startup = queue_startup(rows, meta, imap)
+    startup = queue_startup(rows, imap)
     assert startup["green onsets with a queue"].sum() > 0 and startup["never started"].sum() == 0
     assert startup["median start-up (s)"].max() < 3.0

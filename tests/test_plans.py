@@ -55,8 +55,8 @@ def test_a_user_plan_file_drives_sumo(tmp_path, imap):
     plan = load_plan(write(tmp_path, TWO_PHASE.format(d2="20", s2="rrrrGGGrrrr")),
                      n_links=imap.n_links)
     assert plan.name == "plan" and plan.cycle == 50.0
-    frame, meta = record_ground_truth(Scenario(plan, 5, 120.0), imap, progress=False)
-    timeline = meta["signal_timeline"]
+    recording = record_ground_truth(Scenario(plan, 5, 120.0), imap, progress=False)
+    frame, timeline = recording.frame, recording.timeline
     changes = [step for step, _ in timeline]
     assert [state for _, state in timeline[:3]] == ["GGGgrrrGGGg", "rrrrGGGrrrr", "GGGgrrrGGGg"]
     assert changes[1] - changes[0] == 300 and changes[2] - changes[1] == 200
@@ -77,8 +77,8 @@ def test_every_shipped_plan_loads_and_sumo_runs_it(name, imap):
     plan = load_plan(name, n_links=imap.n_links)
     assert plan.program_id == name and plan.type == ("actuated" if name == "actuated"
                                                      else "static")
-    _, meta = record_ground_truth(Scenario(plan, 5, plan.cycle + 10.0), imap, progress=False)
-    states = [state for _, state in meta["signal_timeline"]]
+    recording = record_ground_truth(Scenario(plan, 5, plan.cycle + 10.0), imap, progress=False)
+    states = [state for _, state in recording.timeline]
     assert states[:len(plan.phases)] == [p.state for p in plan.phases]
 
 
@@ -99,12 +99,12 @@ def test_the_actuated_plan_follows_where_the_loop_puts_the_vehicles(imap):
 
     plan = load_plan("actuated", n_links=imap.n_links)
     scenario = Scenario(plan, 8, 300.0)
-    _, truth = record_ground_truth(scenario, imap, progress=False)
-    _, through_loop = simulate(scenario, SumoDriver(), imap, progress=False)
-    _, standing = simulate(scenario, StandingStill(seed=8), imap, progress=False)
-    assert through_loop["signal_timeline"] == truth["signal_timeline"]
-    durations = _phase_durations(standing["signal_timeline"])
-    assert durations != _phase_durations(truth["signal_timeline"])[:len(durations)]
+    truth = record_ground_truth(scenario, imap, progress=False)
+    through_loop = simulate(scenario, SumoDriver(), imap, progress=False)
+    standing = simulate(scenario, StandingStill(seed=8), imap, progress=False)
+    assert through_loop.timeline == truth.timeline
+    durations = _phase_durations(standing.timeline)
+    assert durations != _phase_durations(truth.timeline)[:len(durations)]
     bounds = {"rrrrrrrGGGG": (50, 200), "GGGgrrrGGGr": (100, 600), "rrrrGGGrrrr": (80, 400)}
     for state, steps in durations:
         low, high = bounds.get(state, (0, 10**6))

@@ -11,17 +11,17 @@ import pytest
 from inttrajsim.errors import InputError
 from inttrajsim.sumo_run import DIAGNOSTIC_COLUMNS
 from inttrajsim.intersection_map import STUDY_HALF_WIDTH
-from inttrajsim.recording import COLUMNS, SCHEMA, read_recording, write_recording
+from inttrajsim.recording import COLUMNS, SCHEMA, Recording, read_recording, write_recording
 
 
 @pytest.fixture(scope="module")
 def by_vehicle(short_recording):
-    frame, _ = short_recording
+    frame = short_recording.frame
     return frame.sort_values(["vehicle_id", "step"], kind="stable").reset_index(drop=True)
 
 
 def test_schema_no_nan_and_consecutive_steps(short_recording):
-    frame, meta = short_recording
+    frame = short_recording.frame
     assert tuple(c for c in frame.columns if c not in DIAGNOSTIC_COLUMNS) == COLUMNS
     assert len(frame) > 10_000 and frame["vehicle_id"].nunique() > 50
     assert not frame[list(COLUMNS)].isna().any().any()
@@ -91,7 +91,7 @@ def test_signal_and_links(by_vehicle):
 
 
 def test_sidecar_accounts_for_every_vehicle(short_recording, paper_plan):
-    frame, meta = short_recording
+    frame, meta = short_recording.frame, short_recording.meta
     v = meta["vehicles"]
     assert v["recorded"] == frame["vehicle_id"].nunique()
     assert v["inserted"] == v["recorded"] + len(v["never_in_study_area"])
@@ -104,14 +104,14 @@ def test_sidecar_accounts_for_every_vehicle(short_recording, paper_plan):
 
 
 def test_write_read_roundtrip_and_corruption(short_recording, tmp_path):
-    frame, meta = short_recording
-    write_recording(frame, meta, tmp_path)
+    frame = short_recording.frame
+    write_recording(short_recording, tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["recording.json", "recording.parquet"]
-    back, back_meta = read_recording(tmp_path)
+    back = read_recording(tmp_path)
     expected = frame[list(COLUMNS)].sort_values(["step", "vehicle_id"]).reset_index(drop=True)
-    pd.testing.assert_frame_equal(back, expected, check_dtype=False)
-    assert [f.name for f in SCHEMA] == list(back.columns)
-    assert back_meta["rows"] == len(frame)
+    pd.testing.assert_frame_equal(back.frame, expected, check_dtype=False)
+    assert [f.name for f in SCHEMA] == list(back.frame.columns)
+    assert back.meta["rows"] == len(frame)
 
     parquet = tmp_path / "recording.parquet"
     data = parquet.read_bytes()
@@ -129,8 +129,6 @@ def test_write_read_roundtrip_and_corruption(short_recording, tmp_path):
 def test_failed_write_leaves_no_partial_file(short_recording, tmp_path, monkeypatch):
     import inttrajsim.recording as recording
 
-    frame, meta = short_recording
-
     def broken(table, where, **kwargs):
         with open(where, "wb") as f:
             f.write(b"PAR1 half a file")
@@ -138,19 +136,19 @@ def test_failed_write_leaves_no_partial_file(short_recording, tmp_path, monkeypa
 
     monkeypatch.setattr(recording.pq, "write_table", broken)
     with pytest.raises(OSError, match="disk full"):
-        write_recording(frame, meta, tmp_path)
+        write_recording(short_recording, tmp_path)
     assert list(tmp_path.iterdir()) == []
 
 
 def test_invalid_tables_are_refused(short_recording, tmp_path):
-    frame, meta = short_recording
+    frame, meta = short_recording.frame, short_recording.meta
     bad = frame.copy()
     bad.loc[3, "x"] = np.nan
     with pytest.raises(ValueError, match="NaN"):
-        write_recording(bad, meta, tmp_path)
+        write_recording(Recording(bad, meta), tmp_path)
     dup = pd.concat([frame.head(5), frame.head(1)])
     with pytest.raises(ValueError, match="repeated steps"):
-        write_recording(dup, meta, tmp_path)
+        write_recording(Recording(dup, meta), tmp_path)
     assert not (tmp_path / "recording.json").exists()
     json.dumps(meta)  # the sidecar is plain JSON
 
@@ -164,11 +162,12 @@ def test_random_stops_make_vehicles_stand_on_a_free_road(imap, paper_plan):
 
     scenario = Scenario(paper_plan, 8, 200.0)
     stops = RandomStops(1.0)
-    frame, meta = record_ground_truth(scenario, imap, progress=False, stops=stops)
-    again, _ = record_ground_truth(scenario, imap, progress=False, stops=stops)
+    recording = record_ground_truth(scenario, imap, progress=False, stops=stops)
+    frame, meta = recording.frame, recording.meta
+    again = record_ground_truth(scenario, imap, progress=False, stops=stops).frame
     pd.testing.assert_frame_equal(frame, again)
     assert meta["random_stops"] == stops.to_json()
-    rows = rows_of(frame, imap)
+    rows = rows_of(recording, imap)
     f = rows.frame
     far = (f["speed"].to_numpy() < 0.1) & (rows.along < -10.0) & (rows.along > -55.0)
     assert f.loc[far, "vehicle_id"].nunique() >= 3

@@ -179,7 +179,7 @@ def test_resume_with_another_thread_count_is_refused(tmp_path, small_checkpoint)
 
 
 def test_leftovers_of_killed_runs_are_cleaned(tmp_path, monkeypatch):
-    from inttrajsim.scenario import build_cached
+    from inttrajsim.fileio import build_cached
 
     out = tmp_path / "rec"
     out.mkdir()

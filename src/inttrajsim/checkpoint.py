@@ -22,7 +22,7 @@ from .errors import InputError
 from .features import FEATURE_VERSION
 from .fileio import atomic_write
 from .models import MODELS, ModelConfig, TrajectoryModel, build_model
-from .recording import code_version
+from .provenance import code_version
 from .scales import get_scale
 
 #: Bumped when the checkpoint layout changes.

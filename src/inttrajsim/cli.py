@@ -53,8 +53,8 @@ def _ssm_check(args: argparse.Namespace) -> int:
     from .ssm import ttc_cross_check
 
     check_output_folder(args.out)
-    frame, meta = read_recording(args.recording)
-    pairs, summary = ttc_cross_check(frame, meta, IntersectionMap(), progress=not args.quiet)
+    pairs, summary = ttc_cross_check(read_recording(args.recording), IntersectionMap(),
+                                     progress=not args.quiet)
     out = Path(args.out)
     atomic_write(out / "ttc_cross_check_pairs.csv", lambda p: pairs.to_csv(p, index=False))
     atomic_write(out / "ttc_cross_check.csv", lambda p: summary.to_csv(p, index=False))

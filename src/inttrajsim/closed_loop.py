@@ -3,8 +3,8 @@
 SUMO inserts the demand and runs the signal plan. Each vehicle is driven by SUMO upstream and
 for its first :data:`.driver_base.WARMUP_STEPS` steps inside the study area, then by a
 :class:`.driver_base.Driver`: every step all driver-controlled vehicles are predicted in one
-batch and each next position is appended to the vehicle's own history. The Recording of the run holds the driver's own
-positions (never SUMO's) in the same schema as the ground truth.
+batch and each next position is appended to the vehicle's own history. The Recording of the
+run holds the driver's own positions (never SUMO's) in the same schema as the ground truth.
 
 How SUMO learns where the driver put a vehicle (so that the vehicles SUMO drives react to
 it): SUMO keeps its own copy of the vehicle on the vehicle's route, and every step the loop
@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import libsumo
@@ -46,7 +47,8 @@ from .driver_base import WARMUP_STEPS, Driver, LiveScene
 from .features import HEADING_MIN_STEP
 from .intersection_map import IntersectionMap
 from .scenario import Scenario
-from .sumo_run import RAW_COLUMNS, SumoRun, to_recording
+from .recording import Recording
+from .sumo_run import RAW_COLUMNS, SumoRun, recording_table
 
 #: A driver-controlled vehicle farther than this (m) from every lane centre line has left the map.
 OFF_MAP_DISTANCE_M = 5.0
@@ -192,33 +194,92 @@ def _raw_frame(steps: list[tuple[np.ndarray, ...]]) -> pd.DataFrame:
 
 
 def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = None,
-             progress: bool = True, log: PlacementLog | None = None
-             ) -> tuple[pd.DataFrame, dict]:
-    """Run the closed loop and return the Recording table and its sidecar; with ``log``, every
-    step's driver positions are written there before SUMO steps."""
-    imap = imap or IntersectionMap()
-    run = SumoRun(scenario, imap, _VARIABLES, progress, label=driver.name)
-    controllers = ("sumo", driver.name)
-    fleet = _Fleet(max(driver.history_steps, 2))
-    handed_over: set[str] = set()  # every vehicle the driver ever controlled
-    outcome: dict[str, str] = {}
-    raw: list[tuple[np.ndarray, ...]] = []  # per step, the columns of its raw rows
-    lifetime_steps = int(round(LIFETIME_CAP_S / STEP_LENGTH))
-    driver_moves = driver.moves_vehicles
+             progress: bool = True, log: PlacementLog | None = None) -> Recording:
+    """Run the closed loop and return its Recording; with ``log``, every step's driver
+    positions are written there before SUMO steps."""
+    loop = _Loop(scenario, driver, imap or IntersectionMap(), progress, log)
+    for step, results in loop.run.steps():
+        loop.step(step, results)
+    return loop.recording()
 
-    def remove(vid: str, reason: str) -> None:
+
+@dataclass(frozen=True)
+class _Observed:
+    """One step's vehicles on the network: ids, slots (-1: none), where each is (the driver's
+    own position for the vehicles it drives, else SUMO's), heading, distance along its route."""
+
+    ids: list[str]
+    slots: np.ndarray
+    driven: np.ndarray
+    xy: np.ndarray
+    heading: np.ndarray
+    route_distance: np.ndarray
+
+
+class _Loop:
+    """The state of one closed-loop run: SUMO, the fleet, who was handed over, how each left,
+    and the raw rows of every step."""
+
+    def __init__(self, scenario: Scenario, driver: Driver, imap: IntersectionMap,
+                 progress: bool, log: PlacementLog | None) -> None:
+        self.imap, self.driver, self.log = imap, driver, log
+        self.run = SumoRun(scenario, imap, _VARIABLES, progress, label=driver.name)
+        self.fleet = _Fleet(max(driver.history_steps, 2))
+        self.handed_over: set[str] = set()  # every vehicle the driver ever controlled
+        self.outcome: dict[str, str] = {}
+        self.raw: list[tuple[np.ndarray, ...]] = []  # per step, the columns of its raw rows
+        self.lifetime_steps = int(round(LIFETIME_CAP_S / STEP_LENGTH))
+        self.watch = _Stopwatch("sumo", "driver", "bookkeeping")
+
+    def remove(self, vid: str, reason: str) -> None:
         libsumo.vehicle.unsubscribe(vid)  # a removed vehicle's subscription breaks the next step
         libsumo.vehicle.remove(vid)
-        outcome[vid] = reason
-        fleet.drop(vid)
+        self.outcome[vid] = reason
+        self.fleet.drop(vid)
 
-    def movement_of(vid: str) -> int:
-        return run.movement_codes[run.vehicle_index[vid]]
+    def movement_of(self, vid: str) -> int:
+        return self.run.movement_codes[self.run.vehicle_index[vid]]
 
-    watch = _Stopwatch("sumo", "driver", "bookkeeping")
-    for step, results in run.steps():
-        watch.lap("sumo")
-        ids = list(results)
+    def step(self, step: int, results: dict[str, dict]) -> None:
+        """One step: record every vehicle, retire those that left, hand over those past their
+        warm-up, and move the driver's vehicles to where it puts them."""
+        self.watch.lap("sumo")
+        seen = self.observe(step, results)
+        inside = self.retire_left(seen)
+        scene = np.flatnonzero(inside)
+        scene_ids = [seen.ids[k] for k in scene]
+        scene_slots = self.fleet.push(scene_ids, seen.slots[scene], step, seen.xy[scene],
+                                      self.movement_of)
+        if self.driver.moves_vehicles:
+            self.hand_over(step, seen, scene, scene_ids, scene_slots)
+        scene, scene_ids, scene_slots = self.retire_stalled(step, scene, scene_ids, scene_slots)
+        if not (self.driver.moves_vehicles and scene_ids):  # drivers see every step of a scene
+            self.watch.lap("bookkeeping")
+            return
+        controlled = self.fleet.driven[scene_slots]
+        live = LiveScene(step=step, signal_state=self.run.signal_state,
+                         vehicle_ids=tuple(scene_ids), movement=self.fleet.movement[scene_slots],
+                         history=self.fleet.window(scene_slots, step),
+                         heading=seen.heading[scene], controlled=controlled)
+        self.watch.lap("bookkeeping")
+        nxt = np.asarray(self.driver.predict(live), dtype=np.float64).reshape(-1, 2)
+        self.watch.lap("driver")
+        mine = np.flatnonzero(controlled)
+        if len(nxt) != len(mine):
+            raise ValueError(f"driver {self.driver.name} returned {len(nxt)} positions for "
+                             f"{len(mine)} controlled vehicles at step {step}")
+        self.place(step, nxt, [scene_ids[k] for k in mine], scene_slots[mine],
+                   seen.route_distance[scene[mine]])
+        if self.run.bar is not None and step % 100 == 0:
+            self.run.bar.set_postfix(
+                active=len(self.handed_over) - len(self.outcome),
+                exited=sum(r == "completed" for r in self.outcome.values()), refresh=False)
+        self.watch.lap("bookkeeping")
+
+    def observe(self, step: int, results: dict[str, dict]) -> _Observed:
+        """The step's vehicles, at the driver's positions where it drives them; appends the
+        step's raw rows."""
+        fleet, ids = self.fleet, list(results)
         values = [results[v] for v in ids]
         sumo_xy = np.array([r[_VARIABLES[0]] for r in values], dtype=np.float64).reshape(-1, 2)
         sumo_angle = np.array([r[_VARIABLES[1]] for r in values], dtype=np.float64)
@@ -228,60 +289,67 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
         xy = np.where(driven[:, None], fleet.xy[slots], sumo_xy)
         heading = np.where(driven, fleet.heading[slots], np.radians(90.0 - sumo_angle))
         angle = np.where(driven, 90.0 - np.degrees(fleet.heading[slots]), sumo_angle)
-        index = run.vehicle_index
-        raw.append((np.fromiter((index[v] for v in ids), np.int64, len(ids)),
-                    np.full(len(ids), step), xy[:, 0], xy[:, 1], angle, driven.astype(np.int64)))
+        index = self.run.vehicle_index
+        self.raw.append((np.fromiter((index[v] for v in ids), np.int64, len(ids)),
+                         np.full(len(ids), step), xy[:, 0], xy[:, 1], angle,
+                         driven.astype(np.int64)))
+        return _Observed(ids, slots, driven, xy, heading, route_distance)
 
-        inside = imap.in_study_area(xy)
-        left = np.flatnonzero(~inside & driven)  # completed on an exit lane, else left the area
+    def retire_left(self, seen: _Observed) -> np.ndarray:
+        """Remove the driver's vehicles that left the study area (``completed`` on an exit
+        lane); forget the ones SUMO drives on outside it. Returns which are inside."""
+        inside = self.imap.in_study_area(seen.xy)
+        left = np.flatnonzero(~inside & seen.driven)
         if len(left):
-            for k, lane in zip(left, imap.match(xy[left]).lane_id):
-                on_exit = lane and imap.lanes[lane].kind == "exit"
-                remove(ids[k], "completed" if on_exit else "left_study_area")
-        for k in np.flatnonzero(~inside & ~driven & (slots >= 0)):
-            fleet.drop(ids[k])  # SUMO drives it on; no longer in any scene
-        scene = np.flatnonzero(inside)
-        scene_ids = [ids[k] for k in scene]
-        scene_slots = fleet.push(scene_ids, slots[scene], step, xy[scene], movement_of)
-        if driver_moves:
-            new = np.flatnonzero(~fleet.driven[scene_slots]
-                                 & (fleet.count[scene_slots] >= WARMUP_STEPS))
-            if len(new):  # handed over: from now on at the position the driver gives it
-                taken = scene_slots[new]
-                fleet.driven[taken], fleet.since[taken] = True, step
-                fleet.xy[taken], fleet.heading[taken] = xy[scene[new]], heading[scene[new]]
-                fleet.distance[taken] = imap.nearest_lane(xy[scene[new]])[1]
-                fleet.route_offset[taken] = route_distance[scene[new]] - imap.route_position(
-                    xy[scene[new]], fleet.movement[taken])
-                for k in new:  # no safe speed, no limits on acceleration, no right of way
-                    libsumo.vehicle.setSpeedMode(scene_ids[k], _DRIVER_SPEED_MODE)
-                handed_over.update(scene_ids[k] for k in new)
+            for k, lane in zip(left, self.imap.match(seen.xy[left]).lane_id):
+                on_exit = lane and self.imap.lanes[lane].kind == "exit"
+                self.remove(seen.ids[k], "completed" if on_exit else "left_study_area")
+        for k in np.flatnonzero(~inside & ~seen.driven & (seen.slots >= 0)):
+            self.fleet.drop(seen.ids[k])  # SUMO drives it on; no longer in any scene
+        return inside
+
+    def hand_over(self, step: int, seen: _Observed, scene: np.ndarray, scene_ids: list[str],
+                  scene_slots: np.ndarray) -> None:
+        """The driver takes over every vehicle past its warm-up: from now on it is at the
+        position the driver gives it."""
+        fleet = self.fleet
+        new = np.flatnonzero(~fleet.driven[scene_slots]
+                             & (fleet.count[scene_slots] >= WARMUP_STEPS))
+        if not len(new):
+            return
+        taken, at = scene_slots[new], scene[new]
+        fleet.driven[taken], fleet.since[taken] = True, step
+        fleet.xy[taken], fleet.heading[taken] = seen.xy[at], seen.heading[at]
+        fleet.distance[taken] = self.imap.nearest_lane(seen.xy[at])[1]
+        fleet.route_offset[taken] = seen.route_distance[at] - self.imap.route_position(
+            seen.xy[at], fleet.movement[taken])
+        for k in new:  # no safe speed, no limits on acceleration, no right of way
+            libsumo.vehicle.setSpeedMode(scene_ids[k], _DRIVER_SPEED_MODE)
+        self.handed_over.update(scene_ids[k] for k in new)
+
+    def retire_stalled(self, step: int, scene: np.ndarray, scene_ids: list[str],
+                       scene_slots: np.ndarray) -> tuple[np.ndarray, list[str], np.ndarray]:
+        """Remove the driver's vehicles off the map or past the lifetime cap; the scene
+        without them."""
+        fleet = self.fleet
         controlled = fleet.driven[scene_slots]
-        if controlled.any():
-            off = controlled & (fleet.distance[scene_slots] > OFF_MAP_DISTANCE_M)
-            capped = controlled & ~off & (step - fleet.since[scene_slots] >= lifetime_steps)
-            gone = np.flatnonzero(off | capped)
-            for k in gone:
-                remove(scene_ids[k], "off_map" if off[k] else "lifetime_cap")
-            if len(gone):
-                stay = np.flatnonzero(~(off | capped))
-                scene, scene_slots, controlled = scene[stay], scene_slots[stay], controlled[stay]
-                scene_ids = [scene_ids[k] for k in stay]
-        if not (driver_moves and scene_ids):  # drivers see every step of their scenes
-            watch.lap("bookkeeping")
-            continue
-        live = LiveScene(step=step, signal_state=run.signal_state, vehicle_ids=tuple(scene_ids),
-                         movement=fleet.movement[scene_slots],
-                         history=fleet.window(scene_slots, step), heading=heading[scene],
-                         controlled=controlled)
-        watch.lap("bookkeeping")
-        nxt = np.asarray(driver.predict(live), dtype=np.float64).reshape(-1, 2)
-        watch.lap("driver")
-        mine = np.flatnonzero(controlled)
-        if len(nxt) != len(mine):
-            raise ValueError(f"driver {driver.name} returned {len(nxt)} positions for "
-                             f"{len(mine)} controlled vehicles at step {step}")
-        own = scene_slots[mine]
+        if not controlled.any():
+            return scene, scene_ids, scene_slots
+        off = controlled & (fleet.distance[scene_slots] > OFF_MAP_DISTANCE_M)
+        capped = controlled & ~off & (step - fleet.since[scene_slots] >= self.lifetime_steps)
+        gone = np.flatnonzero(off | capped)
+        for k in gone:
+            self.remove(scene_ids[k], "off_map" if off[k] else "lifetime_cap")
+        if not len(gone):
+            return scene, scene_ids, scene_slots
+        stay = np.flatnonzero(~(off | capped))
+        return scene[stay], [scene_ids[k] for k in stay], scene_slots[stay]
+
+    def place(self, step: int, nxt: np.ndarray, vids: list[str], own: np.ndarray,
+              route_distance: np.ndarray) -> None:
+        """Keep the driver's next positions of its vehicles ``vids`` (slots ``own``) and set
+        SUMO's copies going towards them; a NaN or infinite prediction removes its vehicle."""
+        fleet, imap = self.fleet, self.imap
         finite = np.isfinite(nxt).all(axis=1)
         distance = np.full(len(nxt), np.inf)
         distance[finite] = imap.nearest_lane(nxt[finite])[1]  # the next step's off-map check
@@ -291,40 +359,40 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
         kept = own[finite]
         fleet.xy[kept], fleet.heading[kept] = nxt[finite], new_heading[finite]
         fleet.distance[kept] = distance[finite]
-        if log is not None:
-            log.record(step, [scene_ids[k] for k in mine], nxt)
+        if self.log is not None:
+            self.log.record(step, vids, nxt)
         # SUMO's copy of each vehicle goes on along its route at the speed that brings it to
         # the driver's position along the route (never backwards; see the module docstring).
         along = np.full(len(nxt), np.nan)
         along[finite] = imap.route_position(nxt[finite], fleet.movement[kept])
-        speed = np.clip((along - (route_distance[scene[mine]] - fleet.route_offset[own]))
-                        / STEP_LENGTH, 0.0, None)
-        for vid, ok, v in zip([scene_ids[k] for k in mine], finite.tolist(), speed.tolist()):
+        speed = np.clip((along - (route_distance - fleet.route_offset[own])) / STEP_LENGTH,
+                        0.0, None)
+        for vid, ok, v in zip(vids, finite.tolist(), speed.tolist()):
             if ok:
                 libsumo.vehicle.setSpeed(vid, v)
             else:
-                remove(vid, "invalid_prediction")
-        if run.bar is not None and step % 100 == 0:
-            run.bar.set_postfix(active=len(handed_over) - len(outcome), exited=sum(
-                r == "completed" for r in outcome.values()), refresh=False)
-        watch.lap("bookkeeping")
+                self.remove(vid, "invalid_prediction")
 
-    frame = to_recording(_raw_frame(raw), list(run.vehicle_index), run.movements, imap,
-                         run.timeline, controllers)
-    reasons = sorted(set(outcome.values()) - {"completed"})
-    recorded = set(frame["vehicle_id"])
-    accounting = {
-        "completed": sorted(v for v, r in outcome.items() if r == "completed"),
-        "completed_by_sumo": sorted(recorded - handed_over - set(run.still_running)),
-        "removed": {r: sorted(v for v, why in outcome.items() if why == r) for r in reasons},
-        "driven_by_driver": len(handed_over),
-    }
-    meta = run.metadata("rollout" if driver_moves else "ground_truth", driver.name, frame,
-                        checkpoint_sha256=getattr(driver, "checkpoint_sha256", None),
-                        driver_settings=getattr(driver, "settings", None),
-                        loop={"warmup_steps": WARMUP_STEPS, "lifetime_cap_s": LIFETIME_CAP_S,
-                              "off_map_distance_m": OFF_MAP_DISTANCE_M,
-                              "placement": "speed along the route, speed mode 0",
-                              "timing_s": {k: round(v, 3) for k, v in watch.totals.items()}},
-                        vehicles=accounting)
-    return frame, meta
+    def recording(self) -> Recording:
+        """The run's Recording, its sidecar with the accounting of every inserted vehicle."""
+        run, driver, outcome = self.run, self.driver, self.outcome
+        frame = recording_table(_raw_frame(self.raw), list(run.vehicle_index), run.movements,
+                                self.imap, run.timeline, ("sumo", driver.name))
+        reasons = sorted(set(outcome.values()) - {"completed"})
+        recorded = set(frame["vehicle_id"])
+        accounting = {
+            "completed": sorted(v for v, r in outcome.items() if r == "completed"),
+            "completed_by_sumo": sorted(recorded - self.handed_over - set(run.still_running)),
+            "removed": {r: sorted(v for v, why in outcome.items() if why == r)
+                        for r in reasons},
+            "driven_by_driver": len(self.handed_over),
+        }
+        loop = {"warmup_steps": WARMUP_STEPS, "lifetime_cap_s": LIFETIME_CAP_S,
+                "off_map_distance_m": OFF_MAP_DISTANCE_M,
+                "placement": "speed along the route, speed mode 0",
+                "timing_s": {k: round(v, 3) for k, v in self.watch.totals.items()}}
+        meta = run.metadata("rollout" if driver.moves_vehicles else "ground_truth", driver.name,
+                            frame, checkpoint_sha256=getattr(driver, "checkpoint_sha256", None),
+                            driver_settings=getattr(driver, "settings", None), loop=loop,
+                            vehicles=accounting)
+        return Recording(frame, meta)

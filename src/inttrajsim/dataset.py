@@ -26,12 +26,13 @@ import pandas as pd
 from tqdm import tqdm
 
 from .errors import InputError
+from .fileio import build_cached, cache_dir, digest
 from .features import (EXTRA_PAST, FEATURE_VERSION, FUTURE_STEPS, WINDOW, FeatureMap, Features,
                        Scene, build_features, feature_shapes, future_targets)
 from .intersection_map import IntersectionMap
 from .links import LinkRule, observed_links
-from .recording import check_data, read_metadata, read_recording, states_at
-from .scenario import build_cached, digest, cache_dir, network_hash
+from .recording import Recording, check_data, read_metadata, read_recording, states_at
+from .scenario import network_hash
 
 #: Recording rows per builder call: whole steps, bounding the builder's temporaries (~0.5 GB).
 CHUNK_ROWS = 100_000
@@ -80,7 +81,7 @@ def _carry_forward(observed: np.ndarray, first_row: np.ndarray) -> np.ndarray:
     return np.where(idx >= first_row, idx, -1)
 
 
-def recording_exemplars(frame: pd.DataFrame, meta: dict, imap: IntersectionMap,
+def recording_exemplars(recording: Recording, imap: IntersectionMap,
                         fmap: FeatureMap | None = None, progress: bool = False,
                         out: dict[str, np.ndarray] | None = None) -> ExemplarSet:
     """Every (vehicle, t) of a Recording table with a full history and a full future.
@@ -88,6 +89,7 @@ def recording_exemplars(frame: pd.DataFrame, meta: dict, imap: IntersectionMap,
     ``out`` may hold preallocated arrays (e.g. memory-mapped files) of the right shapes;
     :func:`count_exemplars` tells how many rows they need.
     """
+    frame = recording.frame
     fmap = fmap or FeatureMap.from_map(imap)
     vehicle, step, order, vehicle_ids = _tracks(frame)
     xy = frame[["x", "y"]].to_numpy(np.float64)[order]
@@ -113,7 +115,7 @@ def recording_exemplars(frame: pd.DataFrame, meta: dict, imap: IntersectionMap,
     shapes = {**feature_shapes(), **_EXTRA}
     if out is None:
         out = {k: np.empty((n_ex, *shape), dtype=dt) for k, (shape, dt) in shapes.items()}
-    timeline = meta["signal_timeline"]
+    timeline = recording.timeline
     cuts = _step_chunks(step[by_time], CHUNK_ROWS)
     written = 0
     for lo, hi in tqdm(list(zip(cuts[:-1], cuts[1:])), desc="features", unit="chunk",
@@ -135,7 +137,8 @@ def recording_exemplars(frame: pd.DataFrame, meta: dict, imap: IntersectionMap,
         out["vehicle"][sl] = vehicle[ex_rows]
         out["movement"][sl] = movement[ex_rows]
         written += len(actors)
-    meta_out = {"feature_version": FEATURE_VERSION, "parquet_sha256": meta.get("parquet_sha256"),
+    meta_out = {"feature_version": FEATURE_VERSION,
+                "parquet_sha256": recording.meta.get("parquet_sha256"),
                 "network_hash": network_hash(), "rows": len(frame), "exemplars": n_ex,
                 "vehicle_ids": [str(v) for v in vehicle_ids]}
     return ExemplarSet(out, meta_out)
@@ -202,20 +205,20 @@ def load_exemplars(rec_dir: str | Path, imap: IntersectionMap | None = None,
         except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
             print(f"feature cache {folder} is unreadable ({exc}): rebuilding it")
             shutil.rmtree(folder, ignore_errors=True)
-    frame, meta = read_recording(rec_dir, verify=False)  # checked above
+    recording = read_recording(rec_dir, verify=False)  # checked above
     imap = imap or IntersectionMap()
 
     def build(tmp: Path) -> None:
-        n_ex = count_exemplars(frame)
+        n_ex = count_exemplars(recording.frame)
         out = {k: np.lib.format.open_memmap(tmp / f"{k}.npy", mode="w+", dtype=dt,
                                             shape=(n_ex, *shape))
                for k, (shape, dt) in {**feature_shapes(), **_EXTRA}.items()}
-        ex = recording_exemplars(frame, meta, imap, progress=progress, out=out)
+        ex = recording_exemplars(recording, imap, progress=progress, out=out)
         for arr in out.values():
             arr.flush()
         (tmp / _META).write_text(json.dumps({**ex.meta, "recording": str(rec_dir)}))
 
-    if len(frame) == 0:
+    if len(recording.frame) == 0:
         raise InputError(f"recording {rec_dir} has no rows: regenerate it")
     return _load_cached(build_cached(key, build))
 

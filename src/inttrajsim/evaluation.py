@@ -13,7 +13,8 @@ from .intersection_map import IntersectionMap
 from .macro import distributions, macro_table
 from .metrics import Rows, cluster_table, rows_of, ttc_events, vehicle_metrics
 from .outcomes import outcome_summary, queue_startup, vehicle_outcomes
-from .recording import code_version, read_recording
+from .provenance import code_version
+from .recording import Recording, read_recording
 from .registry import DRIVERS
 from .tables import PAPER_TABLES, paper_table, side_by_side, side_by_side_markdown, to_latex, to_markdown
 
@@ -31,19 +32,19 @@ class Evaluation:
     startup: pd.DataFrame  # per approach: start-up of the queue at green (outcomes.py)
 
 
-def evaluate(frame: pd.DataFrame, meta: dict, imap: IntersectionMap) -> Evaluation:
-    rows = rows_of(frame, imap)
-    events = ttc_events(rows.frame, rows.link, rows.reached_exit, imap)
-    vehicles = vehicle_metrics(rows, meta["signal_timeline"], imap, events)
-    outcome = vehicle_outcomes(rows, meta, imap)
+def evaluate(recording: Recording, imap: IntersectionMap) -> Evaluation:
+    rows = rows_of(recording, imap)
+    events = ttc_events(rows, imap)
+    vehicles = vehicle_metrics(rows, imap, events)
+    outcome = vehicle_outcomes(rows, imap)
     vehicles = vehicles.assign(exit=outcome["exit"].to_numpy(),
                                max_backward_m=outcome["max_backward_m"].to_numpy())
     return Evaluation(rows=rows, vehicles=vehicles, table=cluster_table(vehicles, imap),
                       events=events,
-                      macro=macro_table(vehicles, rows, meta, imap),
+                      macro=macro_table(vehicles, rows, imap),
                       distributions=distributions(vehicles, rows),
                       outcomes=pd.DataFrame([outcome_summary(vehicles)]),
-                      startup=queue_startup(rows, meta, imap))
+                      startup=queue_startup(rows, imap))
 
 
 def write_evaluation(result: Evaluation, meta: dict, rec_dir: str | Path, out_dir: str | Path
@@ -87,6 +88,6 @@ def write_evaluation(result: Evaluation, meta: dict, rec_dir: str | Path, out_di
 
 def evaluate_dir(rec_dir: str | Path, out_dir: str | Path,
                  imap: IntersectionMap | None = None) -> tuple[Evaluation, list[Path]]:
-    frame, meta = read_recording(rec_dir)
-    result = evaluate(frame, meta, imap or IntersectionMap())
-    return result, write_evaluation(result, meta, rec_dir, out_dir)
+    recording = read_recording(rec_dir)
+    result = evaluate(recording, imap or IntersectionMap())
+    return result, write_evaluation(result, recording.meta, rec_dir, out_dir)

@@ -10,7 +10,8 @@ What a scene must hold (the *Recording's view* of the traffic): for every vehicl
 its positions at steps t-21..t as far as the Recording has them (a vehicle that entered the
 study area 5 steps ago has 5 valid positions; the closed loop must not add SUMO's positions from
 before the study area, since training never saw them), its movement, and its signal link as
-tracked by :func:`.links.observed_links` / :func:`.links.carry_links`; plus the signal state string at t.
+tracked by :func:`.links.observed_links` / :func:`.links.carry_links`; plus the signal state
+string at t.
 
 Features of actor i at time t (all float32, SI units, translation invariant):
 

@@ -21,7 +21,7 @@ from .constants import STEP_LENGTH  # noqa: E402
 from .fileio import atomic_write  # noqa: E402
 from .intersection_map import STUDY_HALF_WIDTH, IntersectionMap  # noqa: E402
 from .metrics import METRIC_COLUMNS, rows_of  # noqa: E402
-from .recording import states_at  # noqa: E402
+from .recording import Recording, states_at  # noqa: E402
 from .registry import DRIVERS  # noqa: E402
 
 SIGNAL_COLOURS = {"G": "#2ca02c", "g": "#98df8a", "y": "#ffbf00", "r": "#d62728"}
@@ -169,13 +169,13 @@ def plot_architecture() -> plt.Figure:
     return fig
 
 
-def plot_time_space(frame: pd.DataFrame, meta: dict, imap: IntersectionMap, approach: str,
+def plot_time_space(recording: Recording, imap: IntersectionMap, approach: str,
                     window_s: tuple[float, float] = (600.0, 900.0), ax: plt.Axes | None = None
                     ) -> plt.Figure:
     """Distance to the stop line against time for one approach's vehicles, over the signal
     state of its through movement (bands along the stop line)."""
     fig, ax = (ax.figure, ax) if ax is not None else plt.subplots(figsize=(10, 4))
-    rows = rows_of(frame, imap)
+    rows = rows_of(recording, imap)
     along = np.full(len(rows.frame), np.nan)  # arc length along the route past the stop line
     xy = rows.frame[["x", "y"]].to_numpy()
     for k, link in enumerate(imap.links):
@@ -189,7 +189,7 @@ def plot_time_space(frame: pd.DataFrame, meta: dict, imap: IntersectionMap, appr
                 color={"L": "#1f77b4", "T": "#444444", "R": "#ff7f0e"}[maneuver])
     link = imap.movements[(approach, "T")][0]
     steps = np.arange(int(window_s[0] * 10), int(window_s[1] * 10))
-    states = states_at(meta["signal_timeline"], steps)[:, link]
+    states = states_at(recording.timeline, steps)[:, link]
     change = np.r_[0, np.flatnonzero(states[1:] != states[:-1]) + 1, len(steps)]
     for a, b in zip(change[:-1], change[1:]):
         ax.axhspan(-1.0, 1.0, xmin=(steps[a] / 10 - window_s[0]) / (window_s[1] - window_s[0]),
@@ -199,7 +199,7 @@ def plot_time_space(frame: pd.DataFrame, meta: dict, imap: IntersectionMap, appr
     ax.set_ylim(-55, 50)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("distance along the route past the stop line (m)")
-    ax.set_title(f"{approach} approach, {meta.get('driver', '')}: L blue, T grey, R orange; "
+    ax.set_title(f"{approach} approach, {recording.meta.get('driver', '')}: L blue, T grey, R orange; "
                  f"band = signal of the {approach} through movement")
     return fig
 
@@ -360,11 +360,11 @@ def plot_plan_measures(cells: pd.DataFrame, measures: list[str]) -> plt.Figure:
     return fig
 
 
-def animate_replay(imap: IntersectionMap, recordings: dict[str, tuple[pd.DataFrame, dict]],
+def animate_replay(imap: IntersectionMap, recordings: dict[str, Recording],
                    path: str | Path, start_s: float, duration_s: float = 60.0,
                    fps: int = 10) -> Path:
     """An animated GIF of rollouts of one demand side by side (e.g. SUMO's ground truth and a
-    learned driver): ``recordings`` maps a panel title to (frame, meta). Vehicles are dots
+    learned driver): ``recordings`` maps a panel title to a Recording. Vehicles are dots
     coloured by who drives them at that step (SUMO grey, the driver blue); each signal link's
     head is a dot at its stop line in its state's colour. One frame per 1/fps s of simulated
     time (every 10 steps at fps 10: real time)."""
@@ -384,12 +384,13 @@ def animate_replay(imap: IntersectionMap, recordings: dict[str, tuple[pd.DataFra
         heads.append(ends[0] + share * (ends[1] - ends[0]))
     heads = np.array(heads)
     panels = []
-    for ax, (title, (frame, meta)) in zip(axes[0], recordings.items()):
+    for ax, (title, recording) in zip(axes[0], recordings.items()):
+        frame = recording.frame
         plot_map(imap, extent=62.0, ax=ax, labels=False)
         ax.set_xlabel("")
         ax.set_ylabel("")
         by_step = {s: g for s, g in frame[frame["step"].isin(steps)].groupby("step")}
-        states = states_at(meta["signal_timeline"], steps)
+        states = states_at(recording.timeline, steps)
         dots = ax.scatter([], [], s=14, zorder=5)
         lights = ax.scatter(heads[:, 0], heads[:, 1], s=30, marker="s", zorder=6,
                             edgecolors="black", linewidths=0.4)

@@ -1,5 +1,6 @@
-"""Files the project writes: atomic writes, output folders that one run holds at a time, and
-temporary files and folders that an interrupted run leaves behind.
+"""Files the project writes: atomic writes, output folders that one run holds at a time,
+temporary files and folders that an interrupted run leaves behind, and the artefact cache
+(compiled network, demand, features) keyed by a digest of what they are built from.
 
 A file is written to a temporary name beside its target and renamed into place when complete,
 so an interrupted run never leaves a partial file that looks complete. An output folder is
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import hashlib
 import os
 import shutil
 import tempfile
@@ -135,3 +137,36 @@ def locked_build(final: Path) -> Iterator[Path | None]:
             shutil.rmtree(tmp, ignore_errors=True)
     finally:
         os.close(fd)
+
+
+def cache_dir() -> Path:
+    """Root of the artefact cache: ``$INTTRAJSIM_CACHE``, else ``~/.cache/inttrajsim``."""
+    root = os.environ.get("INTTRAJSIM_CACHE")
+    if root:
+        return Path(root)
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "inttrajsim"
+
+
+def digest(*parts: bytes | str) -> str:
+    h = hashlib.sha256()
+    for part in parts:
+        h.update(part.encode() if isinstance(part, str) else part)
+        h.update(b"\0")
+    return h.hexdigest()[:16]
+
+
+def build_cached(key: str, build) -> Path:
+    """The cache folder ``key``, built by ``build(tmpdir)`` into a temporary folder if missing.
+
+    One process builds a key at a time (:func:`locked_build`); a build killed half-way
+    leaves only a temporary folder, which the next build of that key deletes.
+    """
+    final = cache_dir() / key
+    if final.exists():
+        return final
+    with locked_build(final) as tmp:
+        if tmp is not None:
+            build(tmp)
+            os.chmod(tmp, 0o777 & ~user_umask())
+            tmp.rename(final)
+    return final

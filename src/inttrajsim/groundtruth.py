@@ -12,9 +12,10 @@ import numpy as np
 import pandas as pd
 
 from .intersection_map import IntersectionMap
+from .recording import Recording
 from .scenario import Scenario
 from .sumo_run import (DIAGNOSTIC_COLUMNS, DIAGNOSTIC_VARIABLES, RAW_COLUMNS, TRACKED_VARIABLES,
-                       SumoRun, to_recording)
+                       SumoRun, recording_table)
 
 
 @dataclass(frozen=True)
@@ -53,8 +54,8 @@ class RandomStops:
 def record_ground_truth(scenario: Scenario, imap: IntersectionMap | None = None,
                         progress: bool = True, diagnostics: bool = False,
                         extra_options: Sequence[str] = (), stops: RandomStops | None = None
-                        ) -> tuple[pd.DataFrame, dict]:
-    """Run SUMO on ``scenario`` and return the Recording table and its sidecar metadata.
+                        ) -> Recording:
+    """Run SUMO on ``scenario`` and return its Recording.
 
     With ``diagnostics`` the table also holds SUMO's own speed, acceleration, lane and lateral
     offset (columns :data:`DIAGNOSTIC_COLUMNS`), which the writer drops. ``extra_options`` are
@@ -89,8 +90,9 @@ def record_ground_truth(scenario: Scenario, imap: IntersectionMap | None = None,
                          *(values[v] for v in variables[2:])))
     raw = pd.DataFrame.from_records(
         rows, columns=[*RAW_COLUMNS, *(DIAGNOSTIC_COLUMNS if diagnostics else ())])
-    frame = to_recording(raw, list(run.vehicle_index), run.movements, imap, run.timeline,
-                         ("sumo",), diagnostics)
+    frame = recording_table(raw, list(run.vehicle_index), run.movements, imap, run.timeline,
+                            ("sumo",), diagnostics)
     extra = {"forced_stops": dict(sorted(forced.items()))} if stops is not None else {}
-    return frame, run.metadata("ground_truth", "sumo", frame, checkpoint_sha256=None,
-                               random_stops=stops.to_json() if stops else None, **extra)
+    return Recording(frame, run.metadata("ground_truth", "sumo", frame, checkpoint_sha256=None,
+                                         random_stops=stops.to_json() if stops else None,
+                                         **extra))

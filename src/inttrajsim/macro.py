@@ -24,8 +24,7 @@ TRAVEL_TIME_BINS = np.arange(0.0, 300.0 + 1e-9, 5.0)  # s through the study area
 DIVERGENCE_EPS = 1e-6
 
 
-def movement_stats(vehicles: pd.DataFrame, rows: Rows, meta: dict, imap: IntersectionMap
-                   ) -> pd.DataFrame:
+def movement_stats(vehicles: pd.DataFrame, rows: Rows, imap: IntersectionMap) -> pd.DataFrame:
     """Per movement (and ``all``): vehicles, throughput (veh/h), travel time mean and 95th
     percentile (s), mean control delay (s).
 
@@ -33,7 +32,7 @@ def movement_stats(vehicles: pd.DataFrame, rows: Rows, meta: dict, imap: Interse
     delay is the travel time through the study area minus the time its driven distance takes at
     the approach's speed limit (so it includes the slow-down of turning).
     """
-    hours = meta["scenario"]["duration_s"] / 3600.0
+    hours = rows.recording.scenario["duration_s"] / 3600.0
     limit = {link.approach: imap.lanes[link.from_lane].speed for link in imap.links}
     v = vehicles.assign(movement=vehicles["approach"] + " " + vehicles["maneuver"])
     v["delay_s"] = v["travel_time_s"] - v["distance_m"] / v["approach"].map(limit)
@@ -47,10 +46,10 @@ def movement_stats(vehicles: pd.DataFrame, rows: Rows, meta: dict, imap: Interse
     return pd.DataFrame.from_records(records).round(3)
 
 
-def queue_stats(rows: Rows, meta: dict) -> pd.DataFrame:
+def queue_stats(rows: Rows) -> pd.DataFrame:
     """Per approach: the longest queue (stopped vehicles upstream of the stop line) of each
     signal cycle; mean and maximum over the cycles of the recording."""
-    plan = meta["scenario"]["plan"]
+    plan = rows.recording.scenario["plan"]
     f = rows.frame
     queued = (f["speed"].to_numpy() < STOP_SPEED) & (rows.along < 0.0)
     per_step = (pd.DataFrame({"approach": f["approach"], "step": f["step"], "q": queued})
@@ -64,12 +63,11 @@ def queue_stats(rows: Rows, meta: dict) -> pd.DataFrame:
             .reset_index().round(3))
 
 
-def macro_table(vehicles: pd.DataFrame, rows: Rows, meta: dict, imap: IntersectionMap
-                ) -> pd.DataFrame:
+def macro_table(vehicles: pd.DataFrame, rows: Rows, imap: IntersectionMap) -> pd.DataFrame:
     """Movement and queue statistics in one long table: ``scope, key, statistic, value``."""
     parts = []
-    for scope, table, key in (("movement", movement_stats(vehicles, rows, meta, imap),
-                               "movement"), ("approach", queue_stats(rows, meta), "approach")):
+    for scope, table, key in (("movement", movement_stats(vehicles, rows, imap), "movement"),
+                              ("approach", queue_stats(rows), "approach")):
         long = table.melt(id_vars=key, var_name="statistic", value_name="value")
         parts.append(long.rename(columns={key: "key"}).assign(scope=scope))
     return pd.concat(parts)[["scope", "key", "statistic", "value"]].reset_index(drop=True)

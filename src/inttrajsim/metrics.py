@@ -1,21 +1,26 @@
 """Traffic-engineering metrics per trajectory cluster (paper section VI.A, docs/DESIGN.md section 8).
 
-(Recording, IntersectionMap) -> one row per vehicle with its cluster and events
-(:func:`vehicle_metrics`) -> one row per cluster with the paper's columns
-(:func:`cluster_table`). Nothing here asks who drove: SUMO, a model and a baseline are judged
-by the same code on the same columns. Everything is vectorized over rows (numpy/pandas).
+(Recording, IntersectionMap) -> the per-row view every metric takes (:func:`rows_of`) -> one row
+per vehicle with its cluster and events (:func:`vehicle_metrics`) -> one row per cluster with
+the paper's columns (:func:`cluster_table`). Each per-vehicle flag is one function registered
+with :func:`vehicle_flag` (its column and the paper's heading): the tables follow the
+registry. Nothing here asks who drove: SUMO, a model and a baseline are judged by the same code
+on the same columns. Everything is vectorized over rows (numpy/pandas).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import pandas as pd
 
+from .constants import STEP_LENGTH
 from .intersection_map import IntersectionMap
 from .links import vehicle_links
-from .constants import STEP_LENGTH
+from .recording import Recording
 
 # ----------------------------------------------------------------------------- thresholds
 #: A vehicle is stopped below this speed (m/s), for both stoppage metrics (ref. [Ranjan2025PAKDD]).
@@ -49,16 +54,10 @@ VEHICLE_WIDTH = 1.8
 #: Resolution (s) of the TTC search over [0, TTC_THRESHOLD_S).
 TTC_RESOLUTION_S = 0.05
 
-#: The paper's columns, in its order; "Rear-End TTC Events" follows them (beyond the paper).
-METRIC_COLUMNS = ("Red Light Violation", "Mid-Intersection Stoppage", "Pre-Stopbar Stoppage",
-                  "Unsafe Deceleration", "Reversing")
-EVENT_COLUMNS = ("TTC Events", "Rear-End TTC Events")
-TABLE_COLUMNS = ("Trajectory Cluster", "Total Count", *METRIC_COLUMNS, *EVENT_COLUMNS)
-_FLAG_OF_COLUMN = {"Red Light Violation": "red_light_violation",
-                   "Mid-Intersection Stoppage": "mid_intersection_stoppage",
-                   "Pre-Stopbar Stoppage": "pre_stopbar_stoppage",
-                   "Unsafe Deceleration": "unsafe_deceleration", "Reversing": "reversing",
-                   "TTC Events": "ttc_events", "Rear-End TTC Events": "rear_end_ttc_events"}
+#: The event counts of the tables, heading -> per-vehicle column: the paper's TTC column, then
+#: rear-end TTC events (beyond the paper).
+EVENT_COUNTS = {"TTC Events": "ttc_events", "Rear-End TTC Events": "rear_end_ttc_events"}
+EVENT_COLUMNS = tuple(EVENT_COUNTS)
 _ROWS_PER_S = int(round(1.0 / STEP_LENGTH))
 
 
@@ -122,7 +121,8 @@ def _green_since(timeline: list[list], n_links: int) -> tuple[np.ndarray, np.nda
 class Rows:
     """Per-row quantities every metric shares, for a recording sorted by vehicle then step."""
 
-    frame: pd.DataFrame
+    recording: Recording  # the source: its sidecar (signal timeline, accounting) and table
+    frame: pd.DataFrame  # the table sorted by vehicle then step
     group_start: np.ndarray  # first row of each vehicle
     vehicle_code: np.ndarray  # 0..n_vehicles-1 per row
     link: np.ndarray  # signal link of the row's vehicle (links.vehicle_links)
@@ -136,10 +136,23 @@ class Rows:
     def n_vehicles(self) -> int:
         return int(self.group_start.sum())
 
+    @property
+    def timeline(self) -> list[list]:
+        return self.recording.timeline
 
-def rows_of(frame: pd.DataFrame, imap: IntersectionMap) -> Rows:
-    """The shared per-row quantities of a Recording table (any row order)."""
-    f = frame.sort_values(["vehicle_id", "step"], kind="stable").reset_index(drop=True)
+    @cached_property
+    def crossing(self) -> np.ndarray:
+        """Rows in which the front crosses its approach's stop line (from behind it)."""
+        return ~self.group_start & (np.r_[np.nan, self.along[:-1]] < 0.0) & (self.along >= 0.0)
+
+    @cached_property
+    def stopped(self) -> np.ndarray:
+        return self.frame["speed"].to_numpy() < STOP_SPEED
+
+
+def rows_of(recording: Recording, imap: IntersectionMap) -> Rows:
+    """The shared per-row quantities of a Recording (its table in any row order)."""
+    f = recording.frame.sort_values(["vehicle_id", "step"], kind="stable").reset_index(drop=True)
     vid = f["vehicle_id"].to_numpy()
     group_start = np.r_[True, vid[1:] != vid[:-1]] if len(f) else np.zeros(0, dtype=bool)
     vehicle_code = np.cumsum(group_start) - 1
@@ -153,31 +166,113 @@ def rows_of(frame: pd.DataFrame, imap: IntersectionMap) -> Rows:
         along[rows] = (xy[rows] - fr.origin) @ fr.forward
         lateral[rows] = (xy[rows] - fr.origin) @ fr.left
     signed = _longitudinal_speed(f, xy, f["speed"].to_numpy(), group_start, link, imap)
-    return Rows(f, group_start, vehicle_code, link, reached_exit, along, lateral, signed,
-                _smoothed_accel(signed, group_start, vehicle_code))
+    return Rows(recording, f, group_start, vehicle_code, link, reached_exit, along, lateral,
+                signed, _smoothed_accel(signed, group_start, vehicle_code))
 
 
-def vehicle_metrics(rows: Rows, timeline: list[list], imap: IntersectionMap,
-                    events: pd.DataFrame | None = None) -> pd.DataFrame:
+@dataclass(frozen=True)
+class VehicleFlag:
+    """A per-vehicle metric of the tables: did the vehicle show the event at least once."""
+
+    column: str  # the per-vehicle column (and the paper CSV's)
+    title: str  # the tables' heading, the paper's wording
+    rows: Callable[[Rows, IntersectionMap], np.ndarray]  # the event, one bool per row
+
+
+#: Every per-vehicle flag, in the paper's column order (the order they are registered in).
+FLAGS: dict[str, VehicleFlag] = {}
+
+
+def vehicle_flag(column: str, title: str) -> Callable:
+    """Register the decorated ``(rows, imap) -> bool per row`` function as a table column."""
+    def register(event: Callable[[Rows, IntersectionMap], np.ndarray]) -> Callable:
+        FLAGS[column] = VehicleFlag(column, title, event)
+        return event
+    return register
+
+
+@vehicle_flag("red_light_violation", "Red Light Violation")
+def _red_light(rows: Rows, imap: IntersectionMap) -> np.ndarray:
+    """The front crosses its stop line during a step whose state (the state SUMO applies while
+    moving the vehicles into that step) is red for the vehicle's link."""
+    return rows.crossing & (rows.frame["signal"].to_numpy() == "r")
+
+
+@vehicle_flag("mid_intersection_stoppage", "Mid-Intersection Stoppage")
+def _mid_intersection(rows: Rows, imap: IntersectionMap) -> np.ndarray:
+    """Standing inside the junction for :data:`MID_INTERSECTION_STOP_S` or longer."""
+    return (_run_lengths(rows.stopped & rows.frame["in_junction"].to_numpy(bool),
+                         rows.group_start) >= MID_INTERSECTION_STOP_S * _ROWS_PER_S)
+
+
+@vehicle_flag("pre_stopbar_stoppage", "Pre-Stopbar Stoppage")
+def _pre_stopbar(rows: Rows, imap: IntersectionMap) -> np.ndarray:
+    """Standing before the stop line with the way clear on a protected green."""
+    f, step, along, lateral, link = (rows.frame, rows.frame["step"].to_numpy(), rows.along,
+                                     rows.lateral, rows.link)
+    approach, in_junction = f["approach"].to_numpy(), f["in_junction"].to_numpy(bool)
+    starts, since = _green_since(rows.timeline, imap.n_links)
+    entry = np.clip(np.searchsorted(starts, step, side="right") - 1, 0, None)
+    green_from = np.where(link >= 0, since[entry, np.clip(link, 0, None)], -1)
+    green_long = (green_from >= 0) & ((step - green_from) * STEP_LENGTH >= PRE_STOPBAR_GREEN_S)
+    candidate = (rows.stopped & ~in_junction & (along < 0.0) & (along >= -PRE_STOPBAR_ZONE_M)
+                 & green_long)
+    candidates = np.flatnonzero(candidate)
+    result = np.zeros(len(f), dtype=bool)
+    if not len(candidates):
+        return result
+    half_lane = min(lane.width for lane in imap.lanes.values()) / 2
+    cand = pd.DataFrame({"row": candidates, "step": step[candidates],
+                         "approach": approach[candidates], "along": along[candidates],
+                         "lateral": lateral[candidates],
+                         "vehicle_id": f["vehicle_id"].to_numpy()[candidates]})
+    others = pd.DataFrame({"step": step, "approach": approach, "o_along": along,
+                           "o_lateral": lateral, "o_vehicle": f["vehicle_id"].to_numpy()})
+    pairs = cand.merge(others, on=["step", "approach"])
+    gap = pairs["o_along"] - pairs["along"]
+    blocked = ((pairs["o_vehicle"] != pairs["vehicle_id"]) & (gap > 0.0)
+               & (gap <= PRE_STOPBAR_CLEAR_AHEAD_M)
+               & ((pairs["o_lateral"] - pairs["lateral"]).abs() < half_lane))
+    result[candidates[~np.isin(candidates, pairs.loc[blocked, "row"].to_numpy())]] = True
+    return result
+
+
+@vehicle_flag("unsafe_deceleration", "Unsafe Deceleration")
+def _unsafe_deceleration(rows: Rows, imap: IntersectionMap) -> np.ndarray:
+    """Smoothed longitudinal deceleration beyond :data:`UNSAFE_DECEL`."""
+    return rows.smoothed_accel < -UNSAFE_DECEL
+
+
+@vehicle_flag("reversing", "Reversing")
+def _reversing(rows: Rows, imap: IntersectionMap) -> np.ndarray:
+    """Going backwards along the route for :data:`REVERSING_MIN_FRAMES` steps or more."""
+    return _run_lengths(rows.signed_speed < 0.0, rows.group_start) >= REVERSING_MIN_FRAMES
+
+
+#: The tables' flag headings, in the paper's order; then its columns with the event counts.
+METRIC_COLUMNS = tuple(flag.title for flag in FLAGS.values())
+TABLE_COLUMNS = ("Trajectory Cluster", "Total Count", *METRIC_COLUMNS, *EVENT_COLUMNS)
+
+
+def vehicle_metrics(rows: Rows, imap: IntersectionMap, events: pd.DataFrame | None = None
+                    ) -> pd.DataFrame:
     """One row per vehicle: movement, cluster, stop-line crossing, travel time and its events.
 
-    ``timeline`` is the recording's signal timeline (sidecar ``signal_timeline``); ``events``
-    the recording's :func:`ttc_events`, computed here when not given. Flags are booleans (did
-    the vehicle show the event at least once); TTC columns count events.
+    ``events`` are the recording's :func:`ttc_events`, computed here when not given. Flags
+    (:data:`FLAGS`) are booleans (did the vehicle show the event at least once); TTC columns
+    count events.
     """
     f, group_start, vehicle_code = rows.frame, rows.group_start, rows.vehicle_code
     ids = f["vehicle_id"].to_numpy()[group_start]
     n = len(ids)
     speed = f["speed"].to_numpy()
     step = f["step"].to_numpy()
-    in_junction = f["in_junction"].to_numpy(bool)
     approach = f["approach"].to_numpy()
     maneuver = f["maneuver"].to_numpy()
     along, lateral = rows.along, rows.lateral
-    crossing = ~group_start & (np.r_[np.nan, along[:-1]] < 0.0) & (along >= 0.0)
 
     # Cluster: maneuver + the approach lane whose stop line the front crosses first.
-    all_cross = np.flatnonzero(crossing)
+    all_cross = np.flatnonzero(rows.crossing)
     _, first = np.unique(vehicle_code[all_cross], return_index=True)
     cross_rows = all_cross[first]
     prev = cross_rows - 1
@@ -193,19 +288,8 @@ def vehicle_metrics(rows: Rows, timeline: list[list], imap: IntersectionMap,
     cross_step = np.full(n, -1, dtype=np.int64)
     cross_step[vehicle_code[cross_rows]] = step[cross_rows]
 
-    # Red light: the front crosses its stop line during a step whose state (the state SUMO
-    # applies while moving the vehicles into that step) is red for the vehicle's link.
-    red_light = crossing & (f["signal"].to_numpy() == "r")
-    stopped = speed < STOP_SPEED
-    mid_stop = (_run_lengths(stopped & in_junction, group_start)
-                >= MID_INTERSECTION_STOP_S * _ROWS_PER_S)
-    pre_stop = _pre_stopbar(f, step, stopped, along, lateral, approach, in_junction, rows.link,
-                            timeline, imap)
-    unsafe = rows.smoothed_accel < -UNSAFE_DECEL
-    reversing = _run_lengths(rows.signed_speed < 0.0, group_start) >= REVERSING_MIN_FRAMES
-
     if events is None:
-        events = ttc_events(f, rows.link, rows.reached_exit, imap)
+        events = ttc_events(rows, imap)
     out = pd.DataFrame({
         "vehicle_id": ids,
         "approach": approach[group_start], "maneuver": maneuver[group_start],
@@ -219,46 +303,16 @@ def vehicle_metrics(rows: Rows, timeline: list[list], imap: IntersectionMap,
         # distance driven inside the study area (the first row's speed is from before it)
         "distance_m": np.bincount(vehicle_code, weights=speed * STEP_LENGTH, minlength=n)
         - speed[group_start] * STEP_LENGTH,
-        "red_light_violation": _any_by_vehicle(red_light, vehicle_code, n),
-        "mid_intersection_stoppage": _any_by_vehicle(mid_stop, vehicle_code, n),
-        "pre_stopbar_stoppage": _any_by_vehicle(pre_stop, vehicle_code, n),
-        "unsafe_deceleration": _any_by_vehicle(unsafe, vehicle_code, n),
-        "reversing": _any_by_vehicle(reversing, vehicle_code, n),
+        **{column: _any_by_vehicle(flag.rows(rows, imap), vehicle_code, n)
+           for column, flag in FLAGS.items()},
         "min_smoothed_accel": pd.Series(rows.smoothed_accel).groupby(vehicle_code).min()
         .reindex(range(n)).to_numpy(),
     })
-    for kind, column in (("crossing", "ttc_events"), ("rear_end", "rear_end_ttc_events")):
+    for kind, column in zip(("crossing", "rear_end"), EVENT_COUNTS.values()):
         ev = events[events["kind"] == kind]
         counts = pd.concat([ev["vehicle_a"], ev["vehicle_b"]]).value_counts()
         out[column] = counts.reindex(out["vehicle_id"]).fillna(0).to_numpy(np.int64)
     return out
-
-
-def _pre_stopbar(f, step, stopped, along, lateral, approach, in_junction, link, timeline, imap):
-    """Rows where a vehicle stands before its stop line with the way clear on a protected green."""
-    starts, since = _green_since(timeline, imap.n_links)
-    entry = np.clip(np.searchsorted(starts, step, side="right") - 1, 0, None)
-    green_from = np.where(link >= 0, since[entry, np.clip(link, 0, None)], -1)
-    green_long = (green_from >= 0) & ((step - green_from) * STEP_LENGTH >= PRE_STOPBAR_GREEN_S)
-    candidate = (stopped & ~in_junction & (along < 0.0) & (along >= -PRE_STOPBAR_ZONE_M)
-                 & green_long)
-    rows = np.flatnonzero(candidate)
-    result = np.zeros(len(f), dtype=bool)
-    if not len(rows):
-        return result
-    half_lane = min(lane.width for lane in imap.lanes.values()) / 2
-    cand = pd.DataFrame({"row": rows, "step": step[rows], "approach": approach[rows],
-                         "along": along[rows], "lateral": lateral[rows],
-                         "vehicle_id": f["vehicle_id"].to_numpy()[rows]})
-    others = pd.DataFrame({"step": step, "approach": approach, "o_along": along,
-                           "o_lateral": lateral, "o_vehicle": f["vehicle_id"].to_numpy()})
-    pairs = cand.merge(others, on=["step", "approach"])
-    gap = pairs["o_along"] - pairs["along"]
-    blocked = ((pairs["o_vehicle"] != pairs["vehicle_id"]) & (gap > 0.0)
-               & (gap <= PRE_STOPBAR_CLEAR_AHEAD_M)
-               & ((pairs["o_lateral"] - pairs["lateral"]).abs() < half_lane))
-    result[rows[~np.isin(rows, pairs.loc[blocked, "row"].to_numpy())]] = True
-    return result
 
 
 def _longitudinal_speed(f, xy, speed, group_start, link, imap) -> np.ndarray:
@@ -345,10 +399,9 @@ def _along_own_path(rows, tau, xy, heading, speed, arc, vehicle_last):
     return pos, head
 
 
-def ttc_events(frame: pd.DataFrame, link: np.ndarray, reached_exit: np.ndarray,
-               imap: IntersectionMap, threshold_s: float = TTC_THRESHOLD_S,
+def ttc_events(rows: Rows, imap: IntersectionMap, threshold_s: float = TTC_THRESHOLD_S,
                width: float = VEHICLE_WIDTH) -> pd.DataFrame:
-    """TTC events of a recording sorted by vehicle then step (as in :func:`vehicle_metrics`).
+    """TTC events of a recording.
 
     Pairs: vehicles on conflicting movements (links that netconvert's foe matrix makes foes:
     their paths cross or merge in the junction) while at least one of them has not reached its
@@ -360,9 +413,9 @@ def ttc_events(frame: pd.DataFrame, link: np.ndarray, reached_exit: np.ndarray,
     (e.g. against SUMO's SSM device); the metric uses the module's constants.
     """
     columns = ["vehicle_a", "vehicle_b", "kind", "first_step", "last_step", "min_ttc_s"]
+    frame, group_start, vehicle_code = rows.frame, rows.group_start, rows.vehicle_code
+    link, reached_exit = rows.link, rows.reached_exit
     vid = frame["vehicle_id"].to_numpy()
-    group_start = np.r_[True, vid[1:] != vid[:-1]]
-    vehicle_code = np.cumsum(group_start) - 1
     xy = frame[["x", "y"]].to_numpy()
     speed = frame["speed"].to_numpy()
     heading = frame["heading"].to_numpy()
@@ -374,8 +427,8 @@ def ttc_events(frame: pd.DataFrame, link: np.ndarray, reached_exit: np.ndarray,
     arc = arc - arc[np.flatnonzero(group_start)][vehicle_code] + offset
     vehicle_last = np.r_[np.flatnonzero(group_start)[1:], len(frame)][vehicle_code] - 1
 
-    rows = pd.DataFrame({"row": np.arange(len(frame)), "step": frame["step"].to_numpy()})
-    pairs = rows.merge(rows, on="step", suffixes=("_a", "_b"))
+    at = pd.DataFrame({"row": np.arange(len(frame)), "step": frame["step"].to_numpy()})
+    pairs = at.merge(at, on="step", suffixes=("_a", "_b"))
     a, b = pairs["row_a"].to_numpy(), pairs["row_b"].to_numpy()
     keep = vehicle_code[a] < vehicle_code[b]
     a, b = a[keep], b[keep]
@@ -448,7 +501,8 @@ def cluster_table(vehicles: pd.DataFrame, imap: IntersectionMap) -> pd.DataFrame
     order += sorted(present - set(order) - set(v.loc[unreached, "cluster"]))
     order += sorted(set(v.loc[unreached, "cluster"]))
     agg = {"Total Count": ("vehicle_id", "size"),
-           **{c: (_FLAG_OF_COLUMN[c], "sum") for c in (*METRIC_COLUMNS, *EVENT_COLUMNS)}}
+           **{flag.title: (column, "sum") for column, flag in FLAGS.items()},
+           **{title: (column, "sum") for title, column in EVENT_COUNTS.items()}}
     table = v.groupby("cluster").agg(**agg).reindex(order).fillna(0).astype(np.int64)
     table.loc["Total"] = table.sum()
     for c in METRIC_COLUMNS:

@@ -62,7 +62,7 @@ def progress(rows: Rows) -> np.ndarray:
     return pd.Series(travelled).groupby(rows.vehicle_code).cumsum().to_numpy()
 
 
-def vehicle_outcomes(rows: Rows, meta: dict, imap: IntersectionMap) -> pd.DataFrame:
+def vehicle_outcomes(rows: Rows, imap: IntersectionMap) -> pd.DataFrame:
     """One row per vehicle (in the order of ``rows``): ``exit`` and ``max_backward_m``."""
     f, start, code = rows.frame, rows.group_start, rows.vehicle_code
     ids = f["vehicle_id"].to_numpy()[start]
@@ -74,11 +74,12 @@ def vehicle_outcomes(rows: Rows, meta: dict, imap: IntersectionMap) -> pd.DataFr
     side = _side(f[["x", "y"]].to_numpy()[last])
     exit_kind = np.where(on_exit, "exit_lane",
                          np.where(side == entry, "back_across_entry", "other_boundary"))
-    removed = meta.get("vehicles", {}).get("removed", {})
+    removed = rows.recording.vehicles.get("removed", {})
     for kind in _REMOVAL_KINDS:
         exit_kind[np.isin(ids, removed.get(kind, []))] = kind
-    still = set(meta.get("vehicles", {}).get("still_in_network_at_end", []))
-    end_step = int(round(meta.get("end_time_s", np.inf) / STEP_LENGTH)) if still else None
+    still = set(rows.recording.vehicles.get("still_in_network_at_end", []))
+    end_step = (int(round(rows.recording.meta.get("end_time_s", np.inf) / STEP_LENGTH))
+                if still else None)
     if still:
         at_end = np.isin(ids, list(still)) & (f["step"].to_numpy()[last] >= end_step)
         exit_kind[at_end] = "in_area_at_end"
@@ -111,7 +112,7 @@ def _green_onsets(timeline: list[list], link: int) -> list[int]:
     return onsets
 
 
-def queue_startup(rows: Rows, meta: dict, imap: IntersectionMap) -> pd.DataFrame:
+def queue_startup(rows: Rows, imap: IntersectionMap) -> pd.DataFrame:
     """Per approach: green onsets with a queue, the median and 90th percentile start-up time
     of the queue's first vehicle (s), and how many of them never started."""
     f = rows.frame
@@ -123,7 +124,7 @@ def queue_startup(rows: Rows, meta: dict, imap: IntersectionMap) -> pd.DataFrame
     for name in sorted(ENTRY_SIDE):
         through = imap.movements[(name, "T")][0]
         times, never = [], 0
-        for onset in _green_onsets(meta["signal_timeline"], through):
+        for onset in _green_onsets(rows.timeline, through):
             now = np.flatnonzero((step == onset) & (approach == name) & upstream)
             if not len(now):
                 continue

@@ -96,10 +96,10 @@ def generate_recordings(out: str | Path, scale: str = "paper", seed: int = DEFAU
                             {"scenario": scenario.to_json(), "driver": "sumo",
                              "random_stops": stops.to_json() if stops else None}, force)]
         for folder, scenario in todo:
-            frame, meta = record_ground_truth(scenario, imap, progress=progress, stops=stops)
-            path = write_recording(frame, {**meta, "scale": sizes.name}, folder)
-            v = meta["vehicles"]
-            print(f"{path}: {len(frame)} rows, {v['recorded']} of {v['inserted']} vehicles, "
+            recording = record_ground_truth(scenario, imap, progress=progress, stops=stops)
+            path = write_recording(recording.with_meta(scale=sizes.name), folder)
+            v = recording.vehicles
+            print(f"{path}: {len(recording.frame)} rows, {v['recorded']} of {v['inserted']} vehicles, "
                   f"seed {scenario.seed}, {scenario.duration:g} s, plan {scenario.plan.name}")
     return [folder for folder, _ in jobs]
 
@@ -234,16 +234,16 @@ def rollout_child() -> None:
                              replan_steps=job["replan_steps"])
         scenario = Scenario(load_plan(job["plan"], n_links=imap.n_links), job["scenario_seed"],
                             job["duration"])
-        frame, meta = simulate(scenario, driver, imap, progress=job["progress"],
-                               log=PlacementLog(folder / _PLACEMENT_LOG))
-        path = write_recording(frame, {**meta, "scale": job["scale"]}, folder)
+        recording = simulate(scenario, driver, imap, progress=job["progress"],
+                             log=PlacementLog(folder / _PLACEMENT_LOG))
+        path = write_recording(recording.with_meta(scale=job["scale"]), folder)
     except InputError as exc:
         atomic_write_text(folder / _CHILD_RESULT, json.dumps({"error": str(exc)}))
         sys.exit(2)
-    v = meta["vehicles"]
+    v = recording.vehicles
     removed = ", ".join(f"{k} {len(ids)}" for k, ids in v["removed"].items()) or "none"
     atomic_write_text(folder / _CHILD_RESULT, json.dumps({"summary": (
-        f"{path}: {len(frame)} rows, driver {driver.name}, {v['inserted']} vehicles inserted, "
+        f"{path}: {len(recording.frame)} rows, driver {driver.name}, {v['inserted']} vehicles inserted, "
         f"{v['driven_by_driver']} driven by the driver, {len(v['completed'])} completed, "
         f"removed: {removed}")}))
 
@@ -274,13 +274,13 @@ def recording_summary(folders: list[Path]) -> pd.DataFrame:
 
     records = []
     for folder in folders:
-        frame, meta = read_recording(folder)
+        recording = read_recording(folder)
+        frame, scenario = recording.frame, recording.scenario
         per_vehicle = frame.groupby("vehicle_id")[["approach", "maneuver"]].first()
         movement = (per_vehicle["approach"] + " " + per_vehicle["maneuver"]).value_counts()
-        records.append({"recording": str(folder), "driver": meta["driver"],
-                        "seed": meta["scenario"]["seed"],
-                        "duration_s": meta["scenario"]["duration_s"],
-                        "vehicles": meta["vehicles"]["inserted"], "rows": len(frame),
+        records.append({"recording": str(folder), "driver": recording.driver,
+                        "seed": scenario["seed"], "duration_s": scenario["duration_s"],
+                        "vehicles": recording.vehicles["inserted"], "rows": len(frame),
                         **movement.sort_index().to_dict()})
     return pd.DataFrame.from_records(records)
 

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import subprocess
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +37,6 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from . import __version__
 from .errors import InputError
 from .fileio import atomic_write, atomic_write_text
 from .intersection_map import IntersectionMap
@@ -62,17 +61,37 @@ COLUMNS = tuple(SCHEMA.names)
 _FLOAT_COLUMNS = tuple(f.name for f in SCHEMA if pa.types.is_floating(f.type))
 
 
-def code_version() -> str:
-    """Package version, plus the git commit (and ``-dirty``) when run from a checkout."""
-    here = Path(__file__).resolve().parent
-    try:
-        commit = subprocess.run(["git", "-C", str(here), "rev-parse", "--short", "HEAD"],
-                                capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--", "."],
-                               capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return __version__
-    return f"{__version__}+g{commit}{'-dirty' if dirty else ''}"
+@dataclass(frozen=True)
+class Recording:
+    """A Recording in memory: the table (one row per vehicle per step, :data:`SCHEMA`) and its
+    sidecar, as every reader and writer of the package passes it around."""
+
+    frame: pd.DataFrame
+    meta: dict
+
+    @property
+    def timeline(self) -> list[list]:
+        """The signal timeline, ``[[first_step, state], ...]`` (:func:`states_at` reads it)."""
+        return self.meta["signal_timeline"]
+
+    @property
+    def driver(self) -> str:
+        """Who drove: ``sumo`` for the ground truth, else the driver's name."""
+        return self.meta["driver"]
+
+    @property
+    def scenario(self) -> dict:
+        """Signal plan, seed, duration and demand of the run."""
+        return self.meta["scenario"]
+
+    @property
+    def vehicles(self) -> dict:
+        """The vehicle accounting: inserted, leaving by every cause, still in the network."""
+        return self.meta.get("vehicles", {})
+
+    def with_meta(self, **extra) -> Recording:
+        """The same table with ``extra`` added to (or replacing keys of) the sidecar."""
+        return Recording(self.frame, {**self.meta, **extra})
 
 
 # --------------------------------------------------------------------------- signal timeline
@@ -146,12 +165,13 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def write_recording(frame: pd.DataFrame, metadata: dict, out_dir: str | Path) -> Path:
-    """Write ``frame`` and its sidecar into ``out_dir``; returns the parquet path.
+def write_recording(recording: Recording, out_dir: str | Path) -> Path:
+    """Write ``recording`` (table and sidecar) into ``out_dir``; returns the parquet path.
 
     Both files are written to temporary names and renamed into place, the sidecar last, so
     a folder with a sidecar always holds a complete recording.
     """
+    frame = recording.frame
     validate(frame)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -161,7 +181,7 @@ def write_recording(frame: pd.DataFrame, metadata: dict, out_dir: str | Path) ->
     parquet, sidecar = out / PARQUET_NAME, out / SIDECAR_NAME
     sidecar.unlink(missing_ok=True)  # an old sidecar must never vouch for a new parquet
     atomic_write(parquet, lambda tmp: pq.write_table(table, tmp, compression="zstd"))
-    meta = {**metadata, "recording_version": RECORDING_VERSION, "rows": table.num_rows,
+    meta = {**recording.meta, "recording_version": RECORDING_VERSION, "rows": table.num_rows,
             "parquet_sha256": _sha256(parquet)}
     atomic_write_text(sidecar, json.dumps(meta, indent=1))
     return parquet
@@ -200,8 +220,8 @@ def check_data(rec_dir: str | Path, meta: dict) -> None:
                          f"corrupted or modified): regenerate the recording")
 
 
-def read_recording(rec_dir: str | Path, verify: bool = True) -> tuple[pd.DataFrame, dict]:
-    """Load a Recording folder: (table sorted by step then vehicle, sidecar).
+def read_recording(rec_dir: str | Path, verify: bool = True) -> Recording:
+    """Load a Recording folder (its table sorted by step then vehicle).
 
     With ``verify`` the parquet's checksum is compared with the sidecar's, so a truncated or
     altered file is an error, not silently wrong data.
@@ -216,4 +236,4 @@ def read_recording(rec_dir: str | Path, verify: bool = True) -> tuple[pd.DataFra
         table = pq.read_table(parquet, schema=SCHEMA)
     except (pa.ArrowException, OSError) as exc:
         raise InputError(f"{parquet} cannot be read ({exc}): regenerate the recording") from None
-    return table.to_pandas(), meta
+    return Recording(table.to_pandas(), meta)

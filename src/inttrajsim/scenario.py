@@ -23,9 +23,9 @@ from pathlib import Path
 
 import sumo
 
-from .errors import InputError
 from .constants import STEP_LENGTH
-from .fileio import locked_build, user_umask
+from .errors import InputError
+from .fileio import build_cached, digest
 
 #: Traffic-light id of the junction in the network sources.
 TLS_ID = "C"
@@ -72,22 +72,6 @@ def sumo_tool(name: str) -> Path:
     return path
 
 
-def cache_dir() -> Path:
-    """Root of the artefact cache: ``$INTTRAJSIM_CACHE``, else ``~/.cache/inttrajsim``."""
-    root = os.environ.get("INTTRAJSIM_CACHE")
-    if root:
-        return Path(root)
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "inttrajsim"
-
-
-def digest(*parts: bytes | str) -> str:
-    h = hashlib.sha256()
-    for part in parts:
-        h.update(part.encode() if isinstance(part, str) else part)
-        h.update(b"\0")
-    return h.hexdigest()[:16]
-
-
 def _network_source_dir() -> Path:
     return Path(str(resources.files("inttrajsim") / "network"))
 
@@ -97,23 +81,6 @@ def network_hash() -> str:
     src = _network_source_dir()
     return digest(*(src.joinpath(n).read_bytes() for n in _NETWORK_SOURCES),
                    *NETCONVERT_OPTIONS, sumo_version())
-
-
-def build_cached(key: str, build) -> Path:
-    """The cache folder ``key``, built by ``build(tmpdir)`` into a temporary folder if missing.
-
-    One process builds a key at a time (:func:`.fileio.locked_build`); a build killed half-way
-    leaves only a temporary folder, which the next build of that key deletes.
-    """
-    final = cache_dir() / key
-    if final.exists():
-        return final
-    with locked_build(final) as tmp:
-        if tmp is not None:
-            build(tmp)
-            os.chmod(tmp, 0o777 & ~user_umask())
-            tmp.rename(final)
-    return final
 
 
 def compile_network() -> Path:

@@ -19,7 +19,7 @@ import pandas as pd
 from .groundtruth import record_ground_truth
 from .intersection_map import IntersectionMap
 from .metrics import TTC_THRESHOLD_S, rows_of, ttc_events
-from .recording import COLUMNS
+from .recording import COLUMNS, Recording
 from .scenario import scenario_from_metadata
 
 #: SSM encounter type codes of SUMO (MSDevice_SSM::EncounterType) that this report names.
@@ -54,27 +54,26 @@ def parse_ssm(path: Path) -> pd.DataFrame:
             .sort_values(["time_s", "vehicle_a"]).reset_index(drop=True))
 
 
-def ttc_cross_check(frame: pd.DataFrame, meta: dict, imap: IntersectionMap,
-                    progress: bool = False) -> tuple[pd.DataFrame, pd.DataFrame]:
+def ttc_cross_check(recording: Recording, imap: IntersectionMap, progress: bool = False) -> tuple[pd.DataFrame, pd.DataFrame]:
     """(pairs, per movement pair) of SSM's conflicts beside our TTC events.
 
     ``pairs``: every pair that SSM or we flag, with SSM's minimum TTC and ours (searched up to
     :data:`CROSS_CHECK_HORIZON_S`). ``summary``: counts per movement pair.
     """
-    scenario = scenario_from_metadata(meta)
+    frame = recording.frame
+    scenario = scenario_from_metadata(recording.meta)
     with tempfile.TemporaryDirectory() as tmp:
         output = Path(tmp) / "ssm.xml"
-        rerun, _ = record_ground_truth(scenario, imap, progress=progress,
-                                       extra_options=ssm_options(output))
+        rerun = record_ground_truth(scenario, imap, progress=progress,
+                                    extra_options=ssm_options(output)).frame
         ssm = parse_ssm(output)
     recorded = frame[list(COLUMNS)].sort_values(["step", "vehicle_id"]).reset_index(drop=True)
     if not recorded.equals(rerun[list(COLUMNS)].reset_index(drop=True)):
         raise RuntimeError("the SSM rerun drove different trajectories than the recording")
 
-    rows = rows_of(frame, imap)
-    ours = ttc_events(rows.frame, rows.link, rows.reached_exit, imap)
-    wide = ttc_events(rows.frame, rows.link, rows.reached_exit, imap,
-                      threshold_s=CROSS_CHECK_HORIZON_S)
+    rows = rows_of(recording, imap)
+    ours = ttc_events(rows, imap)
+    wide = ttc_events(rows, imap, threshold_s=CROSS_CHECK_HORIZON_S)
     ours_min = wide.groupby(["vehicle_a", "vehicle_b"])["min_ttc_s"].min()
     ours_events = ours.groupby(["vehicle_a", "vehicle_b"]).size()
     keys = sorted(set(zip(ssm["vehicle_a"], ssm["vehicle_b"])) | set(ours_events.index))

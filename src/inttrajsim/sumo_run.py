@@ -1,5 +1,5 @@
 """The SUMO engine shared by the ground truth and the loop: one libsumo run of a scenario
-(:class:`SumoRun`), read every step, and the Recording table it becomes (:func:`to_recording`).
+(:class:`SumoRun`), read every step, and the Recording table it becomes (:func:`recording_table`).
 
 Every vehicle is followed from its departure, so ``speed`` and ``accel`` (causal differences
 of positions, docs/DESIGN.md section 2) are defined on its first row in the study area; rows are
@@ -18,9 +18,10 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from .intersection_map import IntersectionMap
-from .recording import COLUMNS, annotate, code_version, compress_timeline
 from .constants import STEP_LENGTH
+from .intersection_map import IntersectionMap
+from .provenance import code_version
+from .recording import COLUMNS, annotate, compress_timeline
 from .scenario import TLS_ID, Scenario
 
 #: Seconds the run may go on after the demand horizon for the last vehicles to leave.
@@ -31,7 +32,7 @@ TRACKED_VARIABLES = (libsumo.constants.VAR_POSITION, libsumo.constants.VAR_ANGLE
 DIAGNOSTIC_VARIABLES = (libsumo.constants.VAR_SPEED, libsumo.constants.VAR_ACCELERATION,
                libsumo.constants.VAR_LANE_ID, libsumo.constants.VAR_LANEPOSITION_LAT)
 DIAGNOSTIC_COLUMNS = ("sumo_speed", "sumo_accel", "sumo_lane_id", "sumo_lateral")
-#: Columns of a run's raw rows (:func:`to_recording`).
+#: Columns of a run's raw rows (:func:`recording_table`).
 RAW_COLUMNS = ("vidx", "step", "x", "y", "angle", "ctrl")
 
 
@@ -153,7 +154,7 @@ class SumoRun:
         }
 
 
-def to_recording(raw: pd.DataFrame, ids: list[str], movements: list[tuple[str, str]],
+def recording_table(raw: pd.DataFrame, ids: list[str], movements: list[tuple[str, str]],
                  imap: IntersectionMap, timeline: list[list], controllers: Sequence[str],
                  diagnostics: bool = False) -> pd.DataFrame:
     """The Recording table of a SUMO run from its raw per-step rows.

@@ -176,15 +176,15 @@ def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> 
     run_rollout(folder, spec.driver, spec.checkpoint, scale=scale, seed=spec.seed,
                 duration=duration, plan=spec.plan, sample=spec.sample, progress=False,
                 driver_seed=spec.driver_seed, replan_steps=spec.replan_steps)
-    frame, meta = read_recording(folder)
+    recording = read_recording(folder)
     imap = IntersectionMap()
-    result = evaluate(frame, meta, imap)
-    write_evaluation(result, meta, folder, folder / "evaluation")
+    result = evaluate(recording, imap)
+    write_evaluation(result, recording.meta, folder, folder / "evaluation")
     per_row, flags = step_quantities(result.rows, result.vehicles, imap)
     atomic_write(folder / QUANTITIES_NAME, lambda p: per_row.to_parquet(p, index=False))
     atomic_write(folder / EVENTS_NAME, lambda p: flags.to_parquet(p))
     wall = time.perf_counter() - start
-    rows = tidy_rows(result, meta, spec).assign(wall_s=wall)
+    rows = tidy_rows(result, recording.meta, spec).assign(wall_s=wall)
     atomic_write_text(spec_path, key)
     atomic_write(rows_path, lambda p: rows.to_parquet(p, index=False))
     return {**_line(spec), "status": "finished", "wall_s": wall, "error": ""}

@@ -9,16 +9,14 @@ from pathlib import Path
 import pandas as pd
 
 from .errors import InputError
-from .metrics import EVENT_COLUMNS, METRIC_COLUMNS, TABLE_COLUMNS
+from .metrics import EVENT_COLUMNS, FLAGS, METRIC_COLUMNS, TABLE_COLUMNS
 from .registry import DRIVERS
 
 #: The paper's tables (copied from the paper into the package) and the driver each reports.
 PAPER_TABLES = {name: info.paper_table for name, info in DRIVERS.items() if info.paper_table}
+#: The paper CSVs' column names (the per-vehicle columns' names) -> our tables' headings.
 _PAPER_CSV_COLUMNS = {"cluster": "Trajectory Cluster", "total": "Total Count",
-                      "red_light_violation": "Red Light Violation",
-                      "mid_intersection_stoppage": "Mid-Intersection Stoppage",
-                      "pre_stopbar_stoppage": "Pre-Stopbar Stoppage",
-                      "unsafe_deceleration": "Unsafe Deceleration", "reversing": "Reversing",
+                      **{column: flag.title for column, flag in FLAGS.items()},
                       "ttc_events": "TTC Events"}
 
 

@@ -41,7 +41,7 @@ from .features import FEATURE_VERSION
 from .fileio import atomic_write
 from .models import build_model
 from .perturbation import perturb
-from .recording import code_version
+from .provenance import code_version
 
 #: Epoch e's generators are seeded with ``seed * EPOCH_SEED_STRIDE + e`` (+1 for the Gumbel
 #: noise): distinct for every (seed, epoch) pair of any realistic run.
@@ -93,31 +93,94 @@ def train(config: TrainConfig, data_dir: str | Path | list, out_dir: str | Path,
         return _train(config, data_dir, Path(out_dir), device, resume, progress, threads)
 
 
-def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
-           device: str | torch.device,
-           resume: str | Path | None, progress: bool, threads: int | None) -> dict:
-    from .dataset import forced_stop_exemplars, load_exemplars, time_split
-    from .recording import read_metadata
-
-    dev = resolve_device(device)
+def _checked_resume(config: TrainConfig, out: Path, resume: str | Path | None,
+                    threads: int | None) -> tuple[dict | None, int | None]:
+    """The checkpoint to resume from (None for a fresh run) and the torch thread count, after
+    checking that the run may start: a fresh run into an empty folder, a resumed one with its
+    own configuration (only the epochs may change) and thread count."""
     if resume is None and (out / LAST_NAME).exists():
         raise InputError(f"{out} already holds a training run: pass --resume "
                          f"{out / LAST_NAME} to continue it, or choose another --out")
-    ckpt = None
-    if resume is not None:
-        ckpt = read_checkpoint(resume, config.model.model)
-        if "optimizer" not in ckpt:
-            raise InputError(f"{resume} holds no optimizer state (a best checkpoint?): resume "
-                             f"from {Path(resume).with_name(LAST_NAME)}")
-        if replace(TrainConfig.from_dict(ckpt["config"]), epochs=config.epochs) != config:
-            raise InputError(f"{resume} was trained with another configuration: resume it "
-                             f"with its own (only --epochs may change)")
-        recorded = ckpt.get("threads")
-        if recorded is not None and threads is not None and threads != recorded:
-            raise InputError(f"{resume} was trained with {recorded} torch threads, not "
-                             f"{threads}: the result depends on the thread count; resume with "
-                             f"--threads {recorded} (or leave --threads out)")
-        threads = threads or recorded
+    if resume is None:
+        return None, threads
+    ckpt = read_checkpoint(resume, config.model.model)
+    if "optimizer" not in ckpt:
+        raise InputError(f"{resume} holds no optimizer state (a best checkpoint?): resume "
+                         f"from {Path(resume).with_name(LAST_NAME)}")
+    if replace(TrainConfig.from_dict(ckpt["config"]), epochs=config.epochs) != config:
+        raise InputError(f"{resume} was trained with another configuration: resume it "
+                         f"with its own (only --epochs may change)")
+    recorded = ckpt.get("threads")
+    if recorded is not None and threads is not None and threads != recorded:
+        raise InputError(f"{resume} was trained with {recorded} torch threads, not "
+                         f"{threads}: the result depends on the thread count; resume with "
+                         f"--threads {recorded} (or leave --threads out)")
+    return ckpt, threads or recorded
+
+
+def _split(config: TrainConfig, dirs: list[Path], sets: list) -> tuple[np.ndarray, np.ndarray]:
+    """Training and validation exemplars, indexing the recordings' exemplars end to end.
+
+    Every recording trains on its earlier 90 %; validation (and so the best checkpoint) is the
+    first recording's last 10 % alone, comparable with a run on that recording only.
+    """
+    from .dataset import forced_stop_exemplars, time_split
+    from .recording import read_metadata
+
+    offsets = np.cumsum([0, *(len(ex) for ex in sets)])
+    splits = [time_split(ex.arrays["step"], config.val_fraction) for ex in sets]
+    if config.drop_forced_stops:
+        splits = [(train[~forced_stop_exemplars(ex, read_metadata(d), d)[train]], val)
+                  for (train, val), ex, d in zip(splits, sets, dirs)]
+    train_idx = np.concatenate([train + off for (train, _), off in zip(splits, offsets)])
+    val_idx = splits[0][1]
+    if len(train_idx) == 0 or len(val_idx) == 0:
+        raise InputError(f"recording {dirs[0]} is too short to train on ({len(sets[0])} "
+                         f"exemplars): generate a longer one")
+    return train_idx, val_idx[np.unique(np.linspace(
+        0, len(val_idx) - 1, min(config.val_exemplars, len(val_idx))).astype(int))]
+
+
+def _train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
+                 tensors: dict[str, torch.Tensor], order: np.ndarray, config: TrainConfig,
+                 epoch: int, steps_per_epoch: int, dev: torch.device,
+                 generators: tuple[torch.Generator, torch.Generator], progress: bool
+                 ) -> tuple[dict[str, float], float]:
+    """One epoch over the exemplars ``order``: the summed loss terms and the last beta.
+    ``generators``: the epoch's latent noise and history perturbation."""
+    noise, perturbation = generators
+    model.train()
+    totals = dict.fromkeys(("loss", "nll_q", "kl"), 0.0)
+    bar = tqdm(range(steps_per_epoch), desc=f"{config.model.model} epoch {epoch + 1}/"
+               f"{config.epochs}", unit="batch", disable=not progress, mininterval=1.0)
+    for i in bar:
+        beta = beta_at(config, epoch * steps_per_epoch + i, steps_per_epoch)
+        batch = gather(tensors, order[i * config.batch_size:(i + 1) * config.batch_size], dev)
+        batch = perturb(batch, config.perturb_share, perturbation)
+        loss, stats = model.loss(batch, beta, noise)
+        if not torch.isfinite(loss):
+            raise RuntimeError(f"non-finite training loss at epoch {epoch + 1}, batch {i}: "
+                               f"lower the learning rate or the gradient clip")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+        optimizer.step()
+        totals["loss"] += float(loss.detach())
+        totals["nll_q"] += stats["nll_q"]
+        totals["kl"] += stats["kl"]
+        bar.set_postfix(loss=f"{totals['loss'] / (i + 1):.2f}", beta=f"{beta:.2f}",
+                        refresh=False)
+    bar.close()
+    return totals, beta
+
+
+def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
+           device: str | torch.device,
+           resume: str | Path | None, progress: bool, threads: int | None) -> dict:
+    from .dataset import load_exemplars
+
+    dev = resolve_device(device)
+    ckpt, threads = _checked_resume(config, out, resume, threads)
     if threads is not None:
         torch.set_num_threads(threads)
     if config.epochs < 1 or config.batch_size < 1:
@@ -130,20 +193,7 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
     if ckpt is not None and ckpt["data_sha256"] != sha:
         raise InputError(f"{resume} was trained on other recordings than "
                          f"{', '.join(map(str, dirs))}: pass the --data it was trained on")
-    # Every recording trains on its earlier 90 %; validation (and so the best checkpoint) is
-    # the first recording's last 10 % alone, comparable with a run on that recording only.
-    offsets = np.cumsum([0, *(len(ex) for ex in sets)])
-    splits = [time_split(ex.arrays["step"], config.val_fraction) for ex in sets]
-    if config.drop_forced_stops:
-        splits = [(train[~forced_stop_exemplars(ex, read_metadata(d), d)[train]], val)
-                  for (train, val), ex, d in zip(splits, sets, dirs)]
-    train_idx = np.concatenate([train + off for (train, _), off in zip(splits, offsets)])
-    val_idx = splits[0][1]
-    if len(train_idx) == 0 or len(val_idx) == 0:
-        raise InputError(f"recording {dirs[0]} is too short to train on ({len(sets[0])} "
-                         f"exemplars): generate a longer one")
-    val_idx = val_idx[np.unique(np.linspace(0, len(val_idx) - 1,
-                                            min(config.val_exemplars, len(val_idx))).astype(int))]
+    train_idx, val_idx = _split(config, dirs, sets)
     tensors = exemplar_tensors(sets[0].arrays if len(sets) == 1 else {
         k: np.concatenate([ex.arrays[k] for ex in sets]) for k in sets[0].arrays})
 
@@ -175,28 +225,8 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
         perturbation = _epoch_generator(config.seed, epoch, PERTURBATION_SEED_OFFSET, dev)
         for group in optimizer.param_groups:
             group["lr"] = config.learning_rate * config.lr_decay**epoch
-        model.train()
-        totals = dict.fromkeys(("loss", "nll_q", "kl"), 0.0)
-        bar = tqdm(range(steps_per_epoch), desc=f"{config.model.model} epoch {epoch + 1}/"
-                   f"{config.epochs}", unit="batch", disable=not progress, mininterval=1.0)
-        for i in bar:
-            beta = beta_at(config, epoch * steps_per_epoch + i, steps_per_epoch)
-            batch = gather(tensors, order[i * config.batch_size:(i + 1) * config.batch_size], dev)
-            batch = perturb(batch, config.perturb_share, perturbation)
-            loss, stats = model.loss(batch, beta, noise)
-            if not torch.isfinite(loss):
-                raise RuntimeError(f"non-finite training loss at epoch {epoch + 1}, batch {i}: "
-                                   f"lower the learning rate or the gradient clip")
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-            optimizer.step()
-            totals["loss"] += float(loss.detach())
-            totals["nll_q"] += stats["nll_q"]
-            totals["kl"] += stats["kl"]
-            bar.set_postfix(loss=f"{totals['loss'] / (i + 1):.2f}", beta=f"{beta:.2f}",
-                            refresh=False)
-        bar.close()
+        totals, beta = _train_epoch(model, optimizer, tensors, order, config, epoch,
+                                    steps_per_epoch, dev, (noise, perturbation), progress)
         train_seconds = time.perf_counter() - t0
         val = open_loop_metrics(model, tensors, val_idx, dev)
         record = {"epoch": epoch + 1, "beta": beta,
