@@ -467,6 +467,27 @@ def test_history_perturbation_moves_every_relative_input_consistently(batch):
     assert along.abs().max() < 1e-5
 
 
+def test_log_uniform_creep_reaches_millimetres_and_keeps_the_bounds(batch):
+    """With a slowest creep speed, the standing actors creep at speeds from it to 0.4 m/s,
+    either way along their route; the rest of the perturbation is the uniform one's."""
+    from inttrajsim.perturbation import CREEP_SPEED, perturb
+
+    gen = lambda: torch.Generator().manual_seed(5)  # noqa: E731
+    plain, slow = perturb(batch, 1.0, gen()), perturb(batch, 1.0, gen(), creep_min_speed=0.001)
+    speed = torch.linalg.vector_norm(batch["history"][:, 10:, 2:4], dim=-1).amax(-1)
+    standing = (speed < 0.1) & batch["history_mask"].all(-1)
+    creep = slow["history"][standing, -1, 2:4] - batch["history"][standing, -1, 2:4]
+    size = torch.linalg.vector_norm(creep, dim=-1)
+    assert (size >= 0.001 - 1e-6).all() and (size <= CREEP_SPEED + 1e-6).all()
+    torch.testing.assert_close(slow["position"], plain["position"])
+    torch.testing.assert_close(slow["future"], plain["future"])
+    torch.testing.assert_close(slow["history"][~standing], plain["history"][~standing])
+    old = default_config("inttrajsim", "ci").to_dict()
+    del old["creep_min_speed"]
+    from inttrajsim.checkpoint import TrainConfig
+    assert TrainConfig.from_dict(old).creep_min_speed is None
+
+
 def test_sigma_floor_bounds_every_step_and_old_configs_keep_the_papers(batch):
     """``sigma_floor_m`` floors each step's standard deviation; configs without the key (older
     checkpoints) are the paper's 1 cm; a floor outside (0, 20 m) is refused."""

@@ -99,6 +99,10 @@ def test_an_output_path_that_is_a_file_or_below_one_is_refused_before_any_work(t
     (["simulate", "--driver", "sumo", "--scale", "ci", "--duration", "nan"], "finite"),
     (["train", "--model", "inttrajsim", "--scale", "ci", "--seed", str(2**64)], "out of range"),
     (["train", "--model", "inttrajsim", "--scale", "ci", "--threads", "0"], "not positive"),
+    (["train", "--model", "inttrajsim", "--scale", "ci", "--perturb", "0.3",
+      "--creep-min-speed", "0.5"], "below the largest creep"),
+    (["train", "--model", "inttrajsim", "--scale", "ci", "--creep-min-speed", "0.001"],
+     "pass --perturb too"),
 ])
 def test_out_of_range_numbers_are_one_line_and_exit_2(tmp_path, capsys, argv, message,
                                                       recording_dir):

@@ -54,6 +54,10 @@ class TrainConfig:
     # Leave out the exemplars whose future is a forced stop of a stop-and-go recording
     # (:func:`.dataset.forced_stop_exemplars`); False in checkpoints from before the option.
     drop_forced_stops: bool = False
+    # Slowest creep speed (m/s) of the creep perturbation: speeds log-uniform from it to
+    # :data:`.perturbation.CREEP_SPEED`; None: uniform in +-CREEP_SPEED (checkpoints from
+    # before the option).
+    creep_min_speed: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -65,6 +65,7 @@ def _ssm_check(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace) -> int:
     from .pipeline import check_run_arguments
     from .models import FRAMES, ModelConfig
+    from .perturbation import CREEP_SPEED
     from .checkpoint import default_config, resume_config
     from .train import train
 
@@ -97,6 +98,14 @@ def _train(args: argparse.Namespace) -> int:
                              f"above 0 and below 20 m (the paper's: 0.01)")
         overrides["perturb_share"] = args.perturb
         overrides["drop_forced_stops"] = args.drop_forced_stops
+        if args.creep_min_speed is not None:
+            if not 0.0 < args.creep_min_speed < CREEP_SPEED:
+                raise InputError(f"--creep-min-speed {args.creep_min_speed} m/s: pass a speed "
+                                 f"above 0 and below the largest creep, {CREEP_SPEED} m/s")
+            if args.perturb == 0.0:
+                raise InputError("--creep-min-speed shapes the history perturbation: pass "
+                                 "--perturb too (e.g. --perturb 0.3)")
+        overrides["creep_min_speed"] = args.creep_min_speed
         overrides["model_config"] = ModelConfig(model=args.model, frame=args.frame,
                                                 sigma_floor_m=args.sigma_floor)
         config = default_config(args.model, args.scale, seed=args.seed, epochs=args.epochs,
@@ -190,6 +199,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "and target rotated into each vehicle's route direction")
     tr.add_argument("--perturb", type=float, default=0.0, help="share of each batch whose "
                     "history is perturbed (lateral drift or creep; default 0, the paper's)")
+    tr.add_argument("--creep-min-speed", type=float, default=None, metavar="V",
+                    help="creep perturbation speeds log-uniform from V m/s to 0.4 m/s "
+                    "(default: uniform in +-0.4 m/s)")
     tr.add_argument("--drop-forced-stops", action="store_true", help="leave out the exemplars "
                     "whose future is a forced stop of a --random-stops recording")
     tr.add_argument("--sigma-floor", type=float, default=0.01, metavar="M", help="floor of "

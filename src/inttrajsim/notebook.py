@@ -43,15 +43,18 @@ SWEEPS: dict[str, dict[str, dict]] = {
                     "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
                     "seeds": [42, 43, 44, 45, 46]},
         # The recovery checkpoints driving 0.5 s plans (@5: docs/DESIGN.md section 7; N
-        # chosen on the validation seed 7, benchmarks/recipes.py), and IntTrajSim trained
-        # without the forced-stop exemplars (train --drop-forced-stops), chosen there too.
+        # chosen on the validation seed 7, benchmarks/recipes.py), and both models trained
+        # without the forced-stop exemplars (train --drop-forced-stops; the recipe chosen there
+        # for IntTrajSim, the earlier model trained the same way for a fair comparison).
         "plans": {"drivers": ["sumo",
                               "inttrajsim-recovery-plans=inttrajsim:results/paper/"
                               "checkpoints_recovery/inttrajsim/best.pt@5",
                               "earlier-recovery-plans=earlier:results/paper/"
                               "checkpoints_recovery/earlier/best.pt@5",
                               "inttrajsim-stops-dropped-plans=inttrajsim:results/paper/"
-                              "checkpoints_stops_dropped/inttrajsim/best.pt@5"],
+                              "checkpoints_stops_dropped/inttrajsim/best.pt@5",
+                              "earlier-stops-dropped-plans=earlier:results/paper/"
+                              "checkpoints_stops_dropped/earlier/best.pt@5"],
                   "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
     },
     "ci": {

@@ -15,12 +15,17 @@ perturbed, each exemplar by one of two perturbations, both described in the acto
 * **creep**: an actor that stands (history speed below :data:`STANDING_SPEED`) is given a
   history of creeping along its route at a speed uniform in +-:data:`CREEP_SPEED` ending at its
   true current position; the target is SUMO's future unchanged, so the model learns that a
-  creeping history does not mean "go on creeping" (the backward launches at green).
+  creeping history does not mean "go on creeping" (the backward launches at green). With a
+  ``creep_min_speed`` the speeds are log-uniform from it to :data:`CREEP_SPEED`, either sign:
+  the creep of a standing car in the loop is millimetres a step, which a uniform draw over
+  +-0.4 m/s almost never shows.
 
 Only the inputs and targets of the exemplar change; the data and the feature builder do not.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 
@@ -37,7 +42,8 @@ CREEP_SPEED = 0.4
 STANDING_SPEED = 0.1
 
 
-def perturb(batch: Batch, share: float, generator: torch.Generator) -> Batch:
+def perturb(batch: Batch, share: float, generator: torch.Generator,
+            creep_min_speed: float | None = None) -> Batch:
     """``batch`` (world axes, with ``future``) with a random ``share`` of its exemplars
     perturbed (module docstring); the same generator state gives the same perturbation."""
     if share <= 0:
@@ -59,6 +65,10 @@ def perturb(batch: Batch, share: float, generator: torch.Generator) -> Batch:
 
     # Creep: positions (k - 19) dt u along the route, constant velocity u, no acceleration.
     u = (2 * draws[:, 1] - 1) * CREEP_SPEED * creep
+    if creep_min_speed is not None:  # the same draw: its sign, and its size on a log scale
+        low = math.log(creep_min_speed)
+        size = torch.exp(low + (2 * draws[:, 1] - 1).abs() * (math.log(CREEP_SPEED) - low))
+        u = torch.sign(2 * draws[:, 1] - 1) * size * creep
     along = rotate(torch.stack([u, torch.zeros_like(u)], -1).unsqueeze(1), rotation, True)[:, 0]
     history[..., 0:2] += (k - (HISTORY_STEPS - 1))[None, :, None] * dt * along[:, None] * mask
     history[..., 2:4] += along[:, None] * mask

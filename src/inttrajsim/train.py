@@ -156,7 +156,7 @@ def _train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
     for i in bar:
         beta = beta_at(config, epoch * steps_per_epoch + i, steps_per_epoch)
         batch = gather(tensors, order[i * config.batch_size:(i + 1) * config.batch_size], dev)
-        batch = perturb(batch, config.perturb_share, perturbation)
+        batch = perturb(batch, config.perturb_share, perturbation, config.creep_min_speed)
         loss, stats = model.loss(batch, beta, noise)
         if not torch.isfinite(loss):
             raise RuntimeError(f"non-finite training loss at epoch {epoch + 1}, batch {i}: "
