@@ -85,6 +85,7 @@ def test_a_failing_rollout_is_reported_and_the_others_finish(tmp_path):
     (["--driver", "sumo", "--seeds", "1", "--repetitions", "0"], "not positive"),
     (["--driver", "sumo@5", "--seeds", "1"], "makes no plan"),
     (["--driver", "inttrajsim:x.pt@five", "--seeds", "1"], "after @"),
+    (["--driver", "sumo+no_reverse", "--seeds", "1"], "takes no --rule"),
 ])
 def test_bad_sweeps_are_refused_before_anything_runs(argv, message, tmp_path, capsys):
     out = tmp_path / "out"
@@ -187,3 +188,11 @@ def test_realism_score_known_answers():
     assert other["speed_mps"] == pytest.approx(SMOOTHING / (5 + SMOOTHING * n_bins))
     assert other["accel_mps2"] == same["accel_mps2"]
     assert other["off_map"] < same["off_map"] and other["score"] < same["score"]
+
+
+def test_driver_specs_parse_label_checkpoint_plan_steps_and_rules():
+    from inttrajsim.sweep import parse_driver
+
+    assert parse_driver("sumo") == ("sumo", "sumo", None, 1, ())
+    assert parse_driver("fix=inttrajsim:a/best.pt@5+no_reverse+hold_at_red") == (
+        "fix", "inttrajsim", "a/best.pt", 5, ("no_reverse", "hold_at_red"))

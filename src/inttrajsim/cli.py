@@ -282,9 +282,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "folders OUT/rollouts/LABEL/PLAN/seedS-repR. Finished rollouts are kept: "
                     "rerun the same command to resume a killed sweep.")
     sw.add_argument("--driver", action="append", required=True,
-                    help="[LABEL=]DRIVER[:CHECKPOINT][@N], repeatable: sumo, constant-velocity, "
-                    "inttrajsim:PATH, earlier:PATH; LABEL tells checkpoints of one model apart; "
-                    "@N: a learned driver drives N steps of each plan (simulate --replan-steps)")
+                    help="[LABEL=]DRIVER[:CHECKPOINT][@N][+RULE], repeatable: sumo, "
+                    "constant-velocity, inttrajsim:PATH, earlier:PATH; LABEL tells checkpoints "
+                    "of one model apart; @N: a learned driver drives N steps of each plan "
+                    "(simulate --replan-steps); +RULE: a named driver rule (simulate --rule)")
     sw.add_argument("--plan", action="append", help="signal plan name or file, repeatable "
                     "(default paper)")
     sw.add_argument("--seeds", type=int, nargs="+", required=True,

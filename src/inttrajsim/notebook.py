@@ -54,7 +54,11 @@ SWEEPS: dict[str, dict[str, dict]] = {
                               "inttrajsim-stops-dropped-plans=inttrajsim:results/paper/"
                               "checkpoints_stops_dropped/inttrajsim/best.pt@5",
                               "earlier-stops-dropped-plans=earlier:results/paper/"
-                              "checkpoints_stops_dropped/earlier/best.pt@5"],
+                              "checkpoints_stops_dropped/earlier/best.pt@5",
+                              # the named rule no_reverse on top (a rule, reported beside the
+                              # model without it; validation seed: reversing 9.9 -> 0.0 %)
+                              "inttrajsim-stops-dropped-plans-no-reverse=inttrajsim:results/"
+                              "paper/checkpoints_stops_dropped/inttrajsim/best.pt@5+no_reverse"],
                   "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
     },
     "ci": {

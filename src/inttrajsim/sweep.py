@@ -28,6 +28,7 @@ import math
 import os
 import time
 from dataclasses import asdict, dataclass
+from typing import NamedTuple
 from pathlib import Path
 
 import pandas as pd
@@ -67,6 +68,7 @@ class RolloutSpec:
     repetition: int = 0
     sample: bool = False
     replan_steps: int = 1  # steps a learned driver drives of each plan (1: the paper's loop)
+    rules: tuple[str, ...] = ()  # named driver rules (model_driver.RULES); none: the model's own
 
     @property
     def name(self) -> str:
@@ -78,10 +80,20 @@ class RolloutSpec:
         return self.seed + REPETITION_SEED_STRIDE * self.repetition
 
 
-def parse_driver(text: str) -> tuple[str, str, str | None, int]:
-    """``[LABEL=]DRIVER[:CHECKPOINT][@N]`` -> (label, driver, checkpoint, replan steps N, by
-    default 1)."""
+class DriverSpec(NamedTuple):
+    """One ``--driver`` of a sweep: ``[LABEL=]DRIVER[:CHECKPOINT][@N][+RULE...]``."""
+
+    label: str
+    driver: str
+    checkpoint: str | None
+    replan_steps: int  # @N, by default 1
+    rules: tuple[str, ...]  # +RULE, each one of model_driver.RULES
+
+
+def parse_driver(text: str) -> DriverSpec:
+    """The parts of a sweep's ``--driver`` text (:class:`DriverSpec`)."""
     label, _, rest = text.rpartition("=") if "=" in text else ("", "", text)
+    rest, *rules = rest.split("+")
     replan = 1
     head, at, tail = rest.rpartition("@")
     if at:
@@ -91,9 +103,9 @@ def parse_driver(text: str) -> tuple[str, str, str | None, int]:
         rest, replan = head, int(tail)
     driver, _, checkpoint = rest.partition(":")
     if not driver:
-        raise InputError(f"--driver {text!r}: write [LABEL=]DRIVER[:CHECKPOINT][@N], e.g. sumo "
-                         f"or inttrajsim:results/paper/checkpoints/inttrajsim/best.pt")
-    return label or driver, driver, checkpoint or None, replan
+        raise InputError(f"--driver {text!r}: write [LABEL=]DRIVER[:CHECKPOINT][@N][+RULE], "
+                         f"e.g. sumo or inttrajsim:results/paper/checkpoints/inttrajsim/best.pt")
+    return DriverSpec(label or driver, driver, checkpoint or None, replan, tuple(rules))
 
 
 def plan_sweep(drivers: list[str], plans: list[str], seeds: list[int], repetitions: int = 1,
@@ -122,13 +134,15 @@ def plan_sweep(drivers: list[str], plans: list[str], seeds: list[int], repetitio
     if len(set(labels)) != len(labels):
         raise InputError(f"driver labels {', '.join(labels)} repeat: name each checkpoint "
                          f"apart with LABEL=, e.g. route=inttrajsim:PATH")
-    for label, driver, checkpoint, replan in parsed:
+    for label, driver, checkpoint, replan, rules in parsed:
         if "/" in label or label in (".", ".."):
             raise InputError(f"driver label {label!r} is no folder name: use letters, digits, "
                              f"'-' and '_'")
-        make_driver(driver, checkpoint, sample=sample, imap=imap, replan_steps=replan)
-    return [RolloutSpec(label, driver, checkpoint, plan, seed, r, sample, replan)
-            for label, driver, checkpoint, replan in parsed for plan in plans for seed in seeds
+        make_driver(driver, checkpoint, sample=sample, imap=imap, replan_steps=replan,
+                    rules=rules)
+    return [RolloutSpec(label, driver, checkpoint, plan, seed, r, sample, replan, rules)
+            for label, driver, checkpoint, replan, rules in parsed for plan in plans
+            for seed in seeds
             for r in range(repetitions if sample and driver in LEARNED_DRIVERS else 1)]
 
 
@@ -148,6 +162,11 @@ def tidy_rows(evaluation, meta: dict, spec: RolloutSpec) -> pd.DataFrame:
                        checkpoint_sha256=meta.get("checkpoint_sha256") or "")
 
 
+#: RolloutSpec fields added after sweeps were first run, with their defaults: a rollout's key
+#: leaves them out at the default, so the rollouts from before them are kept.
+_LATER_FIELDS = {"replan_steps": 1, "rules": ()}
+
+
 def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> dict:
     """One sweep task: rollout, evaluation, rows (kept if already finished). Returns the
     rollout's line of ``rollouts.csv``; raises what the rollout raised."""
@@ -163,9 +182,7 @@ def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> 
     torch.set_num_threads(1)  # one core per worker; the rollout's child takes its own
     folder = Path(out) / ROLLOUTS_DIR / spec.name
     rows_path = folder / ROWS_NAME
-    settings = asdict(spec)
-    if spec.replan_steps == 1:  # the paper's loop: the key of rollouts from before the option
-        del settings["replan_steps"]
+    settings = {k: v for k, v in asdict(spec).items() if _LATER_FIELDS.get(k, ...) != v}
     key = json.dumps({**settings, "scale": scale, "duration": duration}, sort_keys=True)
     spec_path = folder / SPEC_NAME
     if rows_path.exists() and spec_path.exists() and spec_path.read_text() == key:
@@ -175,7 +192,8 @@ def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> 
     start = time.perf_counter()
     run_rollout(folder, spec.driver, spec.checkpoint, scale=scale, seed=spec.seed,
                 duration=duration, plan=spec.plan, sample=spec.sample, progress=False,
-                driver_seed=spec.driver_seed, replan_steps=spec.replan_steps)
+                driver_seed=spec.driver_seed, replan_steps=spec.replan_steps,
+                rules=spec.rules)
     recording = read_recording(folder)
     imap = IntersectionMap()
     result = evaluate(recording, imap)
