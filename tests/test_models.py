@@ -188,7 +188,7 @@ def test_train_and_evaluate_commands(recordings, tmp_path, monkeypatch, capsys):
     import pandas as pd
 
     table = pd.read_csv(tmp_path / "eval" / "open_loop.csv")
-    assert table["predictor"].tolist() == ["constant_velocity", "inttrajsim"]
+    assert table["predictor"].tolist() == ["constant-velocity", "inttrajsim"]
     assert (table["min_ade_25"] <= table["ade"] + 1e-4).all()
     assert (table["ade"] < table["fde"]).all() and table["nll"].isna().tolist() == [True, False]
     capsys.readouterr()

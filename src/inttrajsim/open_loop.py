@@ -28,11 +28,12 @@ from .features import FUTURE_STEPS, Features
 from .fileio import atomic_write
 from .models import Batch, TrajectoryModel
 from .constants import STEP_LENGTH
+from .registry import DRIVERS
 
 #: Exemplars per forward pass when all 25 modes are decoded (25 x this many sequences).
 EVAL_BATCH = 1024
-#: Name of the constant-velocity baseline in the table.
-CONSTANT_VELOCITY = "constant_velocity"
+#: Name of the constant-velocity baseline in the table: its driver's name in the registry.
+CONSTANT_VELOCITY = DRIVERS["constant-velocity"].name
 #: Columns of the open-loop table, in order.
 COLUMNS = ("predictor", "exemplars", "ade", "fde", "min_ade_25", "min_fde_25", "nll",
            "checkpoint", "data_sha256")
