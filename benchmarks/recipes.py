@@ -85,6 +85,10 @@ VARIANTS.update({f"earlier recovery, forced stops dropped{suffix}": (
 VARIANTS["inttrajsim recovery, forced stops dropped + 0.5 s plans + no_reverse"] = (
     "inttrajsim", "results/paper/checkpoints_stops_dropped/inttrajsim/best.pt", ("no_reverse",),
     5)
+#: The same recipe with the creep perturbation down to 1 mm/s (--creep-min-speed 0.001),
+#: stopped after 4 of 8 epochs for the session's time: an ablation trained shorter.
+_CREEP = "inttrajsim recovery, forced stops dropped, creep from 1 mm/s (4 epochs) + 0.5 s plans"
+VARIANTS[_CREEP] = ("inttrajsim", "results/paper/checkpoints_creep/inttrajsim/best.pt", (), 5)
 SHARES = METRIC_COLUMNS
 
 
