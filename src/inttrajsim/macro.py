@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 
 from .intersection_map import IntersectionMap
-from .metrics import STOP_SPEED, Rows
+from .metrics import Rows
 from .constants import STEP_LENGTH
 
 #: Fixed histogram bins (edges). Values outside are counted in the first or last bin, so every
@@ -51,7 +51,7 @@ def queue_stats(rows: Rows) -> pd.DataFrame:
     signal cycle; mean and maximum over the cycles of the recording."""
     plan = rows.recording.scenario["plan"]
     f = rows.frame
-    queued = (f["speed"].to_numpy() < STOP_SPEED) & (rows.along < 0.0)
+    queued = rows.stopped & (rows.along < 0.0)
     per_step = (pd.DataFrame({"approach": f["approach"], "step": f["step"], "q": queued})
                 .groupby(["approach", "step"])["q"].sum().reset_index())
     cycle_steps = plan["cycle_s"] / STEP_LENGTH

@@ -28,7 +28,7 @@ import numpy as np
 import pandas as pd
 
 from .intersection_map import STUDY_HALF_WIDTH, IntersectionMap
-from .metrics import STOP_SPEED, Rows
+from .metrics import Rows
 from .constants import STEP_LENGTH
 
 #: How a vehicle can leave, in the order of the tables.
@@ -118,8 +118,8 @@ def queue_startup(rows: Rows, imap: IntersectionMap) -> pd.DataFrame:
     f = rows.frame
     s = progress(rows)
     step, code = f["step"].to_numpy(), rows.vehicle_code
-    speed, approach = f["speed"].to_numpy(), f["approach"].to_numpy()
-    upstream = (rows.along <= 0.0) & (rows.along >= -QUEUE_ZONE_M) & (speed < STOP_SPEED)
+    approach = f["approach"].to_numpy()
+    upstream = (rows.along <= 0.0) & (rows.along >= -QUEUE_ZONE_M) & rows.stopped
     records = []
     for name in sorted(ENTRY_SIDE):
         through = imap.movements[(name, "T")][0]
