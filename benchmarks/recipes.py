@@ -77,14 +77,15 @@ for _label, _folder in (("inttrajsim recovery, forced stops dropped", "stops_dro
     for _n in (1, 5):
         VARIANTS[_label + (f" + {_n / 10:g} s plans" if _n > 1 else "")] = (
             "inttrajsim", f"results/paper/checkpoints_{_folder}/inttrajsim/best.pt", (), _n)
-#: The earlier model with the same recipe (8 epochs), and IntTrajSim's with the ``no_reverse``
-#: rule on its 0.5 s plans (a named rule, reported beside the model without it).
+#: The earlier model with the same recipe (8 epochs), and IntTrajSim's with named rules on its
+#: 0.5 s plans (``no_reverse``; ``decel_limit``: braking at most SUMO's 4.5 m/s^2; both),
+#: reported beside the model without them.
 VARIANTS.update({f"earlier recovery, forced stops dropped{suffix}": (
     "earlier", "results/paper/checkpoints_stops_dropped/earlier/best.pt", (), n)
     for n, suffix in ((1, ""), (5, " + 0.5 s plans"))})
-VARIANTS["inttrajsim recovery, forced stops dropped + 0.5 s plans + no_reverse"] = (
-    "inttrajsim", "results/paper/checkpoints_stops_dropped/inttrajsim/best.pt", ("no_reverse",),
-    5)
+for _rules in (("no_reverse",), ("decel_limit",), ("decel_limit", "no_reverse")):
+    VARIANTS[f"inttrajsim recovery, forced stops dropped + 0.5 s plans + {' + '.join(_rules)}"] = (
+        "inttrajsim", "results/paper/checkpoints_stops_dropped/inttrajsim/best.pt", _rules, 5)
 #: The same recipe with the creep perturbation down to 1 mm/s (--creep-min-speed 0.001),
 #: stopped after 4 of 8 epochs for the session's time: an ablation trained shorter.
 _CREEP = "inttrajsim recovery, forced stops dropped, creep from 1 mm/s (4 epochs) + 0.5 s plans"

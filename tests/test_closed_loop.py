@@ -199,3 +199,26 @@ def test_the_no_reverse_rule_never_steps_backwards(imap, tiny_checkpoint):
         make_driver("inttrajsim", tiny_checkpoint, imap=imap, rules=("teleport",))
     with pytest.raises(InputError, match="takes no --rule"):
         make_driver("constant-velocity", rules=("no_reverse",))
+
+
+def test_the_decel_limit_rule_brakes_at_most_as_hard_as_sumo_cars(imap, paper_plan,
+                                                                  tiny_checkpoint):
+    """Known answer: at 10 m/s a planned 0.5 m step (braking at 50 m/s^2) becomes the step of
+    braking at 4.5 m/s^2 in the same direction; a step from rest and a gentle one are kept. In
+    the loop no driven step is slower than the one before by more than the limit."""
+    from inttrajsim.model_driver import DECEL_LIMIT
+
+    driver = make_driver("inttrajsim", tiny_checkpoint, imap=imap, rules=("decel_limit",))
+    current = np.array([[0.0, 0.0], [5.0, 5.0], [9.0, 9.0]])
+    previous = np.array([[-1.0, 0.0], [5.0, 5.0], [8.3, 9.0]])
+    step = np.array([[0.5, 0.0], [0.0, 0.0], [0.69, 0.0]])
+    ruled = driver._apply_rules(step, current, previous, np.zeros(3, dtype=np.int64))
+    np.testing.assert_allclose(ruled, [[1.0 - DECEL_LIMIT * 0.01, 0.0], [0, 0], [0.69, 0]])
+
+    rollout = simulate(Scenario(paper_plan, 11, 60.0), driver, imap, progress=False)
+    driven = rollout.frame.query("controller == 'inttrajsim'").sort_values(
+        ["vehicle_id", "step"])
+    steps = np.hypot(driven.groupby("vehicle_id")["x"].diff(),
+                     driven.groupby("vehicle_id")["y"].diff())
+    slowing = -steps.groupby(driven["vehicle_id"]).diff() / 0.1**2
+    assert len(driven) > 100 and slowing.max() <= DECEL_LIMIT + 1e-3

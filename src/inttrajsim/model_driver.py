@@ -110,10 +110,17 @@ class OnnxPlan:
 #: reported too. ``hold_at_red``: the rule of the authors' follow-up code (the Enactor
 #: repository): at a red or yellow link, a predicted speed below :data:`HOLD_SPEED` holds the
 #: car still. ``no_reverse``: the backward component of a step, along the route's direction
-#: at the vehicle, is dropped (the vehicle stands instead of reversing).
-RULES = ("hold_at_red", "no_reverse")
+#: at the vehicle, is dropped (the vehicle stands instead of reversing). ``decel_limit``: a
+#: step may not be slower than the vehicle's last one by more than :data:`DECEL_LIMIT` per
+#: second (a shorter step is lengthened to that speed along its own direction, along the route
+#: where it has none): the braking capability SUMO gives the same cars.
+RULES = ("decel_limit", "hold_at_red", "no_reverse")
 #: Speed (m/s) below which ``hold_at_red`` holds a car still.
 HOLD_SPEED = 1.0
+#: Hardest braking (m/s^2) ``decel_limit`` allows: ``decel`` of SUMO's default passenger car,
+#: the vehicle type of every trip of the scenario (randomTrips.py sets none), the most its
+#: Krauss drivers brake in the ground truth.
+DECEL_LIMIT = 4.5
 #: Most steps of a plan a learned driver may drive before it plans again: the horizon.
 MAX_REPLAN_STEPS = 20
 
@@ -227,18 +234,28 @@ class ModelDriver:
                 self._plans[ids[k]] = list(v)
         step = np.stack([self._plans[v].pop(0) for v in ids])
         if self.rules:
-            step = self._apply_rules(step, current, scene.movement[scene.controlled])
+            step = self._apply_rules(step, current, np.asarray(scene.history)[
+                scene.controlled, -2], scene.movement[scene.controlled])
         self.timing_s["model"] += time.perf_counter() - built
         return current + step
 
-    def _apply_rules(self, step: np.ndarray, current: np.ndarray, movement: np.ndarray
-                     ) -> np.ndarray:
-        """The named rules (:data:`RULES`) on the model's predicted steps."""
+    def _apply_rules(self, step: np.ndarray, current: np.ndarray, previous: np.ndarray,
+                     movement: np.ndarray) -> np.ndarray:
+        """The named rules (:data:`RULES`) on the model's predicted steps; ``previous``: each
+        vehicle's position one step before ``current`` (NaN where it has none)."""
         step = step.copy()
+        _, forward = self.imap.route_projection(current, movement)
         if "no_reverse" in self.rules:
-            _, forward = self.imap.route_projection(current, movement)
             along = np.einsum("ij,ij->i", step, forward)
             step -= np.minimum(along, 0.0)[:, None] * forward
+        if "decel_limit" in self.rules:
+            shortest = np.hypot(*(current - previous).T) - DECEL_LIMIT * STEP_LENGTH**2
+            length = np.hypot(step[:, 0], step[:, 1])
+            short = np.flatnonzero(np.nan_to_num(shortest) > length)
+            direction = np.where((length[short] > 1e-9)[:, None],
+                                 step[short] / np.maximum(length[short], 1e-9)[:, None],
+                                 forward[short])
+            step[short] = direction * shortest[short, None]
         if "hold_at_red" in self.rules:
             slow = np.hypot(step[:, 0], step[:, 1]) < HOLD_SPEED * STEP_LENGTH
             step[slow & np.isin(self._actor_signal, ("r", "y"))] = 0.0
