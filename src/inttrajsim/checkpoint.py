@@ -11,6 +11,7 @@ weights or another feature version.
 
 from __future__ import annotations
 
+import hashlib
 import pickle
 import zipfile
 from dataclasses import asdict, dataclass, replace
@@ -58,6 +59,12 @@ class TrainConfig:
     # :data:`.perturbation.CREEP_SPEED`; None: uniform in +-CREEP_SPEED (checkpoints from
     # before the option).
     creep_min_speed: float | None = None
+    # Weight of the kinematic penalty on the trained mode's mean (:func:`.models.
+    # kinematic_penalty`); 0 in the paper's recipe and in checkpoints from before the option.
+    feasibility_weight: float = 0.0
+    # sha256 of the checkpoint whose weights a fine-tuning run started from (:func:`
+    # fine_tune_config`); None for a run from freshly initialised weights.
+    init_sha256: str | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -84,6 +91,18 @@ def resume_config(checkpoint: str | Path, model: str, epochs: int | None = None
     """The configuration of the run in ``checkpoint``, with ``epochs`` raised if given."""
     config = TrainConfig.from_dict(read_checkpoint(checkpoint, model)["config"])
     return config if epochs is None else replace(config, epochs=epochs)
+
+
+def fine_tune_config(checkpoint: str | Path, model: str, epochs: int, seed: int,
+                     feasibility_weight: float) -> TrainConfig:
+    """A run that goes on from the weights of ``checkpoint`` (not its optimizer) for ``epochs``
+    more with its recipe and ``feasibility_weight``: the learning rate goes on from where its
+    decay left it and beta stays at its maximum (the annealing is over)."""
+    trained = TrainConfig.from_dict(read_checkpoint(checkpoint, model)["config"])
+    return replace(trained, epochs=epochs, seed=seed, feasibility_weight=feasibility_weight,
+                   anneal_epochs=0.0,
+                   learning_rate=trained.learning_rate * trained.lr_decay**trained.epochs,
+                   init_sha256=hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest())
 
 
 def resolve_device(device: str | torch.device) -> torch.device:

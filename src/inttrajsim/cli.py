@@ -66,7 +66,7 @@ def _train(args: argparse.Namespace) -> int:
     from .pipeline import check_run_arguments
     from .models import FRAMES, ModelConfig
     from .perturbation import CREEP_SPEED
-    from .checkpoint import default_config, resume_config
+    from .checkpoint import default_config, fine_tune_config, resume_config
     from .train import train
 
     if args.epochs is not None and args.epochs < 1:
@@ -79,8 +79,24 @@ def _train(args: argparse.Namespace) -> int:
             raise InputError(f"no training recording in {folder}: write one with `inttrajsim "
                              f"generate --scale {args.scale} --out data/{args.scale}` or pass "
                              f"--data")
+    if not 0.0 <= args.feasibility_weight <= 100.0:
+        raise InputError(f"--feasibility-weight {args.feasibility_weight}: pass a weight from 0 "
+                         f"(none, the paper's) to 100")
+    if args.feasibility_weight > 0 and not args.resume and not args.fine_tune and (
+            args.frame != "route"):
+        raise InputError("--feasibility-weight needs the route frame: pass --frame route")
+    if args.resume and args.fine_tune:
+        raise InputError("--resume goes on with a run, --fine-tune starts one: pass one")
     if args.resume:
         config = resume_config(args.resume, args.model, args.epochs)
+    elif args.fine_tune:
+        if args.epochs is None:
+            raise InputError("--fine-tune needs --epochs: how many epochs to go on for")
+        config = fine_tune_config(args.fine_tune, args.model, args.epochs, args.seed,
+                                  args.feasibility_weight)
+        if config.feasibility_weight > 0 and config.model.frame != "route":
+            raise InputError(f"--feasibility-weight needs the route frame, and "
+                             f"{args.fine_tune} works in world axes")
     else:
         overrides = {}
         if args.exemplars_per_epoch is not None:
@@ -106,12 +122,13 @@ def _train(args: argparse.Namespace) -> int:
                 raise InputError("--creep-min-speed shapes the history perturbation: pass "
                                  "--perturb too (e.g. --perturb 0.3)")
         overrides["creep_min_speed"] = args.creep_min_speed
+        overrides["feasibility_weight"] = args.feasibility_weight
         overrides["model_config"] = ModelConfig(model=args.model, frame=args.frame,
                                                 sigma_floor_m=args.sigma_floor)
         config = default_config(args.model, args.scale, seed=args.seed, epochs=args.epochs,
                                 **overrides)
     last = train(config, data, args.out, device=args.device, resume=args.resume,
-                 progress=not args.quiet, threads=args.threads)
+                 progress=not args.quiet, threads=args.threads, init=args.fine_tune)
     print(f"{args.out}: {config.model.model} trained for {last.get('epoch', 0)} epochs, "
           f"last validation NLL {last.get('val_nll', float('nan')):.2f}, best checkpoint "
           f"{Path(args.out) / 'best.pt'}")
@@ -206,6 +223,12 @@ def build_parser() -> argparse.ArgumentParser:
                     "whose future is a forced stop of a --random-stops recording")
     tr.add_argument("--sigma-floor", type=float, default=0.01, metavar="M", help="floor of "
                     "each predicted step's standard deviation in m (default 0.01, the paper's)")
+    tr.add_argument("--feasibility-weight", type=float, default=0.0, metavar="W",
+                    help="weight of the kinematic penalty on the trained mode (backward travel, "
+                    "braking beyond 4.5 m/s^2; route frame; default 0, the paper's)")
+    tr.add_argument("--fine-tune", metavar="CHECKPOINT", help="start from the weights of "
+                    "CHECKPOINT (its recipe, the learning rate where its decay left it) and "
+                    "train --epochs more, e.g. with --feasibility-weight")
     tr.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
     tr.add_argument("--threads", type=int, help="torch CPU threads (default: torch's, or with "
                     "--resume the checkpoint's); results depend on it and it is recorded")

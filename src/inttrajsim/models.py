@@ -28,6 +28,11 @@ one-hot forward, soft gradient into q), not the exact sum over all 25 modes: dec
 for every exemplar costs 25 times the decoder, far beyond 2 CPU cores. Inference decodes all
 modes (:meth:`mixture`) or just the one needed (:meth:`most_likely`, :meth:`sample`).
 
+Optionally (``feasibility_weight`` > 0, route frame only) the loss adds a kinematic
+penalty on the trained mode's mean (:func:`kinematic_penalty`): travel backwards along the route
+and braking harder than SUMO's cars can, neither of which SUMO's futures ever show, while the
+likelihood alone barely notices a millimetre of backward creep per step (issue 11).
+
 Inputs are the :mod:`.features` arrays as torch tensors (:func:`to_batch`), in SI units; the
 models scale them by the fixed constants below.
 
@@ -54,6 +59,7 @@ from torch import nn
 from .features import (FUTURE_STEPS, HISTORY_STEPS, N_NEIGHBOURS, N_POLYLINES,
                        POSITION_FEATURES, SIGNAL_CLASSES, STEP_FEATURES, VECTOR_FEATURES,
                        VECTOR_LENGTH, VECTORS_PER_POLYLINE, Features)
+from .constants import STEP_LENGTH
 from .intersection_map import STUDY_HALF_WIDTH
 
 #: Input scales: metres, m/s and m/s^2 divided by these are of order one for urban traffic.
@@ -75,6 +81,13 @@ GUMBEL_TEMPERATURE = 1.0
 ENCODER_PRECISIONS = ("bfloat16", "float32")
 #: Frames a model may work in (:attr:`ModelConfig.frame`, module docstring).
 FRAMES = ("world", "route")
+
+#: The kinematic penalty (:func:`kinematic_penalty`): braking beyond ``decel`` of SUMO's
+#: default passenger car (m/s^2), the vehicle type of every trip, is penalised; 1 mm of
+#: backward travel in a step and 1 m/s^2 of braking beyond the limit in a step cost 1 each.
+FEASIBLE_DECEL = 4.5
+BACKWARD_SCALE_M = 1e-3
+EXCESS_DECEL_SCALE = 1.0
 
 Batch = dict[str, torch.Tensor]
 
@@ -296,6 +309,21 @@ def gaussian_log_prob(y: torch.Tensor, mean: torch.Tensor, log_sigma: torch.Tens
     return -math.log(2 * math.pi) - log_sigma.sum(-1) - 0.5 * torch.log(one_minus) - 0.5 * quad
 
 
+def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor) -> torch.Tensor:
+    """Per row (B,): the backward travel along x of the future ``mean`` (B, T, 2, route frame:
+    x forward, relative to the current position) in units of :data:`BACKWARD_SCALE_M`, plus
+    its braking beyond :data:`FEASIBLE_DECEL` in units of :data:`EXCESS_DECEL_SCALE`, summed
+    over the steps; the first step brakes from the speed of ``last_velocity`` (B, 2, m/s)."""
+    steps = torch.diff(mean, dim=1, prepend=torch.zeros_like(mean[:, :1]))
+    backward = F.relu(-steps[..., 0]).sum(-1) / BACKWARD_SCALE_M
+    # A small epsilon keeps the speed's gradient finite for a standing vehicle.
+    speed = torch.sqrt((steps**2).sum(-1) + 1e-12) / STEP_LENGTH
+    before = torch.cat([torch.sqrt((last_velocity**2).sum(-1, keepdim=True) + 1e-12),
+                        speed[:, :-1]], dim=1)
+    excess = F.relu((before - speed) / STEP_LENGTH - FEASIBLE_DECEL).sum(-1)
+    return backward + excess / EXCESS_DECEL_SCALE
+
+
 @dataclass
 class Mixture:
     """The predicted distribution of B futures: a GMM over modes of per-step Gaussians.
@@ -395,7 +423,11 @@ class LatentDecoder(nn.Module):
                        log_sigma.view(b, k, t, 2), rho.view(b, k, t))
 
     def loss(self, h_enc: torch.Tensor, future: torch.Tensor, beta: float,
-             generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+             generator: torch.Generator | None = None, feasibility_weight: float = 0.0,
+             last_velocity: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+        """-(log p(y|x,z) - beta KL) with z ~ q, plus ``feasibility_weight`` times the
+        :func:`kinematic_penalty` of the decoded mean (route frame; ``last_velocity``: each
+        actor's current velocity in it)."""
         log_p = self.prior_log_probs(h_enc)
         log_q = F.log_softmax(self.posterior(torch.cat([h_enc, self.encode_future(future)], -1)),
                               dim=-1)
@@ -408,7 +440,12 @@ class LatentDecoder(nn.Module):
         log_lik = gaussian_log_prob(future, mean, log_sigma, rho).sum(-1)
         kl = (log_q.exp() * (log_q - log_p)).sum(-1)
         loss = (-log_lik + beta * kl).mean()
-        return loss, {"nll_q": float(-log_lik.detach().mean()), "kl": float(kl.detach().mean())}
+        stats = {"nll_q": float(-log_lik.detach().mean()), "kl": float(kl.detach().mean())}
+        if feasibility_weight > 0:
+            penalty = kinematic_penalty(mean, last_velocity).mean()
+            loss = loss + feasibility_weight * penalty
+            stats["feasibility"] = float(penalty.detach())
+        return loss, stats
 
     def sample(self, h_enc: torch.Tensor, generator: torch.Generator | None = None,
                steps: int | None = None) -> torch.Tensor:
@@ -473,11 +510,15 @@ class TrajectoryModel(nn.Module):
                                self.training):
             return self.encode(batch).float()
 
-    def loss(self, batch: Batch, beta: float, generator: torch.Generator | None = None
-             ) -> tuple[torch.Tensor, dict[str, float]]:
-        """Training loss -(E_q[log p(y|x,z)] - beta KL(q||p)), mean over the batch."""
+    def loss(self, batch: Batch, beta: float, generator: torch.Generator | None = None,
+             feasibility_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
+        """Training loss -(E_q[log p(y|x,z)] - beta KL(q||p)), mean over the batch, plus the
+        weighted :func:`kinematic_penalty` (route frame only)."""
+        if feasibility_weight > 0 and self.config.frame != "route":
+            raise ValueError("the kinematic penalty needs the route frame (forward = x)")
         framed, _ = self.in_frame(batch)
-        return self.latent.loss(self.h_enc(framed), framed["future"], beta, generator)
+        return self.latent.loss(self.h_enc(framed), framed["future"], beta, generator,
+                                feasibility_weight, framed["history"][:, -1, 2:4])
 
     def mixture(self, batch: Batch) -> Mixture:
         """All modes: the full 25-component predicted distribution."""

@@ -23,6 +23,7 @@ recording); ``paper`` is sized for about 90 minutes per model on 2 CPU cores (se
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import time
@@ -76,8 +77,12 @@ def _epoch_generator(seed: int, epoch: int, offset: int, device: torch.device) -
 
 def train(config: TrainConfig, data_dir: str | Path | list, out_dir: str | Path,
           device: str | torch.device = "auto", resume: str | Path | None = None,
-          progress: bool = True, threads: int | None = None) -> dict:
+          progress: bool = True, threads: int | None = None,
+          init: str | Path | None = None) -> dict:
     """Train (or, with ``resume``, go on training) one model; returns the last epoch's metrics.
+
+    ``init``: the checkpoint a fine-tuning run starts from (its weights; ``config`` from
+    :func:`.checkpoint.fine_tune_config`, whose ``init_sha256`` it must match).
 
     With ``resume`` (a ``last.pt``), ``config`` must be the checkpoint's own configuration
     except perhaps ``epochs``, which may be raised to train longer (:func:`resume_config`);
@@ -90,7 +95,7 @@ def train(config: TrainConfig, data_dir: str | Path | list, out_dir: str | Path,
     if threads is not None and threads < 1:
         raise InputError(f"--threads {threads} is not positive: pass at least 1")
     with locked_folder(out_dir):
-        return _train(config, data_dir, Path(out_dir), device, resume, progress, threads)
+        return _train(config, data_dir, Path(out_dir), device, resume, progress, threads, init)
 
 
 def _checked_resume(config: TrainConfig, out: Path, resume: str | Path | None,
@@ -116,6 +121,22 @@ def _checked_resume(config: TrainConfig, out: Path, resume: str | Path | None,
                          f"{threads}: the result depends on the thread count; resume with "
                          f"--threads {recorded} (or leave --threads out)")
     return ckpt, threads or recorded
+
+
+def _checked_init(config: TrainConfig, init: str | Path | None) -> dict | None:
+    """The checkpoint a fine-tuning run starts from, checked against ``config.init_sha256``."""
+    if (init is None) != (config.init_sha256 is None):
+        raise InputError("a fine-tuning run needs both its start checkpoint and the "
+                         "configuration made from it: use `inttrajsim train --fine-tune`")
+    if init is None:
+        return None
+    if hashlib.sha256(Path(init).read_bytes()).hexdigest() != config.init_sha256:
+        raise InputError(f"{init} is not the checkpoint this fine-tuning configuration was "
+                         f"made from: pass that one")
+    ckpt = read_checkpoint(init, config.model.model)
+    if TrainConfig.from_dict(ckpt["config"]).model != config.model:
+        raise InputError(f"{init} is of another architecture than the configuration")
+    return ckpt
 
 
 def _split(config: TrainConfig, dirs: list[Path], sets: list) -> tuple[np.ndarray, np.ndarray]:
@@ -150,14 +171,16 @@ def _train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
     ``generators``: the epoch's latent noise and history perturbation."""
     noise, perturbation = generators
     model.train()
-    totals = dict.fromkeys(("loss", "nll_q", "kl"), 0.0)
+    totals = dict.fromkeys(("loss", "nll_q", "kl", *(("feasibility",)
+                                                     if config.feasibility_weight > 0 else ())),
+                           0.0)
     bar = tqdm(range(steps_per_epoch), desc=f"{config.model.model} epoch {epoch + 1}/"
                f"{config.epochs}", unit="batch", disable=not progress, mininterval=1.0)
     for i in bar:
         beta = beta_at(config, epoch * steps_per_epoch + i, steps_per_epoch)
         batch = gather(tensors, order[i * config.batch_size:(i + 1) * config.batch_size], dev)
         batch = perturb(batch, config.perturb_share, perturbation, config.creep_min_speed)
-        loss, stats = model.loss(batch, beta, noise)
+        loss, stats = model.loss(batch, beta, noise, config.feasibility_weight)
         if not torch.isfinite(loss):
             raise RuntimeError(f"non-finite training loss at epoch {epoch + 1}, batch {i}: "
                                f"lower the learning rate or the gradient clip")
@@ -166,8 +189,8 @@ def _train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
         torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
         optimizer.step()
         totals["loss"] += float(loss.detach())
-        totals["nll_q"] += stats["nll_q"]
-        totals["kl"] += stats["kl"]
+        for key, value in stats.items():
+            totals[key] += value
         bar.set_postfix(loss=f"{totals['loss'] / (i + 1):.2f}", beta=f"{beta:.2f}",
                         refresh=False)
     bar.close()
@@ -176,11 +199,13 @@ def _train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
 
 def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
            device: str | torch.device,
-           resume: str | Path | None, progress: bool, threads: int | None) -> dict:
+           resume: str | Path | None, progress: bool, threads: int | None,
+           init: str | Path | None) -> dict:
     from .dataset import load_exemplars
 
     dev = resolve_device(device)
     ckpt, threads = _checked_resume(config, out, resume, threads)
+    start_weights = _checked_init(config, init) if ckpt is None else None
     if threads is not None:
         torch.set_num_threads(threads)
     if config.epochs < 1 or config.batch_size < 1:
@@ -190,9 +215,10 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
     dirs = [Path(d) for d in (data_dir if isinstance(data_dir, (list, tuple)) else [data_dir])]
     sets = [load_exemplars(d, progress=progress) for d in dirs]
     sha = "+".join(ex.meta["parquet_sha256"] for ex in sets)
-    if ckpt is not None and ckpt["data_sha256"] != sha:
-        raise InputError(f"{resume} was trained on other recordings than "
-                         f"{', '.join(map(str, dirs))}: pass the --data it was trained on")
+    for source, trained in ((resume, ckpt), (init, start_weights)):
+        if trained is not None and trained["data_sha256"] != sha:
+            raise InputError(f"{source} was trained on other recordings than "
+                             f"{', '.join(map(str, dirs))}: pass the --data it was trained on")
     train_idx, val_idx = _split(config, dirs, sets)
     tensors = exemplar_tensors(sets[0].arrays if len(sets) == 1 else {
         k: np.concatenate([ex.arrays[k] for ex in sets]) for k in sets[0].arrays})
@@ -205,6 +231,8 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
         model.load_state_dict(ckpt["state_dict"])
         optimizer.load_state_dict(ckpt["optimizer"])
         metrics = list(ckpt["metrics"])
+    elif start_weights is not None:
+        model.load_state_dict(start_weights["state_dict"])
     start = len(metrics)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / CONFIG_NAME, lambda tmp: tmp.write_text(json.dumps({
