@@ -507,3 +507,66 @@ def test_sigma_floor_bounds_every_step_and_old_configs_keep_the_papers(batch):
     for bad in (0.0, -1.0, 25.0):
         with pytest.raises(ValueError, match="sigma floor"):
             ModelConfig(sigma_floor_m=bad)
+
+
+def test_the_kinematic_penalty_counts_backward_millimetres_and_braking_beyond_sumos(batch):
+    """Known answers: 1 mm back a step for 2 s costs 20; stopping from 10 m/s within one
+    step brakes at 100 m/s^2, 95.5 beyond the limit; steady driving costs nothing. The loss
+    takes it only in the route frame, and SUMO's own futures cost almost nothing."""
+    from inttrajsim.models import FEASIBLE_DECEL, kinematic_penalty
+
+    creep = -torch.arange(1, 21.0).view(1, 20, 1) * 1e-3 * torch.tensor([1.0, 0.0])
+    assert float(kinematic_penalty(creep, torch.zeros(1, 2))) == pytest.approx(20.0)
+    stop = kinematic_penalty(torch.zeros(1, 20, 2), torch.tensor([[10.0, 0.0]]))
+    assert float(stop) == pytest.approx(100.0 - FEASIBLE_DECEL, rel=1e-4)
+    steady = torch.arange(1, 21.0).view(1, 20, 1) * torch.tensor([1.0, 0.0])
+    assert float(kinematic_penalty(steady, torch.tensor([[10.0, 0.0]]))) == pytest.approx(0.0)
+
+    route = make("inttrajsim", frame="route")
+    framed, _ = route.in_frame(batch)
+    truth = kinematic_penalty(framed["future"], framed["history"][:, -1, 2:4])
+    assert float(truth.median()) < 1e-3
+    with torch.no_grad():
+        plain, _ = route.loss(batch, 1.0, torch.Generator().manual_seed(0))
+        weighted, stats = route.loss(batch, 1.0, torch.Generator().manual_seed(0), 1.0)
+    assert float(weighted) == pytest.approx(float(plain) + stats["feasibility"], rel=1e-4)
+    with pytest.raises(ValueError, match="route frame"):
+        make("inttrajsim").loss(batch, 1.0, None, 1.0)
+
+
+def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordings, tmp_path,
+                                                                         monkeypatch, capsys):
+    """`train --fine-tune best.pt --epochs 1 --feasibility-weight 1`: the recipe of the
+    checkpoint, its decayed learning rate, no annealing, the penalty in the metrics and the
+    start checkpoint's sha256 in the config; another start checkpoint is refused."""
+    import json
+
+    from inttrajsim.checkpoint import fine_tune_config
+
+    monkeypatch.setenv("INTTRAJSIM_CACHE", str(tmp_path / "cache"))
+    common = ["--model", "inttrajsim", "--scale", "ci", "--data", str(recordings / "train"),
+              "--epochs", "1", "--exemplars-per-epoch", "128", "--threads", "1", "--quiet"]
+    assert main(["train", *common, "--frame", "route", "--out", str(tmp_path / "base")]) == 0
+    base = tmp_path / "base" / "best.pt"
+    assert main(["train", *common, "--fine-tune", str(base), "--feasibility-weight", "1",
+                 "--out", str(tmp_path / "tuned")]) == 0
+    config = json.loads((tmp_path / "tuned" / "config.json").read_text())["train_config"]
+    trained = read_checkpoint(base)["config"]
+    assert config["learning_rate"] == pytest.approx(
+        trained["learning_rate"] * trained["lr_decay"]**trained["epochs"])
+    assert config["anneal_epochs"] == 0.0 and config["feasibility_weight"] == 1.0
+    assert len(config["init_sha256"]) == 64
+    metrics = read_checkpoint(tmp_path / "tuned" / "best.pt")["metrics"]
+    assert metrics[0]["beta"] == trained["beta_max"] and "train_feasibility" in metrics[0]
+    capsys.readouterr()
+
+    tuned = fine_tune_config(base, "inttrajsim", 1, 0, 1.0)
+    with pytest.raises(InputError, match="not the checkpoint this fine-tuning"):
+        train(tuned, recordings / "train", tmp_path / "other", "cpu", progress=False,
+              init=tmp_path / "tuned" / "best.pt")
+    no_epochs = [*common[:6], *common[8:]]
+    for argv, message in (([*no_epochs, "--fine-tune", str(base)], "needs --epochs"),
+                          ([*common, "--feasibility-weight", "1"], "needs the route frame")):
+        assert main(["train", *argv, "--out", str(tmp_path / "bad")]) == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and message in err
