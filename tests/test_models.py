@@ -516,22 +516,24 @@ def test_the_kinematic_penalty_counts_backward_millimetres_and_braking_beyond_su
     from inttrajsim.models import FEASIBLE_DECEL, kinematic_penalty
 
     creep = -torch.arange(1, 21.0).view(1, 20, 1) * 1e-3 * torch.tensor([1.0, 0.0])
-    assert float(kinematic_penalty(creep, torch.zeros(1, 2))) == pytest.approx(20.0)
+    assert kinematic_penalty(creep, torch.zeros(1, 2)).tolist() == [[pytest.approx(20.0), 0]]
     stop = kinematic_penalty(torch.zeros(1, 20, 2), torch.tensor([[10.0, 0.0]]))
-    assert float(stop) == pytest.approx(100.0 - FEASIBLE_DECEL, rel=1e-4)
+    assert stop.tolist() == [[0.0, pytest.approx(100.0 - FEASIBLE_DECEL, rel=1e-4)]]
     steady = torch.arange(1, 21.0).view(1, 20, 1) * torch.tensor([1.0, 0.0])
-    assert float(kinematic_penalty(steady, torch.tensor([[10.0, 0.0]]))) == pytest.approx(0.0)
+    assert kinematic_penalty(steady, torch.tensor([[10.0, 0.0]])).abs().max() < 1e-3
 
     route = make("inttrajsim", frame="route")
     framed, _ = route.in_frame(batch)
-    truth = kinematic_penalty(framed["future"], framed["history"][:, -1, 2:4])
+    truth = kinematic_penalty(framed["future"], framed["history"][:, -1, 2:4]).sum(-1)
     assert float(truth.median()) < 1e-3
     with torch.no_grad():
         plain, _ = route.loss(batch, 1.0, torch.Generator().manual_seed(0))
-        weighted, stats = route.loss(batch, 1.0, torch.Generator().manual_seed(0), 1.0)
+        weighted, stats = route.loss(batch, 1.0, torch.Generator().manual_seed(0), (1.0, 1.0))
+        backward_only, _ = route.loss(batch, 1.0, torch.Generator().manual_seed(0), (1.0, 0.0))
     assert float(weighted) == pytest.approx(float(plain) + stats["feasibility"], rel=1e-4)
+    assert float(plain) <= float(backward_only) <= float(weighted)
     with pytest.raises(ValueError, match="route frame"):
-        make("inttrajsim").loss(batch, 1.0, None, 1.0)
+        make("inttrajsim").loss(batch, 1.0, None, (1.0, 1.0))
 
 
 def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordings, tmp_path,
@@ -555,6 +557,7 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
     assert config["learning_rate"] == pytest.approx(
         trained["learning_rate"] * trained["lr_decay"]**trained["epochs"])
     assert config["anneal_epochs"] == 0.0 and config["feasibility_weight"] == 1.0
+    assert config["braking_weight"] is None
     assert len(config["init_sha256"]) == 64
     metrics = read_checkpoint(tmp_path / "tuned" / "best.pt")["metrics"]
     assert metrics[0]["beta"] == trained["beta_max"] and "train_feasibility" in metrics[0]

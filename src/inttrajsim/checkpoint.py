@@ -62,9 +62,17 @@ class TrainConfig:
     # Weight of the kinematic penalty on the trained mode's mean (:func:`.models.
     # kinematic_penalty`); 0 in the paper's recipe and in checkpoints from before the option.
     feasibility_weight: float = 0.0
+    # Weight of its braking term alone; None: ``feasibility_weight`` (runs before the option).
+    braking_weight: float | None = None
     # sha256 of the checkpoint whose weights a fine-tuning run started from (:func:`
     # fine_tune_config`); None for a run from freshly initialised weights.
     init_sha256: str | None = None
+
+    @property
+    def penalty_weights(self) -> tuple[float, float]:
+        """The kinematic penalty's weights: backward travel, braking."""
+        braking = self.feasibility_weight if self.braking_weight is None else self.braking_weight
+        return self.feasibility_weight, braking
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -94,12 +102,14 @@ def resume_config(checkpoint: str | Path, model: str, epochs: int | None = None
 
 
 def fine_tune_config(checkpoint: str | Path, model: str, epochs: int, seed: int,
-                     feasibility_weight: float) -> TrainConfig:
+                     feasibility_weight: float, braking_weight: float | None = None
+                     ) -> TrainConfig:
     """A run that goes on from the weights of ``checkpoint`` (not its optimizer) for ``epochs``
     more with its recipe and ``feasibility_weight``: the learning rate goes on from where its
     decay left it and beta stays at its maximum (the annealing is over)."""
     trained = TrainConfig.from_dict(read_checkpoint(checkpoint, model)["config"])
     return replace(trained, epochs=epochs, seed=seed, feasibility_weight=feasibility_weight,
+                   braking_weight=braking_weight,
                    anneal_epochs=0.0,
                    learning_rate=trained.learning_rate * trained.lr_decay**trained.epochs,
                    init_sha256=hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest())

@@ -79,9 +79,10 @@ def _train(args: argparse.Namespace) -> int:
             raise InputError(f"no training recording in {folder}: write one with `inttrajsim "
                              f"generate --scale {args.scale} --out data/{args.scale}` or pass "
                              f"--data")
-    if not 0.0 <= args.feasibility_weight <= 100.0:
-        raise InputError(f"--feasibility-weight {args.feasibility_weight}: pass a weight from 0 "
-                         f"(none, the paper's) to 100")
+    for flag, weight in (("--feasibility-weight", args.feasibility_weight),
+                         ("--braking-weight", args.braking_weight)):
+        if weight is not None and not 0.0 <= weight <= 100.0:
+            raise InputError(f"{flag} {weight}: pass a weight from 0 (none, the paper's) to 100")
     if args.feasibility_weight > 0 and not args.resume and not args.fine_tune and (
             args.frame != "route"):
         raise InputError("--feasibility-weight needs the route frame: pass --frame route")
@@ -93,7 +94,7 @@ def _train(args: argparse.Namespace) -> int:
         if args.epochs is None:
             raise InputError("--fine-tune needs --epochs: how many epochs to go on for")
         config = fine_tune_config(args.fine_tune, args.model, args.epochs, args.seed,
-                                  args.feasibility_weight)
+                                  args.feasibility_weight, args.braking_weight)
         if config.feasibility_weight > 0 and config.model.frame != "route":
             raise InputError(f"--feasibility-weight needs the route frame, and "
                              f"{args.fine_tune} works in world axes")
@@ -123,6 +124,7 @@ def _train(args: argparse.Namespace) -> int:
                                  "--perturb too (e.g. --perturb 0.3)")
         overrides["creep_min_speed"] = args.creep_min_speed
         overrides["feasibility_weight"] = args.feasibility_weight
+        overrides["braking_weight"] = args.braking_weight
         overrides["model_config"] = ModelConfig(model=args.model, frame=args.frame,
                                                 sigma_floor_m=args.sigma_floor)
         config = default_config(args.model, args.scale, seed=args.seed, epochs=args.epochs,
@@ -226,6 +228,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--feasibility-weight", type=float, default=0.0, metavar="W",
                     help="weight of the kinematic penalty on the trained mode (backward travel, "
                     "braking beyond 4.5 m/s^2; route frame; default 0, the paper's)")
+    tr.add_argument("--braking-weight", type=float, default=None, metavar="W",
+                    help="weight of the penalty's braking term alone (default: the "
+                    "--feasibility-weight)")
     tr.add_argument("--fine-tune", metavar="CHECKPOINT", help="start from the weights of "
                     "CHECKPOINT (its recipe, the learning rate where its decay left it) and "
                     "train --epochs more, e.g. with --feasibility-weight")

@@ -310,10 +310,11 @@ def gaussian_log_prob(y: torch.Tensor, mean: torch.Tensor, log_sigma: torch.Tens
 
 
 def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor) -> torch.Tensor:
-    """Per row (B,): the backward travel along x of the future ``mean`` (B, T, 2, route frame:
-    x forward, relative to the current position) in units of :data:`BACKWARD_SCALE_M`, plus
-    its braking beyond :data:`FEASIBLE_DECEL` in units of :data:`EXCESS_DECEL_SCALE`, summed
-    over the steps; the first step brakes from the speed of ``last_velocity`` (B, 2, m/s)."""
+    """Per row (B, 2): the backward travel along x of the future ``mean`` (B, T, 2, route
+    frame: x forward, relative to the current position) in units of :data:`BACKWARD_SCALE_M`,
+    and its braking beyond :data:`FEASIBLE_DECEL` in units of :data:`EXCESS_DECEL_SCALE`, each
+    summed over the steps; the first step brakes from the speed of ``last_velocity`` (B, 2,
+    m/s)."""
     steps = torch.diff(mean, dim=1, prepend=torch.zeros_like(mean[:, :1]))
     backward = F.relu(-steps[..., 0]).sum(-1) / BACKWARD_SCALE_M
     # A small epsilon keeps the speed's gradient finite for a standing vehicle.
@@ -321,7 +322,7 @@ def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor) -> torch.
     before = torch.cat([torch.sqrt((last_velocity**2).sum(-1, keepdim=True) + 1e-12),
                         speed[:, :-1]], dim=1)
     excess = F.relu((before - speed) / STEP_LENGTH - FEASIBLE_DECEL).sum(-1)
-    return backward + excess / EXCESS_DECEL_SCALE
+    return torch.stack([backward, excess / EXCESS_DECEL_SCALE], dim=-1)
 
 
 @dataclass
@@ -423,11 +424,12 @@ class LatentDecoder(nn.Module):
                        log_sigma.view(b, k, t, 2), rho.view(b, k, t))
 
     def loss(self, h_enc: torch.Tensor, future: torch.Tensor, beta: float,
-             generator: torch.Generator | None = None, feasibility_weight: float = 0.0,
+             generator: torch.Generator | None = None,
+             penalty_weights: tuple[float, float] = (0.0, 0.0),
              last_velocity: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
-        """-(log p(y|x,z) - beta KL) with z ~ q, plus ``feasibility_weight`` times the
-        :func:`kinematic_penalty` of the decoded mean (route frame; ``last_velocity``: each
-        actor's current velocity in it)."""
+        """-(log p(y|x,z) - beta KL) with z ~ q, plus the :func:`kinematic_penalty` of the
+        decoded mean weighted by ``penalty_weights`` (backward travel, braking; route frame;
+        ``last_velocity``: each actor's current velocity in it)."""
         log_p = self.prior_log_probs(h_enc)
         log_q = F.log_softmax(self.posterior(torch.cat([h_enc, self.encode_future(future)], -1)),
                               dim=-1)
@@ -441,10 +443,10 @@ class LatentDecoder(nn.Module):
         kl = (log_q.exp() * (log_q - log_p)).sum(-1)
         loss = (-log_lik + beta * kl).mean()
         stats = {"nll_q": float(-log_lik.detach().mean()), "kl": float(kl.detach().mean())}
-        if feasibility_weight > 0:
-            penalty = kinematic_penalty(mean, last_velocity).mean()
-            loss = loss + feasibility_weight * penalty
-            stats["feasibility"] = float(penalty.detach())
+        if any(w > 0 for w in penalty_weights):
+            penalty = kinematic_penalty(mean, last_velocity).mean(0)
+            loss = loss + (penalty * torch.tensor(penalty_weights, device=penalty.device)).sum()
+            stats["feasibility"] = float(penalty.detach().sum())
         return loss, stats
 
     def sample(self, h_enc: torch.Tensor, generator: torch.Generator | None = None,
@@ -511,14 +513,15 @@ class TrajectoryModel(nn.Module):
             return self.encode(batch).float()
 
     def loss(self, batch: Batch, beta: float, generator: torch.Generator | None = None,
-             feasibility_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
+             penalty_weights: tuple[float, float] = (0.0, 0.0)
+             ) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss -(E_q[log p(y|x,z)] - beta KL(q||p)), mean over the batch, plus the
-        weighted :func:`kinematic_penalty` (route frame only)."""
-        if feasibility_weight > 0 and self.config.frame != "route":
+        :func:`kinematic_penalty` weighted by ``penalty_weights`` (route frame only)."""
+        if any(w > 0 for w in penalty_weights) and self.config.frame != "route":
             raise ValueError("the kinematic penalty needs the route frame (forward = x)")
         framed, _ = self.in_frame(batch)
         return self.latent.loss(self.h_enc(framed), framed["future"], beta, generator,
-                                feasibility_weight, framed["history"][:, -1, 2:4])
+                                penalty_weights, framed["history"][:, -1, 2:4])
 
     def mixture(self, batch: Batch) -> Mixture:
         """All modes: the full 25-component predicted distribution."""

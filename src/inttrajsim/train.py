@@ -171,16 +171,15 @@ def _train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
     ``generators``: the epoch's latent noise and history perturbation."""
     noise, perturbation = generators
     model.train()
-    totals = dict.fromkeys(("loss", "nll_q", "kl", *(("feasibility",)
-                                                     if config.feasibility_weight > 0 else ())),
-                           0.0)
+    totals = dict.fromkeys(("loss", "nll_q", "kl", *(("feasibility",) if any(
+        w > 0 for w in config.penalty_weights) else ())), 0.0)
     bar = tqdm(range(steps_per_epoch), desc=f"{config.model.model} epoch {epoch + 1}/"
                f"{config.epochs}", unit="batch", disable=not progress, mininterval=1.0)
     for i in bar:
         beta = beta_at(config, epoch * steps_per_epoch + i, steps_per_epoch)
         batch = gather(tensors, order[i * config.batch_size:(i + 1) * config.batch_size], dev)
         batch = perturb(batch, config.perturb_share, perturbation, config.creep_min_speed)
-        loss, stats = model.loss(batch, beta, noise, config.feasibility_weight)
+        loss, stats = model.loss(batch, beta, noise, config.penalty_weights)
         if not torch.isfinite(loss):
             raise RuntimeError(f"non-finite training loss at epoch {epoch + 1}, batch {i}: "
                                f"lower the learning rate or the gradient clip")
