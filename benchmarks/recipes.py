@@ -86,11 +86,17 @@ VARIANTS.update({f"earlier recovery, forced stops dropped{suffix}": (
 for _rules in (("no_reverse",), ("decel_limit",), ("decel_limit", "no_reverse")):
     VARIANTS[f"inttrajsim recovery, forced stops dropped + 0.5 s plans + {' + '.join(_rules)}"] = (
         "inttrajsim", "results/paper/checkpoints_stops_dropped/inttrajsim/best.pt", _rules, 5)
-#: Both forced-stops-dropped checkpoints fine-tuned 2 epochs with the kinematic penalty
-#: (train --fine-tune ... --feasibility-weight 1: no backward travel, braking within 4.5 m/s^2).
+#: The forced-stops-dropped checkpoints fine-tuned 2 more epochs (train --fine-tune ...
+#: --epochs 2): with the kinematic penalty (--feasibility-weight 1: backward travel and braking
+#: beyond 4.5 m/s^2; both models), its backward term alone (--braking-weight 0), and without
+#: it (--feasibility-weight 0: the control for the two extra epochs).
 for _model in ("inttrajsim", "earlier"):
     VARIANTS[f"{_model} recovery, forced stops dropped, kinematic penalty + 0.5 s plans"] = (
         _model, f"results/paper/checkpoints_feasible/{_model}/best.pt", (), 5)
+for _name, _folder in (("backward penalty", "backward_penalty"),
+                       ("2 more epochs", "finetuned")):
+    VARIANTS[f"inttrajsim recovery, forced stops dropped, {_name} + 0.5 s plans"] = (
+        "inttrajsim", f"results/paper/checkpoints_{_folder}/inttrajsim/best.pt", (), 5)
 #: The same recipe with the creep perturbation down to 1 mm/s (--creep-min-speed 0.001),
 #: stopped after 4 of 8 epochs for the session's time: an ablation trained shorter.
 _CREEP = "inttrajsim recovery, forced stops dropped, creep from 1 mm/s (4 epochs) + 0.5 s plans"
