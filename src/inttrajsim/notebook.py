@@ -58,7 +58,14 @@ SWEEPS: dict[str, dict[str, dict]] = {
                               # the named rule no_reverse on top (a rule, reported beside the
                               # model without it; validation seed: reversing 9.9 -> 0.0 %)
                               "inttrajsim-stops-dropped-plans-no-reverse=inttrajsim:results/"
-                              "paper/checkpoints_stops_dropped/inttrajsim/best.pt@5+no_reverse"],
+                              "paper/checkpoints_stops_dropped/inttrajsim/best.pt@5+no_reverse",
+                              # both fine-tuned 2 epochs with the backward term of the kinematic
+                              # penalty (train --fine-tune --feasibility-weight 1
+                              # --braking-weight 0; chosen on the validation seed 7)
+                              "inttrajsim-backward-penalty-plans=inttrajsim:results/paper/"
+                              "checkpoints_backward_penalty/inttrajsim/best.pt@5",
+                              "earlier-backward-penalty-plans=earlier:results/paper/"
+                              "checkpoints_backward_penalty/earlier/best.pt@5"],
                   "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
     },
     "ci": {
