@@ -39,7 +39,10 @@ SWEEPS: dict[str, dict[str, dict]] = {
                                 "inttrajsim-recovery=inttrajsim:results/paper/"
                                 "checkpoints_recovery/inttrajsim/best.pt",
                                 "earlier-recovery=earlier:results/paper/checkpoints_recovery/"
-                                "earlier/best.pt"],
+                                "earlier/best.pt",
+                                # the best recipe of the realism work, driving 0.5 s plans
+                                "inttrajsim-backward-penalty-plans=inttrajsim:results/paper/"
+                                "checkpoints_backward_penalty/inttrajsim/best.pt@5"],
                     "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
                     "seeds": [42, 43, 44, 45, 46]},
         # The recovery checkpoints driving 0.5 s plans (@5: docs/DESIGN.md section 7; N
