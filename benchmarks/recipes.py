@@ -93,10 +93,11 @@ for _rules in (("no_reverse",), ("decel_limit",), ("decel_limit", "no_reverse"))
 for _model in ("inttrajsim", "earlier"):
     VARIANTS[f"{_model} recovery, forced stops dropped, kinematic penalty + 0.5 s plans"] = (
         _model, f"results/paper/checkpoints_feasible/{_model}/best.pt", (), 5)
-for _name, _folder in (("backward penalty", "backward_penalty"),
-                       ("2 more epochs", "finetuned")):
-    VARIANTS[f"inttrajsim recovery, forced stops dropped, {_name} + 0.5 s plans"] = (
-        "inttrajsim", f"results/paper/checkpoints_{_folder}/inttrajsim/best.pt", (), 5)
+for _model, _name, _folder in (("inttrajsim", "backward penalty", "backward_penalty"),
+                               ("earlier", "backward penalty", "backward_penalty"),
+                               ("inttrajsim", "2 more epochs", "finetuned")):
+    VARIANTS[f"{_model} recovery, forced stops dropped, {_name} + 0.5 s plans"] = (
+        _model, f"results/paper/checkpoints_{_folder}/{_model}/best.pt", (), 5)
 #: The same recipe with the creep perturbation down to 1 mm/s (--creep-min-speed 0.001),
 #: stopped after 4 of 8 epochs for the session's time: an ablation trained shorter.
 _CREEP = "inttrajsim recovery, forced stops dropped, creep from 1 mm/s (4 epochs) + 0.5 s plans"
