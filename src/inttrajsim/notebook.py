@@ -19,9 +19,10 @@ NOTEBOOKS = ("01_data", "02_train", "03_closed_loop", "04_paper", "05_sweep", "0
 MODELS = LEARNED_DRIVERS
 DRIVERS = tuple(ALL_DRIVERS)
 #: The sweeps of notebooks 05_sweep (``paper``: Tables I-III over seeds; ``plans``, where a
-#: scale has it: the recovery recipe driving plans) and 06_what_if
-#: (``what_if``: the plans), per scale: `inttrajsim sweep` driver specs (checkpoints relative
-#: to the repository), plans and seeds. Both sweep into results/SCALE/sweep and share its
+#: scale has it: the recipes driving plans) and 06_what_if (``what_if`` and, where a scale has
+#: it, ``what_if_recipe``: the signal plans; one run of the notebook each), per scale:
+#: `inttrajsim sweep` driver specs (checkpoints relative to the repository), plans and seeds.
+#: All sweep into results/SCALE/sweep and share its
 #: finished rollouts. The evaluation seeds are not the validation seed (7) that chose the
 #: recipe. "recovery": the recipe of issue 11 (route frame, history perturbation, stop-and-go
 #: data; README "Realism").
@@ -39,12 +40,16 @@ SWEEPS: dict[str, dict[str, dict]] = {
                                 "inttrajsim-recovery=inttrajsim:results/paper/"
                                 "checkpoints_recovery/inttrajsim/best.pt",
                                 "earlier-recovery=earlier:results/paper/checkpoints_recovery/"
-                                "earlier/best.pt",
-                                # the best recipe of the realism work, driving 0.5 s plans
-                                "inttrajsim-backward-penalty-plans=inttrajsim:results/paper/"
-                                "checkpoints_backward_penalty/inttrajsim/best.pt@5"],
+                                "earlier/best.pt"],
                     "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
                     "seeds": [42, 43, 44, 45, 46]},
+        # The same plans with the best recipe of the realism work (backward penalty, 0.5 s
+        # plans), notebook 06 run with sweep="what_if_recipe".
+        "what_if_recipe": {"drivers": ["sumo",
+                                       "inttrajsim-backward-penalty-plans=inttrajsim:results/"
+                                       "paper/checkpoints_backward_penalty/inttrajsim/best.pt@5"],
+                           "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
+                           "seeds": [42, 43, 44, 45, 46]},
         # The recovery checkpoints driving 0.5 s plans (@5: docs/DESIGN.md section 7; N
         # chosen on the validation seed 7, benchmarks/recipes.py), and both models trained
         # without the forced-stop exemplars (train --drop-forced-stops; the recipe chosen there
@@ -212,5 +217,7 @@ def reproduce(scale: str = "paper", seed: int = 42, from_scratch: bool = False,
                      root, scale, label=f"03_closed_loop_{driver}")
     shown = {k: common[k] for k in ("scale", "results_dir", "figures_dir")}
     run_notebook("04_paper", shown, root, scale)
-    for name in ("05_sweep", "06_what_if"):
-        run_notebook(name, {**shown, "run_sweep": sweep or scratch}, root, scale)
+    run_notebook("05_sweep", {**shown, "run_sweep": sweep or scratch}, root, scale)
+    for name in (n for n in SWEEPS[scale] if n.startswith("what_if")):
+        run_notebook("06_what_if", {**shown, "run_sweep": sweep or scratch, "sweep": name}, root,
+                     scale, label="06_what_if" if name == "what_if" else f"06_{name}")
