@@ -130,10 +130,10 @@ def _checked_init(config: TrainConfig, init: str | Path | None) -> dict | None:
                          "configuration made from it: use `inttrajsim train --fine-tune`")
     if init is None:
         return None
+    ckpt = read_checkpoint(init, config.model.model)
     if hashlib.sha256(Path(init).read_bytes()).hexdigest() != config.init_sha256:
         raise InputError(f"{init} is not the checkpoint this fine-tuning configuration was "
                          f"made from: pass that one")
-    ckpt = read_checkpoint(init, config.model.model)
     if TrainConfig.from_dict(ckpt["config"]).model != config.model:
         raise InputError(f"{init} is of another architecture than the configuration")
     return ckpt
