@@ -95,7 +95,11 @@ for _model in ("inttrajsim", "earlier"):
         _model, f"results/paper/checkpoints_feasible/{_model}/best.pt", (), 5)
 for _model, _name, _folder in (("inttrajsim", "backward penalty", "backward_penalty"),
                                ("earlier", "backward penalty", "backward_penalty"),
-                               ("inttrajsim", "2 more epochs", "finetuned")):
+                               ("inttrajsim", "2 more epochs", "finetuned"),
+                               # the backward term and a braking term 10 times heavier
+                               # (--feasibility-weight 1 --braking-weight 10)
+                               ("inttrajsim", "backward + 10x braking penalty",
+                                "braking_penalty")):
     VARIANTS[f"{_model} recovery, forced stops dropped, {_name} + 0.5 s plans"] = (
         _model, f"results/paper/checkpoints_{_folder}/{_model}/best.pt", (), 5)
 #: The same recipe with the creep perturbation down to 1 mm/s (--creep-min-speed 0.001),
