@@ -99,6 +99,8 @@ for _model, _name, _folder in (("inttrajsim", "backward penalty", "backward_pena
                                # the backward term and a braking term 10 times heavier
                                # (--feasibility-weight 1 --braking-weight 10)
                                ("inttrajsim", "backward + 10x braking penalty",
+                                "braking_penalty"),
+                               ("earlier", "backward + 10x braking penalty",
                                 "braking_penalty")):
     VARIANTS[f"{_model} recovery, forced stops dropped, {_name} + 0.5 s plans"] = (
         _model, f"results/paper/checkpoints_{_folder}/{_model}/best.pt", (), 5)

@@ -73,7 +73,14 @@ SWEEPS: dict[str, dict[str, dict]] = {
                               "inttrajsim-backward-penalty-plans=inttrajsim:results/paper/"
                               "checkpoints_backward_penalty/inttrajsim/best.pt@5",
                               "earlier-backward-penalty-plans=earlier:results/paper/"
-                              "checkpoints_backward_penalty/earlier/best.pt@5"],
+                              "checkpoints_backward_penalty/earlier/best.pt@5",
+                              # the backward term and a braking term 10 times heavier
+                              # (--feasibility-weight 1 --braking-weight 10; validation seed:
+                              # unsafe deceleration 17.9 -> 3.1 %)
+                              "inttrajsim-braking-penalty-plans=inttrajsim:results/paper/"
+                              "checkpoints_braking_penalty/inttrajsim/best.pt@5",
+                              "earlier-braking-penalty-plans=earlier:results/paper/"
+                              "checkpoints_braking_penalty/earlier/best.pt@5"],
                   "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
     },
     "ci": {
