@@ -43,11 +43,11 @@ SWEEPS: dict[str, dict[str, dict]] = {
                                 "earlier/best.pt"],
                     "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
                     "seeds": [42, 43, 44, 45, 46]},
-        # The same plans with the best recipe of the realism work (backward penalty, 0.5 s
+        # The same plans with the best recipe of the realism work (braking penalty, 0.5 s
         # plans), notebook 06 run with sweep="what_if_recipe".
         "what_if_recipe": {"drivers": ["sumo",
-                                       "inttrajsim-backward-penalty-plans=inttrajsim:results/"
-                                       "paper/checkpoints_backward_penalty/inttrajsim/best.pt@5"],
+                                       "inttrajsim-braking-penalty-plans=inttrajsim:results/"
+                                       "paper/checkpoints_braking_penalty/inttrajsim/best.pt@5"],
                            "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
                            "seeds": [42, 43, 44, 45, 46]},
         # The recovery checkpoints driving 0.5 s plans (@5: docs/DESIGN.md section 7; N
