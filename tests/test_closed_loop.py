@@ -206,7 +206,7 @@ def test_the_decel_limit_rule_brakes_at_most_as_hard_as_sumo_cars(imap, paper_pl
     """Known answer: at 10 m/s a planned 0.5 m step (braking at 50 m/s^2) becomes the step of
     braking at 4.5 m/s^2 in the same direction; a step from rest and a gentle one are kept. In
     the loop no driven step is slower than the one before by more than the limit."""
-    from inttrajsim.model_driver import DECEL_LIMIT
+    from inttrajsim.constants import SUMO_DECEL as DECEL_LIMIT
 
     driver = make_driver("inttrajsim", tiny_checkpoint, imap=imap, rules=("decel_limit",))
     current = np.array([[0.0, 0.0], [5.0, 5.0], [9.0, 9.0]])

@@ -513,7 +513,8 @@ def test_the_kinematic_penalty_counts_backward_millimetres_and_braking_beyond_su
     """Known answers: 1 mm back a step for 2 s costs 20; stopping from 10 m/s within one
     step brakes at 100 m/s^2, 95.5 beyond the limit; steady driving costs nothing. The loss
     takes it only in the route frame, and SUMO's own futures cost almost nothing."""
-    from inttrajsim.models import FEASIBLE_DECEL, kinematic_penalty
+    from inttrajsim.constants import SUMO_DECEL as FEASIBLE_DECEL
+    from inttrajsim.models import kinematic_penalty
 
     creep = -torch.arange(1, 21.0).view(1, 20, 1) * 1e-3 * torch.tensor([1.0, 0.0])
     assert kinematic_penalty(creep, torch.zeros(1, 2)).tolist() == [[pytest.approx(20.0), 0]]

@@ -43,7 +43,7 @@ from .errors import InputError
 from .features import WINDOW, FeatureMap, Features, Scene, build_features, feature_shapes
 from .intersection_map import IntersectionMap
 from .links import LinkRule, carry_links, observed_links
-from .constants import STEP_LENGTH
+from .constants import STEP_LENGTH, SUMO_DECEL
 from .models import TrajectoryModel
 from .checkpoint import load_checkpoint
 
@@ -111,16 +111,12 @@ class OnnxPlan:
 #: repository): at a red or yellow link, a predicted speed below :data:`HOLD_SPEED` holds the
 #: car still. ``no_reverse``: the backward component of a step, along the route's direction
 #: at the vehicle, is dropped (the vehicle stands instead of reversing). ``decel_limit``: a
-#: step may not be slower than the vehicle's last one by more than :data:`DECEL_LIMIT` per
-#: second (a shorter step is lengthened to that speed along its own direction, along the route
+#: step may not be slower than the vehicle's last one by more than
+#: :data:`.constants.SUMO_DECEL` per second (a shorter step is lengthened to that speed along its own direction, along the route
 #: where it has none): the braking capability SUMO gives the same cars.
 RULES = ("decel_limit", "hold_at_red", "no_reverse")
 #: Speed (m/s) below which ``hold_at_red`` holds a car still.
 HOLD_SPEED = 1.0
-#: Hardest braking (m/s^2) ``decel_limit`` allows: ``decel`` of SUMO's default passenger car,
-#: the vehicle type of every trip of the scenario (randomTrips.py sets none), the most its
-#: Krauss drivers brake in the ground truth.
-DECEL_LIMIT = 4.5
 #: Most steps of a plan a learned driver may drive before it plans again: the horizon.
 MAX_REPLAN_STEPS = 20
 
@@ -249,7 +245,7 @@ class ModelDriver:
             along = np.einsum("ij,ij->i", step, forward)
             step -= np.minimum(along, 0.0)[:, None] * forward
         if "decel_limit" in self.rules:
-            shortest = np.hypot(*(current - previous).T) - DECEL_LIMIT * STEP_LENGTH**2
+            shortest = np.hypot(*(current - previous).T) - SUMO_DECEL * STEP_LENGTH**2
             length = np.hypot(step[:, 0], step[:, 1])
             short = np.flatnonzero(np.nan_to_num(shortest) > length)
             direction = np.where((length[short] > 1e-9)[:, None],

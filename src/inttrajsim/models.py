@@ -59,7 +59,7 @@ from torch import nn
 from .features import (FUTURE_STEPS, HISTORY_STEPS, N_NEIGHBOURS, N_POLYLINES,
                        POSITION_FEATURES, SIGNAL_CLASSES, STEP_FEATURES, VECTOR_FEATURES,
                        VECTOR_LENGTH, VECTORS_PER_POLYLINE, Features)
-from .constants import STEP_LENGTH
+from .constants import STEP_LENGTH, SUMO_DECEL
 from .intersection_map import STUDY_HALF_WIDTH
 
 #: Input scales: metres, m/s and m/s^2 divided by these are of order one for urban traffic.
@@ -82,10 +82,9 @@ ENCODER_PRECISIONS = ("bfloat16", "float32")
 #: Frames a model may work in (:attr:`ModelConfig.frame`, module docstring).
 FRAMES = ("world", "route")
 
-#: The kinematic penalty (:func:`kinematic_penalty`): braking beyond ``decel`` of SUMO's
-#: default passenger car (m/s^2), the vehicle type of every trip, is penalised; 1 mm of
-#: backward travel in a step and 1 m/s^2 of braking beyond the limit in a step cost 1 each.
-FEASIBLE_DECEL = 4.5
+#: The kinematic penalty (:func:`kinematic_penalty`): braking beyond
+#: :data:`.constants.SUMO_DECEL` is penalised; 1 mm of backward travel in a step and 1 m/s^2 of
+#: braking beyond the limit in a step cost 1 each.
 BACKWARD_SCALE_M = 1e-3
 EXCESS_DECEL_SCALE = 1.0
 
@@ -312,7 +311,7 @@ def gaussian_log_prob(y: torch.Tensor, mean: torch.Tensor, log_sigma: torch.Tens
 def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor) -> torch.Tensor:
     """Per row (B, 2): the backward travel along x of the future ``mean`` (B, T, 2, route
     frame: x forward, relative to the current position) in units of :data:`BACKWARD_SCALE_M`,
-    and its braking beyond :data:`FEASIBLE_DECEL` in units of :data:`EXCESS_DECEL_SCALE`, each
+    and its braking beyond :data:`.constants.SUMO_DECEL` in units of :data:`EXCESS_DECEL_SCALE`, each
     summed over the steps; the first step brakes from the speed of ``last_velocity`` (B, 2,
     m/s)."""
     steps = torch.diff(mean, dim=1, prepend=torch.zeros_like(mean[:, :1]))
@@ -321,7 +320,7 @@ def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor) -> torch.
     speed = torch.sqrt((steps**2).sum(-1) + 1e-12) / STEP_LENGTH
     before = torch.cat([torch.sqrt((last_velocity**2).sum(-1, keepdim=True) + 1e-12),
                         speed[:, :-1]], dim=1)
-    excess = F.relu((before - speed) / STEP_LENGTH - FEASIBLE_DECEL).sum(-1)
+    excess = F.relu((before - speed) / STEP_LENGTH - SUMO_DECEL).sum(-1)
     return torch.stack([backward, excess / EXCESS_DECEL_SCALE], dim=-1)
 
 
