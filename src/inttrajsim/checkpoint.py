@@ -19,6 +19,7 @@ from pathlib import Path
 
 import torch
 
+from .constants import SUMO_DECEL
 from .errors import InputError
 from .features import FEATURE_VERSION
 from .fileio import atomic_write
@@ -64,6 +65,9 @@ class TrainConfig:
     feasibility_weight: float = 0.0
     # Weight of its braking term alone; None: ``feasibility_weight`` (runs before the option).
     braking_weight: float | None = None
+    # Deceleration (m/s^2) beyond which the braking term counts; below SUMO's own limit it leaves
+    # a margin under the unsafe-deceleration threshold for the model's imitation error.
+    braking_limit: float = SUMO_DECEL
     # sha256 of the checkpoint whose weights a fine-tuning run started from (:func:`
     # fine_tune_config`); None for a run from freshly initialised weights.
     init_sha256: str | None = None
@@ -102,14 +106,14 @@ def resume_config(checkpoint: str | Path, model: str, epochs: int | None = None
 
 
 def fine_tune_config(checkpoint: str | Path, model: str, epochs: int, seed: int,
-                     feasibility_weight: float, braking_weight: float | None = None
-                     ) -> TrainConfig:
+                     feasibility_weight: float, braking_weight: float | None = None,
+                     braking_limit: float = SUMO_DECEL) -> TrainConfig:
     """A run that goes on from the weights of ``checkpoint`` (not its optimizer) for ``epochs``
     more with its recipe and ``feasibility_weight``: the learning rate goes on from where its
     decay left it and beta stays at its maximum (the annealing is over)."""
     trained = TrainConfig.from_dict(read_checkpoint(checkpoint, model)["config"])
     return replace(trained, epochs=epochs, seed=seed, feasibility_weight=feasibility_weight,
-                   braking_weight=braking_weight,
+                   braking_weight=braking_weight, braking_limit=braking_limit,
                    anneal_epochs=0.0,
                    learning_rate=trained.learning_rate * trained.lr_decay**trained.epochs,
                    init_sha256=hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest())

@@ -10,6 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from .constants import SUMO_DECEL
 from .errors import InputError, SimulationCrashed
 from .scales import DEFAULT_SEED, SCALES, get_scale
 
@@ -83,6 +84,9 @@ def _train(args: argparse.Namespace) -> int:
                          ("--braking-weight", args.braking_weight)):
         if weight is not None and not 0.0 <= weight <= 100.0:
             raise InputError(f"{flag} {weight}: pass a weight from 0 (none, the paper's) to 100")
+    if not 0.0 < args.braking_limit <= SUMO_DECEL:
+        raise InputError(f"--braking-limit {args.braking_limit} m/s^2: pass a deceleration above "
+                         f"0 and at most SUMO's {SUMO_DECEL}")
     if args.feasibility_weight > 0 and not args.resume and not args.fine_tune and (
             args.frame != "route"):
         raise InputError("--feasibility-weight needs the route frame: pass --frame route")
@@ -94,7 +98,8 @@ def _train(args: argparse.Namespace) -> int:
         if args.epochs is None:
             raise InputError("--fine-tune needs --epochs: how many epochs to go on for")
         config = fine_tune_config(args.fine_tune, args.model, args.epochs, args.seed,
-                                  args.feasibility_weight, args.braking_weight)
+                                  args.feasibility_weight, args.braking_weight,
+                                  args.braking_limit)
         if config.feasibility_weight > 0 and config.model.frame != "route":
             raise InputError(f"--feasibility-weight needs the route frame, and "
                              f"{args.fine_tune} works in world axes")
@@ -125,6 +130,7 @@ def _train(args: argparse.Namespace) -> int:
         overrides["creep_min_speed"] = args.creep_min_speed
         overrides["feasibility_weight"] = args.feasibility_weight
         overrides["braking_weight"] = args.braking_weight
+        overrides["braking_limit"] = args.braking_limit
         overrides["model_config"] = ModelConfig(model=args.model, frame=args.frame,
                                                 sigma_floor_m=args.sigma_floor)
         config = default_config(args.model, args.scale, seed=args.seed, epochs=args.epochs,
@@ -231,6 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--braking-weight", type=float, default=None, metavar="W",
                     help="weight of the penalty's braking term alone (default: the "
                     "--feasibility-weight)")
+    tr.add_argument("--braking-limit", type=float, default=SUMO_DECEL, metavar="M/S2",
+                    help="deceleration beyond which the braking term counts (default SUMO's "
+                    f"{SUMO_DECEL})")
     tr.add_argument("--fine-tune", metavar="CHECKPOINT", help="start from the weights of "
                     "CHECKPOINT (its recipe, the learning rate where its decay left it) and "
                     "train --epochs more, e.g. with --feasibility-weight")

@@ -308,11 +308,12 @@ def gaussian_log_prob(y: torch.Tensor, mean: torch.Tensor, log_sigma: torch.Tens
     return -math.log(2 * math.pi) - log_sigma.sum(-1) - 0.5 * torch.log(one_minus) - 0.5 * quad
 
 
-def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor) -> torch.Tensor:
+def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor,
+                      braking_limit: float = SUMO_DECEL) -> torch.Tensor:
     """Per row (B, 2): the backward travel along x of the future ``mean`` (B, T, 2, route
     frame: x forward, relative to the current position) in units of :data:`BACKWARD_SCALE_M`,
-    and its braking beyond :data:`.constants.SUMO_DECEL` in units of :data:`EXCESS_DECEL_SCALE`, each
-    summed over the steps; the first step brakes from the speed of ``last_velocity`` (B, 2,
+    and its braking beyond ``braking_limit`` (m/s^2) in units of :data:`EXCESS_DECEL_SCALE`,
+    each summed over the steps; the first step brakes from the speed of ``last_velocity`` (B, 2,
     m/s)."""
     steps = torch.diff(mean, dim=1, prepend=torch.zeros_like(mean[:, :1]))
     backward = F.relu(-steps[..., 0]).sum(-1) / BACKWARD_SCALE_M
@@ -320,7 +321,7 @@ def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor) -> torch.
     speed = torch.sqrt((steps**2).sum(-1) + 1e-12) / STEP_LENGTH
     before = torch.cat([torch.sqrt((last_velocity**2).sum(-1, keepdim=True) + 1e-12),
                         speed[:, :-1]], dim=1)
-    excess = F.relu((before - speed) / STEP_LENGTH - SUMO_DECEL).sum(-1)
+    excess = F.relu((before - speed) / STEP_LENGTH - braking_limit).sum(-1)
     return torch.stack([backward, excess / EXCESS_DECEL_SCALE], dim=-1)
 
 
@@ -425,10 +426,11 @@ class LatentDecoder(nn.Module):
     def loss(self, h_enc: torch.Tensor, future: torch.Tensor, beta: float,
              generator: torch.Generator | None = None,
              penalty_weights: tuple[float, float] = (0.0, 0.0),
-             last_velocity: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+             last_velocity: torch.Tensor | None = None, braking_limit: float = SUMO_DECEL
+             ) -> tuple[torch.Tensor, dict[str, float]]:
         """-(log p(y|x,z) - beta KL) with z ~ q, plus the :func:`kinematic_penalty` of the
-        decoded mean weighted by ``penalty_weights`` (backward travel, braking; route frame;
-        ``last_velocity``: each actor's current velocity in it)."""
+        decoded mean weighted by ``penalty_weights`` (backward travel, braking beyond
+        ``braking_limit``; route frame; ``last_velocity``: each actor's current velocity in it)."""
         log_p = self.prior_log_probs(h_enc)
         log_q = F.log_softmax(self.posterior(torch.cat([h_enc, self.encode_future(future)], -1)),
                               dim=-1)
@@ -443,7 +445,7 @@ class LatentDecoder(nn.Module):
         loss = (-log_lik + beta * kl).mean()
         stats = {"nll_q": float(-log_lik.detach().mean()), "kl": float(kl.detach().mean())}
         if any(w > 0 for w in penalty_weights):
-            penalty = kinematic_penalty(mean, last_velocity).mean(0)
+            penalty = kinematic_penalty(mean, last_velocity, braking_limit).mean(0)
             loss = loss + (penalty * torch.tensor(penalty_weights, device=penalty.device)).sum()
             stats["feasibility"] = float(penalty.detach().sum())
         return loss, stats
@@ -512,15 +514,16 @@ class TrajectoryModel(nn.Module):
             return self.encode(batch).float()
 
     def loss(self, batch: Batch, beta: float, generator: torch.Generator | None = None,
-             penalty_weights: tuple[float, float] = (0.0, 0.0)
-             ) -> tuple[torch.Tensor, dict[str, float]]:
+             penalty_weights: tuple[float, float] = (0.0, 0.0),
+             braking_limit: float = SUMO_DECEL) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss -(E_q[log p(y|x,z)] - beta KL(q||p)), mean over the batch, plus the
-        :func:`kinematic_penalty` weighted by ``penalty_weights`` (route frame only)."""
+        :func:`kinematic_penalty` weighted by ``penalty_weights`` (braking beyond
+        ``braking_limit``; route frame only)."""
         if any(w > 0 for w in penalty_weights) and self.config.frame != "route":
             raise ValueError("the kinematic penalty needs the route frame (forward = x)")
         framed, _ = self.in_frame(batch)
         return self.latent.loss(self.h_enc(framed), framed["future"], beta, generator,
-                                penalty_weights, framed["history"][:, -1, 2:4])
+                                penalty_weights, framed["history"][:, -1, 2:4], braking_limit)
 
     def mixture(self, batch: Batch) -> Mixture:
         """All modes: the full 25-component predicted distribution."""
