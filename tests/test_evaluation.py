@@ -34,6 +34,15 @@ def test_divergences_on_known_distributions():
     assert js_divergence(base, np.roll(base, 2)) > js_divergence(base, base + [0, 1, 0, 0, 0])
 
 
+def test_standing_still_and_sub_millimetre_noise_share_the_acceleration_bin():
+    from inttrajsim.macro import ACCEL_BINS, _histogram
+
+    still = _histogram(np.zeros(100), ACCEL_BINS)
+    noise = _histogram(np.random.default_rng(0).normal(0.0, 1e-3, 100), ACCEL_BINS)
+    assert js_divergence(still, noise) == pytest.approx(0.0, abs=1e-9)
+    assert still.argmax() == len(ACCEL_BINS) // 2 - 1 and still.max() == 100
+
+
 def test_distributions_compare_to_themselves_as_zero(evaluated):
     d = evaluated.distributions
     assert set(d["quantity"]) == {"speed_mps", "accel_mps2", "travel_time_s"}

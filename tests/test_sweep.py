@@ -12,7 +12,9 @@ from inttrajsim.cli import main
 from inttrajsim.intervals import (goal_table, paired_difference, seed_intervals, t_interval,
                                   verdict)
 from inttrajsim.scenario import plans_dir
-from inttrajsim.sweep import ROLLOUTS_DIR, ROWS_NAME, plan_sweep, run_sweep
+from inttrajsim.errors import InputError
+from inttrajsim.sweep import (DISTRIBUTIONS_PATH, ROLLOUTS_DIR, ROWS_NAME, divergence_table,
+                              plan_sweep, run_sweep)
 
 DURATION = 30.0
 
@@ -124,6 +126,14 @@ def test_goal_table_known_answers():
     assert goals.loc["Mid-Intersection Stoppage (%)", "met"] == "no"  # 3 % > 2 x 1 %
     travel = goals.loc["mean travel time of every movement vs sumo (the worst one, %)"]
     assert travel["measured"].startswith("EB T: 15.0") and travel["met"] == "no"  # +10, +20 %
+    assert not goals.index.str.startswith("JS").any()  # no divergence table given
+    divergence = pd.DataFrame({"label": "m", "plan": "paper", "seed": [0, 1], "repetition": 0,
+                               "speed_mps": [0.01, 0.03], "accel_mps2": [0.05, 0.07]})
+    goals = goal_table(pd.DataFrame(rows), "m", divergence=divergence, divergence_bounds={
+        "speed_mps": 0.025, "accel_mps2": 0.05}).set_index("goal")
+    speed = goals.loc["JS divergence of speed_mps to sumo (bits)"]
+    assert speed["measured"].startswith("0.020") and speed["met"] == "yes"
+    assert goals.loc["JS divergence of accel_mps2 to sumo (bits)", "met"] == "no"  # 0.06
 
 
 def test_t_interval_known_answer():
@@ -160,6 +170,23 @@ def test_every_sweep_with_sumo_scores_realism(one_by_one):
     realism = pd.read_csv(out / "sweep_realism.csv")
     assert list(realism["label"]) == ["constant-velocity", "constant-velocity"]
     assert ((realism["score"] > 0) & (realism["score"] <= realism["ceiling"])).all()
+
+
+def test_every_sweep_with_sumo_measures_divergences_and_refuses_stale_bins(one_by_one,
+                                                                           tmp_path):
+    specs, out, _, _ = one_by_one
+    divergence = pd.read_csv(out / "sweep_divergence.csv")
+    assert list(divergence["label"]) == ["constant-velocity", "constant-velocity"]
+    assert ((divergence[["speed_mps", "accel_mps2"]] > 0)
+            & (divergence[["speed_mps", "accel_mps2"]] <= 1)).all().all()
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    stale = copy / ROLLOUTS_DIR / specs[0].name / DISTRIBUTIONS_PATH
+    d = pd.read_csv(stale)
+    d.loc[d["quantity"] == "accel_mps2", "bin_lo"] += 0.125  # the bins of an older version
+    d.to_csv(stale, index=False)
+    with pytest.raises(InputError, match="bins are not this code's; evaluate it again"):
+        divergence_table(copy, specs)
 
 
 def _quantities(speeds, events):

@@ -165,14 +165,17 @@ MIN_EXIT_LANE_PCT = 97.0
 MAX_TRAVEL_TIME_OFF = 0.10
 
 
-def goal_table(table: pd.DataFrame, label: str, reference: str = "sumo", plan: str = "paper"
-               ) -> pd.DataFrame:
+def goal_table(table: pd.DataFrame, label: str, reference: str = "sumo", plan: str = "paper",
+               divergence: pd.DataFrame | None = None,
+               divergence_bounds: dict[str, float] | None = None) -> pd.DataFrame:
     """``label``'s goals on ``plan``, each as mean [t interval] over seeds against its target
     and met or not (by the mean; "no backward exit" in every seed): no vehicle back across its
     entry, exit-lane share, the :data:`SHARE_BOUNDS` and :data:`SHARE_MULTIPLES` of the Total
-    row's shares, and the mean travel time of every movement within
+    row's shares, the mean travel time of every movement within
     :data:`MAX_TRAVEL_TIME_OFF` of the reference's on the same demands (the worst movement's
-    mean relative difference over seeds)."""
+    mean relative difference over seeds) and, given the ``divergence`` table of the sweep
+    (:func:`.sweep.divergence_table`, first repetitions), its divergence of each quantity of
+    ``divergence_bounds`` (bits) to the reference's distribution at most that bound."""
     def values(who: str, source: str, cluster: str, metric: str) -> pd.Series:
         return _seed_values(table, who, plan, source, cluster, metric)
 
@@ -208,4 +211,24 @@ def goal_table(table: pd.DataFrame, label: str, reference: str = "sumo", plan: s
     add(f"mean travel time of every movement vs {reference} (the worst one, %)",
         f"within +-{100 * MAX_TRAVEL_TIME_OFF:g}", 100 * off[worst],
         all(abs(s.mean()) <= MAX_TRAVEL_TIME_OFF for s in off.values()), where=f"{worst[9:]}: ")
+    if divergence is not None:
+        mine = divergence[(divergence["label"] == label) & (divergence["plan"] == plan)
+                          & (divergence["repetition"] == 0)]
+        for quantity, bound in (divergence_bounds or {}).items():
+            if len(mine):
+                js = mine[quantity]
+                add(f"JS divergence of {quantity} to {reference} (bits)", f"<= {bound:.3f}", js,
+                    js.mean() <= bound, 3)
     return pd.DataFrame.from_records(rows)
+
+
+def halved_divergences(divergence_to_truth: pd.DataFrame, driver: str = "inttrajsim",
+                       quantities: tuple[str, ...] = ("speed_mps", "accel_mps2")
+                       ) -> dict[str, float]:
+    """The realism work's divergence goals: half of ``driver``'s Jensen-Shannon divergence (all
+    vehicles) of each of ``quantities`` in the paper tables' divergence to the ground truth
+    (notebook 04, ``tables/divergence_to_ground_truth.csv``)."""
+    mine = divergence_to_truth[(divergence_to_truth["driver"] == driver)
+                               & (divergence_to_truth["group"] == "all")]
+    js = mine.set_index("quantity")["js_bits"]
+    return {q: float(js[q]) / 2 for q in quantities if q in js.index}

@@ -18,8 +18,13 @@ from .constants import STEP_LENGTH
 #: Fixed histogram bins (edges). Values outside are counted in the first or last bin, so every
 #: row or vehicle is in some bin and histograms of different recordings are comparable.
 SPEED_BINS = np.arange(0.0, 20.0 + 1e-9, 0.5)  # m/s, longitudinal
-ACCEL_BINS = np.arange(-10.0, 10.0 + 1e-9, 0.25)  # m/s^2, smoothed longitudinal
+#: Acceleration bins are centred on 0 (m/s^2, smoothed longitudinal): SUMO's standing and
+#: cruising vehicles have exactly 0 there, and an edge at 0 would split a model's sub-mm/s^2
+#: noise by its sign into two bins, which the divergence would count as a difference of shape.
+ACCEL_BINS = np.arange(-10.125, 10.125 + 1e-9, 0.25)
 TRAVEL_TIME_BINS = np.arange(0.0, 300.0 + 1e-9, 5.0)  # s through the study area
+#: Each histogram's quantity (the distributions' ``quantity``) and its bin edges.
+BINS = {"speed_mps": SPEED_BINS, "accel_mps2": ACCEL_BINS, "travel_time_s": TRAVEL_TIME_BINS}
 #: Smoothing mass added to every bin before a divergence, so empty bins stay finite.
 DIVERGENCE_EPS = 1e-6
 
@@ -94,11 +99,12 @@ def distributions(vehicles: pd.DataFrame, rows: Rows) -> pd.DataFrame:
 
     for group in ["all", *sorted(c for c in set(vehicles["cluster"]) if c)]:
         sel = np.ones(len(cluster_of_row), bool) if group == "all" else cluster_of_row == group
-        add("speed_mps", group, rows.signed_speed[sel], SPEED_BINS)
-        add("accel_mps2", group, rows.smoothed_accel[sel], ACCEL_BINS)
+        add("speed_mps", group, rows.signed_speed[sel], BINS["speed_mps"])
+        add("accel_mps2", group, rows.smoothed_accel[sel], BINS["accel_mps2"])
         vsel = (np.ones(len(vehicles), bool) if group == "all"
                 else (vehicles["cluster"] == group).to_numpy())
-        add("travel_time_s", group, vehicles["travel_time_s"].to_numpy()[vsel], TRAVEL_TIME_BINS)
+        add("travel_time_s", group, vehicles["travel_time_s"].to_numpy()[vsel],
+            BINS["travel_time_s"])
     return pd.concat(parts, ignore_index=True)
 
 

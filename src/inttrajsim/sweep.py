@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass
 from typing import NamedTuple
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from .errors import InputError
@@ -42,6 +43,10 @@ ROWS_NAME = "sweep_rows.parquet"
 #: The rollout's per-step quantities and per-vehicle events of the realism score.
 QUANTITIES_NAME = "realism_quantities.parquet"
 EVENTS_NAME = "realism_events.parquet"
+#: The rollout's histograms (:func:`.macro.distributions`), in its evaluation folder.
+DISTRIBUTIONS_PATH = Path("evaluation") / "distributions.csv"
+#: The quantities whose distributions :func:`divergence_table` compares with the reference's.
+DIVERGED_QUANTITIES = ("speed_mps", "accel_mps2")
 #: ... beside the rollout's spec, so that a rerun with other settings runs it again.
 SPEC_NAME = "sweep_spec.json"
 #: The sweep's outputs by default: OUT/NAME.parquet|csv (the tidy table) and
@@ -298,6 +303,10 @@ def run_sweep(specs: list[RolloutSpec], out: str | Path, scale: str = "paper",
         realism = realism_table(root, specs)
         if len(realism):
             atomic_write(root / f"{name}_realism.csv", lambda p: realism.to_csv(p, index=False))
+        divergence = divergence_table(root, specs)
+        if len(divergence):
+            atomic_write(root / f"{name}_divergence.csv",
+                         lambda p: divergence.to_csv(p, index=False))
     return table, summary
 
 
@@ -347,4 +356,43 @@ def realism_table(root: Path, specs: list[RolloutSpec], reference: str = "sumo"
         ceiling = realism_score(truth, [truth] * len(rollouts))["score"]
         records.append({"label": label, "plan": plan, "seed": seed, **score,
                         "ceiling": ceiling, "relative": score["score"] / ceiling})
+    return pd.DataFrame.from_records(records)
+
+
+def divergence_table(root: Path, specs: list[RolloutSpec], reference: str = "sumo"
+                     ) -> pd.DataFrame:
+    """Per finished rollout (``label, plan, seed, repetition``): the Jensen-Shannon divergence
+    in bits of its :data:`DIVERGED_QUANTITIES` distributions (all vehicles) to those of the
+    ``reference`` label's rollout of the same plan and seed, one column per quantity; empty
+    without the reference. A rollout evaluated with other bins than :data:`.macro.BINS` (an
+    older version of the code) is an error that names the command to evaluate it again."""
+    from .macro import BINS, compare_distributions
+
+    def load(spec: RolloutSpec) -> pd.DataFrame | None:
+        folder = root / ROLLOUTS_DIR / spec.name
+        if not (folder / ROWS_NAME).exists():
+            return None
+        d = pd.read_csv(folder / DISTRIBUTIONS_PATH)
+        d = d[(d["group"] == "all") & d["quantity"].isin(DIVERGED_QUANTITIES)]
+        for quantity in DIVERGED_QUANTITIES:
+            lows = d.loc[d["quantity"] == quantity, "bin_lo"].to_numpy()
+            edges = BINS[quantity][:-1]
+            if len(lows) != len(edges) or not np.allclose(lows, edges):
+                raise InputError(f"{folder / DISTRIBUTIONS_PATH}: its {quantity} bins are not "
+                                 f"this code's; evaluate it again: `inttrajsim evaluate {folder}"
+                                 f" --out {folder / DISTRIBUTIONS_PATH.parent}`")
+        return d
+
+    truths = {(s.plan, s.seed): s for s in specs if s.label == reference and s.repetition == 0}
+    records = []
+    for spec in specs:
+        truth_spec = truths.get((spec.plan, spec.seed))
+        if spec.label == reference or truth_spec is None:
+            continue
+        rollout, truth = load(spec), load(truth_spec)
+        if rollout is None or truth is None:
+            continue
+        js = compare_distributions(truth, rollout).set_index("quantity")["js_bits"]
+        records.append({"label": spec.label, "plan": spec.plan, "seed": spec.seed,
+                        "repetition": spec.repetition, **js.reindex(DIVERGED_QUANTITIES)})
     return pd.DataFrame.from_records(records)
