@@ -520,6 +520,13 @@ def test_the_kinematic_penalty_counts_backward_millimetres_and_braking_beyond_su
     assert kinematic_penalty(creep, torch.zeros(1, 2)).tolist() == [[pytest.approx(20.0), 0]]
     stop = kinematic_penalty(torch.zeros(1, 20, 2), torch.tensor([[10.0, 0.0]]))
     assert stop.tolist() == [[0.0, pytest.approx(100.0 - FEASIBLE_DECEL, rel=1e-4)]]
+    # Braking at SUMO's 4.5 m/s^2 from 10 m/s for 2 s: nothing beyond SUMO's limit, and
+    # 0.5 m/s^2 beyond a 4.0 limit in each of the 20 steps.
+    speeds = 10.0 - FEASIBLE_DECEL * 0.1 * torch.arange(1, 21.0)
+    braking = (torch.cumsum(speeds * 0.1, 0).view(1, 20, 1) * torch.tensor([1.0, 0.0]))
+    assert float(kinematic_penalty(braking, torch.tensor([[10.0, 0.0]]))[0, 1]) < 1e-3
+    assert float(kinematic_penalty(braking, torch.tensor([[10.0, 0.0]]), 4.0)[0, 1]) == (
+        pytest.approx(20 * 0.5, rel=1e-3))
     steady = torch.arange(1, 21.0).view(1, 20, 1) * torch.tensor([1.0, 0.0])
     assert kinematic_penalty(steady, torch.tensor([[10.0, 0.0]])).abs().max() < 1e-3
 
@@ -552,13 +559,13 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
     assert main(["train", *common, "--frame", "route", "--out", str(tmp_path / "base")]) == 0
     base = tmp_path / "base" / "best.pt"
     assert main(["train", *common, "--fine-tune", str(base), "--feasibility-weight", "1",
-                 "--out", str(tmp_path / "tuned")]) == 0
+                 "--braking-limit", "4", "--out", str(tmp_path / "tuned")]) == 0
     config = json.loads((tmp_path / "tuned" / "config.json").read_text())["train_config"]
     trained = read_checkpoint(base)["config"]
     assert config["learning_rate"] == pytest.approx(
         trained["learning_rate"] * trained["lr_decay"]**trained["epochs"])
     assert config["anneal_epochs"] == 0.0 and config["feasibility_weight"] == 1.0
-    assert config["braking_weight"] is None
+    assert config["braking_weight"] is None and config["braking_limit"] == 4.0
     assert len(config["init_sha256"]) == 64
     metrics = read_checkpoint(tmp_path / "tuned" / "best.pt")["metrics"]
     assert metrics[0]["beta"] == trained["beta_max"] and "train_feasibility" in metrics[0]
@@ -570,7 +577,8 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
               init=tmp_path / "tuned" / "best.pt")
     no_epochs = [*common[:6], *common[8:]]
     for argv, message in (([*no_epochs, "--fine-tune", str(base)], "needs --epochs"),
-                          ([*common, "--feasibility-weight", "1"], "needs the route frame")):
+                          ([*common, "--feasibility-weight", "1"], "needs the route frame"),
+                          ([*common, "--braking-limit", "9"], "at most SUMO's 4.5")):
         assert main(["train", *argv, "--out", str(tmp_path / "bad")]) == 2
         err = capsys.readouterr().err
         assert len(err.strip().splitlines()) == 1 and message in err
