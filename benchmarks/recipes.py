@@ -101,7 +101,13 @@ for _model, _name, _folder in (("inttrajsim", "backward penalty", "backward_pena
                                ("inttrajsim", "backward + 10x braking penalty",
                                 "braking_penalty"),
                                ("earlier", "backward + 10x braking penalty",
-                                "braking_penalty")):
+                                "braking_penalty"),
+                               # ... counting braking beyond 4.0 or 4.25 m/s^2 instead of
+                               # SUMO's 4.5 (--braking-limit)
+                               ("inttrajsim", "backward + 10x braking penalty beyond 4.0 m/s^2",
+                                "braking_penalty_4.0"),
+                               ("inttrajsim", "backward + 10x braking penalty beyond 4.25 m/s^2",
+                                "braking_penalty_4.25")):
     VARIANTS[f"{_model} recovery, forced stops dropped, {_name} + 0.5 s plans"] = (
         _model, f"results/paper/checkpoints_{_folder}/{_model}/best.pt", (), 5)
 #: The same recipe with the creep perturbation down to 1 mm/s (--creep-min-speed 0.001),
@@ -133,6 +139,8 @@ def summarise(recording, truth, imap) -> dict:
     js = js[js["group"] == "all"].set_index("quantity")["js_bits"]
     row["JS speed (bits)"] = round(float(js.get("speed_mps", float("nan"))), 3)
     row["JS accel (bits)"] = round(float(js.get("accel_mps2", float("nan"))), 3)
+    # Rows measured before the bins were centred on 0 (macro.ACCEL_BINS) leave this empty.
+    row["JS accel bins"] = "centred on 0"
     return row
 
 

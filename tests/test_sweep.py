@@ -9,8 +9,8 @@ import pandas as pd
 import pytest
 
 from inttrajsim.cli import main
-from inttrajsim.intervals import (goal_table, paired_difference, seed_intervals, t_interval,
-                                  verdict)
+from inttrajsim.intervals import (goal_table, halved_divergences, paired_difference,
+                                  seed_intervals, t_interval, verdict)
 from inttrajsim.scenario import plans_dir
 from inttrajsim.errors import InputError
 from inttrajsim.sweep import (DISTRIBUTIONS_PATH, ROLLOUTS_DIR, ROWS_NAME, divergence_table,
@@ -134,6 +134,11 @@ def test_goal_table_known_answers():
     speed = goals.loc["JS divergence of speed_mps to sumo (bits)"]
     assert speed["measured"].startswith("0.020") and speed["met"] == "yes"
     assert goals.loc["JS divergence of accel_mps2 to sumo (bits)", "met"] == "no"  # 0.06
+    to_truth = pd.DataFrame({"quantity": ["speed_mps", "accel_mps2", "speed_mps", "speed_mps"],
+                             "group": ["all", "all", "EB T", "all"],
+                             "js_bits": [0.04, 0.1, 0.5, 0.9],
+                             "driver": ["inttrajsim", "inttrajsim", "inttrajsim", "earlier"]})
+    assert halved_divergences(to_truth) == {"speed_mps": 0.02, "accel_mps2": 0.05}
 
 
 def test_t_interval_known_answer():
