@@ -118,7 +118,9 @@ SHARES = METRIC_COLUMNS
 
 
 def rollout_dir(root: Path, label: str, seed: int, plan: str) -> Path:
-    return root / f"{label.replace(' ', '_').replace('+', 'with')}-seed{seed}-{plan}"
+    """One folder per variant and demand (a "/" of a label, as in "m/s", becomes "-")."""
+    name = label.replace(' ', '_').replace('+', 'with').replace('/', '-')
+    return root / f"{name}-seed{seed}-{plan}"
 
 
 def summarise(recording, truth, imap) -> dict:
