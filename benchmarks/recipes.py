@@ -107,7 +107,12 @@ for _model, _name, _folder in (("inttrajsim", "backward penalty", "backward_pena
                                ("inttrajsim", "backward + 10x braking penalty beyond 4.0 m/s^2",
                                 "braking_penalty_4.0"),
                                ("inttrajsim", "backward + 10x braking penalty beyond 4.25 m/s^2",
-                                "braking_penalty_4.25")):
+                                "braking_penalty_4.25"),
+                               # ... or beyond 4.5 m/s^2, 30 or 100 times heavier
+                               ("inttrajsim", "backward + 30x braking penalty",
+                                "braking_penalty_x30"),
+                               ("inttrajsim", "backward + 100x braking penalty",
+                                "braking_penalty_x100")):
     VARIANTS[f"{_model} recovery, forced stops dropped, {_name} + 0.5 s plans"] = (
         _model, f"results/paper/checkpoints_{_folder}/{_model}/best.pt", (), 5)
 #: The same recipe with the creep perturbation down to 1 mm/s (--creep-min-speed 0.001),
