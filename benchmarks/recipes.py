@@ -112,7 +112,9 @@ for _model, _name, _folder in (("inttrajsim", "backward penalty", "backward_pena
                                ("inttrajsim", "backward + 30x braking penalty",
                                 "braking_penalty_x30"),
                                ("inttrajsim", "backward + 100x braking penalty",
-                                "braking_penalty_x100")):
+                                "braking_penalty_x100"),
+                               ("earlier", "backward + 30x braking penalty",
+                                "braking_penalty_x30")):
     VARIANTS[f"{_model} recovery, forced stops dropped, {_name} + 0.5 s plans"] = (
         _model, f"results/paper/checkpoints_{_folder}/{_model}/best.pt", (), 5)
 #: The same recipe with the creep perturbation down to 1 mm/s (--creep-min-speed 0.001),

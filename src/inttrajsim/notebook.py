@@ -80,7 +80,13 @@ SWEEPS: dict[str, dict[str, dict]] = {
                               "inttrajsim-braking-penalty-plans=inttrajsim:results/paper/"
                               "checkpoints_braking_penalty/inttrajsim/best.pt@5",
                               "earlier-braking-penalty-plans=earlier:results/paper/"
-                              "checkpoints_braking_penalty/earlier/best.pt@5"],
+                              "checkpoints_braking_penalty/earlier/best.pt@5",
+                              # the braking term 30 times heavier (--braking-weight 30;
+                              # validation seed: unsafe deceleration 3.1 -> 1.6 %)
+                              "inttrajsim-braking-penalty-x30-plans=inttrajsim:results/paper/"
+                              "checkpoints_braking_penalty_x30/inttrajsim/best.pt@5",
+                              "earlier-braking-penalty-x30-plans=earlier:results/paper/"
+                              "checkpoints_braking_penalty_x30/earlier/best.pt@5"],
                   "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
     },
     "ci": {
