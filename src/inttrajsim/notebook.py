@@ -43,11 +43,14 @@ SWEEPS: dict[str, dict[str, dict]] = {
                                 "earlier/best.pt"],
                     "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
                     "seeds": [42, 43, 44, 45, 46]},
-        # The same plans with the best recipe of the realism work (braking penalty, 0.5 s
-        # plans), notebook 06 run with sweep="what_if_recipe".
+        # The same plans with the recipes of the realism work (braking penalty 10x and x30, 0.5
+        # s plans), notebook 06 run with sweep="what_if_recipe".
         "what_if_recipe": {"drivers": ["sumo",
                                        "inttrajsim-braking-penalty-plans=inttrajsim:results/"
-                                       "paper/checkpoints_braking_penalty/inttrajsim/best.pt@5"],
+                                       "paper/checkpoints_braking_penalty/inttrajsim/best.pt@5",
+                                       "inttrajsim-braking-penalty-x30-plans=inttrajsim:results/"
+                                       "paper/checkpoints_braking_penalty_x30/inttrajsim/"
+                                       "best.pt@5"],
                            "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
                            "seeds": [42, 43, 44, 45, 46]},
         # The recovery checkpoints driving 0.5 s plans (@5: docs/DESIGN.md section 7; N
