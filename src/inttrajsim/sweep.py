@@ -384,12 +384,15 @@ def divergence_table(root: Path, specs: list[RolloutSpec], reference: str = "sum
         return d
 
     truths = {(s.plan, s.seed): s for s in specs if s.label == reference and s.repetition == 0}
+    loaded: dict[tuple[str, int], pd.DataFrame | None] = {}  # each reference read once
     records = []
     for spec in specs:
-        truth_spec = truths.get((spec.plan, spec.seed))
-        if spec.label == reference or truth_spec is None:
+        key = (spec.plan, spec.seed)
+        if spec.label == reference or key not in truths:
             continue
-        rollout, truth = load(spec), load(truth_spec)
+        if key not in loaded:
+            loaded[key] = load(truths[key])
+        rollout, truth = load(spec), loaded[key]
         if rollout is None or truth is None:
             continue
         js = compare_distributions(truth, rollout).set_index("quantity")["js_bits"]
