@@ -214,11 +214,11 @@ def goal_table(table: pd.DataFrame, label: str, reference: str = "sumo", plan: s
     if divergence is not None:
         mine = divergence[(divergence["label"] == label) & (divergence["plan"] == plan)
                           & (divergence["repetition"] == 0)]
-        for quantity, bound in (divergence_bounds or {}).items():
-            if len(mine):
+        if len(mine):
+            for quantity, bound in (divergence_bounds or {}).items():
                 js = mine[quantity]
-                add(f"JS divergence of {quantity} to {reference} (bits)", f"<= {bound:.3f}", js,
-                    js.mean() <= bound, 3)
+                add(f"JS divergence of {quantity} to {reference} (bits)", f"<= {bound:.3f}",
+                    js, js.mean() <= bound, 3)
     return pd.DataFrame.from_records(rows)
 
 
