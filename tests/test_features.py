@@ -145,6 +145,37 @@ def test_neighbours_are_the_nearest_ahead_in_lane_and_absent_ones_masked(imap, f
                               actors=np.array([0])).neighbour_mask.any()
 
 
+def test_foes_are_the_nearest_vehicles_on_crossing_links_that_are_not_held_by_a_red(imap, fmap):
+    """A WB left turner 2 m past its stop line (x = 10.4) yields to EB through traffic: the
+    oncoming cars are its foes, nearest first; a car in its own lane, a car that left on its
+    exit lane, a NB car standing behind its red stop line (y = -13.6) and one beyond the
+    attention radius are not. The same NB car is a foe once past its line, or at green."""
+    state = "G" * 3 + "g" + "r" * 3 + "G" * 4  # WB left permissive, NB red, EB green
+    wbl = (*track((8.4, 1.6), (-4.0, 0.0)), "WB", "L")
+    near = (*track((-17.2, -4.8), (12.0, 0.0)), "EB", "T")  # 10 m before the EB line
+    far = (*track((-37.2, -8.0), (12.0, 0.0)), "EB", "T")  # 30 m before it
+    beyond = (*track((8.4 - ATTENTION_RADIUS - 1.0, -4.8), (12.0, 0.0)), "EB", "T")
+    leader = (*track((4.4, 1.6), (-4.0, 0.0)), "WB", "L")  # ahead in its own lane
+    nb_waiting = (*track((4.8, -15.6), (0.0, 0.0)), "NB", "T")  # 2 m behind its red line
+    vehicles = [wbl, far, near, beyond, leader, nb_waiting]
+    feats = build_features(fmap, scene_of(imap, fmap, vehicles, state), actors=np.array([0]))
+    assert feats.foe_mask[0].tolist() == [True, True]
+    np.testing.assert_allclose(feats.foes[0, :, -1, :2], [[-25.6, -6.4], [-45.6, -9.6]],
+                               atol=1e-4)
+    np.testing.assert_allclose(feats.foes[0, 0, -1, 2:4], [16.0, 0.0], atol=1e-3)  # relative
+    assert feats.neighbour_mask[0].tolist() == [True, False]  # the leader, not a foe
+
+    alone = build_features(fmap, scene_of(imap, fmap, [wbl, leader, nb_waiting], state),
+                           actors=np.array([0]))
+    assert not alone.foe_mask.any() and (alone.foes == 0).all()
+    nb_green = build_features(fmap, scene_of(imap, fmap, [wbl, nb_waiting], ALL_GREEN),
+                              actors=np.array([0]))
+    assert nb_green.foe_mask[0].tolist() == [True, False]
+    nb_past = (*track((4.8, -11.6), (0.0, 0.0)), "NB", "T")  # 2 m past its line at red
+    assert build_features(fmap, scene_of(imap, fmap, [wbl, nb_past], state),
+                          actors=np.array([0])).foe_mask[0].tolist() == [True, False]
+
+
 def test_neighbours_are_looked_for_only_within_each_scene(imap, fmap):
     """Stacked scenes of different sizes (the training path): a vehicle 5 m ahead in another
     scene is no neighbour, one in the actor's own scene is (the actor is that of the vehicle

@@ -21,7 +21,7 @@ import torch
 
 from .constants import SUMO_DECEL
 from .errors import InputError
-from .features import FEATURE_VERSION
+from .features import FEATURE_VERSION, READABLE_VERSIONS
 from .fileio import atomic_write
 from .models import MODELS, ModelConfig, TrajectoryModel, build_model
 from .provenance import code_version
@@ -107,12 +107,17 @@ def resume_config(checkpoint: str | Path, model: str, epochs: int | None = None
 
 def fine_tune_config(checkpoint: str | Path, model: str, epochs: int, seed: int,
                      feasibility_weight: float, braking_weight: float | None = None,
-                     braking_limit: float = SUMO_DECEL) -> TrainConfig:
+                     braking_limit: float = SUMO_DECEL, add_foes: bool = False) -> TrainConfig:
     """A run that goes on from the weights of ``checkpoint`` (not its optimizer) for ``epochs``
     more with its recipe and ``feasibility_weight``: the learning rate goes on from where its
-    decay left it and beta stays at its maximum (the annealing is over)."""
+    decay left it and beta stays at its maximum (the annealing is over). ``add_foes``: the
+    model gains the foe branch (:attr:`.models.ModelConfig.foes`), initialised to change
+    nothing."""
     trained = TrainConfig.from_dict(read_checkpoint(checkpoint, model)["config"])
-    return replace(trained, epochs=epochs, seed=seed, feasibility_weight=feasibility_weight,
+    if add_foes and trained.model.foes:
+        raise InputError(f"{checkpoint} reads the foes already: fine-tune it without --add-foes")
+    model_config = replace(trained.model, foes=True) if add_foes else trained.model
+    return replace(trained, model=model_config, epochs=epochs, seed=seed, feasibility_weight=feasibility_weight,
                    braking_weight=braking_weight, braking_limit=braking_limit,
                    anneal_epochs=0.0,
                    learning_rate=trained.learning_rate * trained.lr_decay**trained.epochs,
@@ -190,10 +195,13 @@ def read_checkpoint(path: str | Path, expected_model: str | None = None) -> dict
         raise InputError(f"checkpoint {path} has NaN or infinite weights ({', '.join(bad[:3])}"
                          f"{' ...' if len(bad) > 3 else ''}): it cannot drive; use another "
                          f"checkpoint or train again")
-    if ckpt.get("feature_version") != FEATURE_VERSION:
-        raise InputError(f"checkpoint {path} was trained on feature version "
-                         f"{ckpt.get('feature_version')}, this code builds version "
-                         f"{FEATURE_VERSION}: retrain the model")
+    version = ckpt.get("feature_version")
+    # An older version's model reads none of the arrays added since (features.FEATURE_VERSION).
+    if version not in READABLE_VERSIONS or (version != FEATURE_VERSION
+                                            and ckpt["config"]["model"].get("foes", False)):
+        raise InputError(f"checkpoint {path} was trained on feature version {version}, this "
+                         f"code builds version {FEATURE_VERSION} and drives versions "
+                         f"{', '.join(map(str, READABLE_VERSIONS))}: retrain the model")
     return ckpt
 
 

@@ -92,6 +92,9 @@ def _train(args: argparse.Namespace) -> int:
         raise InputError("--feasibility-weight needs the route frame: pass --frame route")
     if args.resume and args.fine_tune:
         raise InputError("--resume goes on with a run, --fine-tune starts one: pass one")
+    if args.resume and args.foes:
+        raise InputError("--foes with --resume: a resumed run keeps its architecture; pass "
+                         "--foes to a new run or with --fine-tune")
     if args.resume:
         config = resume_config(args.resume, args.model, args.epochs)
     elif args.fine_tune:
@@ -99,7 +102,7 @@ def _train(args: argparse.Namespace) -> int:
             raise InputError("--fine-tune needs --epochs: how many epochs to go on for")
         config = fine_tune_config(args.fine_tune, args.model, args.epochs, args.seed,
                                   args.feasibility_weight, args.braking_weight,
-                                  args.braking_limit)
+                                  args.braking_limit, add_foes=args.foes)
         if config.feasibility_weight > 0 and config.model.frame != "route":
             raise InputError(f"--feasibility-weight needs the route frame, and "
                              f"{args.fine_tune} works in world axes")
@@ -132,7 +135,7 @@ def _train(args: argparse.Namespace) -> int:
         overrides["braking_weight"] = args.braking_weight
         overrides["braking_limit"] = args.braking_limit
         overrides["model_config"] = ModelConfig(model=args.model, frame=args.frame,
-                                                sigma_floor_m=args.sigma_floor)
+                                                sigma_floor_m=args.sigma_floor, foes=args.foes)
         config = default_config(args.model, args.scale, seed=args.seed, epochs=args.epochs,
                                 **overrides)
     last = train(config, data, args.out, device=args.device, resume=args.resume,
@@ -240,6 +243,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--braking-limit", type=float, default=SUMO_DECEL, metavar="M/S2",
                     help="deceleration beyond which the braking term counts (default SUMO's "
                     f"{SUMO_DECEL})")
+    tr.add_argument("--foes", action="store_true", help="the model also reads the two nearest "
+                    "vehicles on crossing or merging links (the oncoming traffic of a "
+                    "permissive left); with --fine-tune the branch is added to the checkpoint's "
+                    "model, initialised to change nothing (default: not, the paper's)")
     tr.add_argument("--fine-tune", metavar="CHECKPOINT", help="start from the weights of "
                     "CHECKPOINT (its recipe, the learning rate where its decay left it) and "
                     "train --epochs more, e.g. with --feasibility-weight")

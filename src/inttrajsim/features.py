@@ -24,6 +24,13 @@ Features of actor i at time t (all float32, SI units, translation invariant):
   current position, velocity and acceleration relative to i's at the same step.
   ``neighbour_mask`` (B, 2): the slot holds a vehicle; ``neighbour_step_mask`` (B, 2, 20).
   Absent neighbours are all-zero AND masked: the models never see them as vehicles.
+* ``foes`` (B, 2, 20, 6): the two nearest vehicles (straight-line distance, within
+  :data:`ATTENTION_RADIUS`) on links that cross or merge with i's in the junction (netconvert's
+  foe matrix, :attr:`FeatureMap.foes`), not yet on their exit lane and not waiting behind their
+  own red (a vehicle before its stop line whose link shows ``r``); the same quantities as
+  ``neighbours``. ``foe_mask`` (B, 2), ``foe_step_mask`` (B, 2, 20). This is what a permissive
+  left turn yields to: the neighbours ahead in i's lane never include the oncoming traffic
+  (version 2; see :data:`FEATURE_VERSION`).
 * ``lanes`` (B, 2, 3, 5): the next two polylines of i's route, each 3 connected vectors of
   :data:`VECTOR_LENGTH` m starting at i's projection on the route centre line; a vector is
   (start x, start y relative to i, length, sin, cos of its direction). ``lane_mask`` (B, 2).
@@ -51,8 +58,13 @@ from .geometry import Polyline, PolylineSet, point_along, project_point
 from .intersection_map import IntersectionMap
 
 #: Bumped whenever the meaning, order or computation of any feature changes; caches and
-#: checkpoints built for another version are refused.
-FEATURE_VERSION = 1
+#: checkpoints built for another version are refused, with one exception: version 2 added the
+#: foe arrays and left every array of version 1 as it was, so a model that reads no foes
+#: (:attr:`.models.ModelConfig.foes` false) trained on version 1 drives unchanged
+#: (:data:`READABLE_VERSIONS`).
+FEATURE_VERSION = 2
+#: Feature versions whose checkpoints this code still drives (see :data:`FEATURE_VERSION`).
+READABLE_VERSIONS = (1, 2)
 #: Steps of history per vehicle (2 s), the current step included.
 HISTORY_STEPS = 20
 #: Steps predicted (2 s).
@@ -63,6 +75,8 @@ EXTRA_PAST = 2
 WINDOW = HISTORY_STEPS + EXTRA_PAST
 #: Neighbour slots per actor (paper: the two nearest vehicles ahead in the lane).
 N_NEIGHBOURS = 2
+#: Foe slots per actor: the nearest vehicles on crossing or merging links (module docstring).
+N_FOES = 2
 #: Attention radius (m): farther vehicles are never neighbours (docs/DESIGN.md section 5).
 ATTENTION_RADIUS = 50.0
 #: Route polylines per actor and vectors per polyline (paper section IV).
@@ -108,6 +122,7 @@ class FeatureMap:
     stop_lines: np.ndarray  # (n_links, 2, 2): ends (left, right) of each link's stop line
     origin: np.ndarray  # (2,): the intersection frame's origin, the junction centre
     lane_half_width: float  # half the lane width: the neighbour corridor around the actor
+    foes: np.ndarray  # (n_links, n_links) bool: the links cross or merge in the junction
     route_set: PolylineSet = field(init=False, repr=False)  # the routes, projected onto at once
 
     def __post_init__(self) -> None:
@@ -123,7 +138,7 @@ class FeatureMap:
             routes=tuple(link.centre_line for link in imap.links),
             stop_lines=np.stack([imap.stop_lines[link.from_lane] for link in imap.links]),
             origin=np.zeros(2),  # the network is built with the junction centre at (0, 0)
-            lane_half_width=widths.pop() / 2.0)
+            lane_half_width=widths.pop() / 2.0, foes=imap.foes)
 
     @property
     def n_links(self) -> int:
@@ -177,6 +192,9 @@ class Features:
     signal: np.ndarray  # (B, 8) float32
     signal_mask: np.ndarray  # (B,) bool
     position: np.ndarray  # (B, 4) float32
+    foes: np.ndarray  # (B, 2, 20, 6) float32
+    foe_mask: np.ndarray  # (B, 2) bool
+    foe_step_mask: np.ndarray  # (B, 2, 20) bool
 
     @staticmethod
     def names() -> tuple[str, ...]:
@@ -201,6 +219,9 @@ def feature_shapes() -> dict[str, tuple[tuple[int, ...], type]]:
         "signal": ((SIGNAL_FEATURES,), f32),
         "signal_mask": ((), b),
         "position": ((POSITION_FEATURES,), f32),
+        "foes": ((N_FOES, HISTORY_STEPS, STEP_FEATURES), f32),
+        "foe_mask": ((N_FOES,), b),
+        "foe_step_mask": ((N_FOES, HISTORY_STEPS), b),
     }
 
 
@@ -275,15 +296,62 @@ def _neighbours(a: int, candidates: np.ndarray, link: int, present: np.ndarray,
 
 
 @numba.njit
+def _foes(a: int, candidates: np.ndarray, link: np.ndarray, eligible: np.ndarray,
+          current: np.ndarray, foe_links: np.ndarray) -> tuple[int, int]:
+    """The two nearest foes of actor ``a`` (-1 for none) among ``candidates``: ``eligible``
+    vehicles (present, on a link, not on their exit lane, not waiting behind their red) whose
+    link is a foe of ``a``'s (``foe_links`` row), within the attention radius; ties go to the
+    earlier one."""
+    first, second, dist_first, dist_second = -1, -1, np.inf, np.inf
+    for j in candidates:
+        if j == a or not eligible[j] or not foe_links[link[j]]:
+            continue
+        dist = _rounded(np.hypot(current[j, 0] - current[a, 0], current[j, 1] - current[a, 1]))
+        if dist > ATTENTION_RADIUS:
+            continue
+        if dist < dist_first:
+            first, second, dist_first, dist_second = j, first, dist, dist_first
+        elif dist < dist_second:
+            second, dist_second = j, dist
+    return first, second
+
+
+@numba.njit
+def _fill_others(b: int, a: int, chosen: tuple[int, int], cx: float, cy: float,
+                 xy: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray,
+                 mask: np.ndarray, values: np.ndarray, slot_mask: np.ndarray,
+                 step_mask: np.ndarray) -> None:
+    """Actor b's (vehicle ``a``'s, at ``cx``, ``cy``) slots of other vehicles (neighbours or
+    foes): positions relative to a's current one, velocity and acceleration relative to
+    a's at the same step; an absent vehicle (-1) is all zero and masked."""
+    for slot in range(len(chosen)):
+        j = chosen[slot]
+        has = j >= 0
+        jj = j if has else 0
+        slot_mask[b, slot] = has
+        for t in range(HISTORY_STEPS):
+            m = mask[jj, t] and has
+            f = 1.0 if m else 0.0
+            step_mask[b, slot, t] = m
+            values[b, slot, t, 0] = (xy[jj, t, 0] - cx) * f
+            values[b, slot, t, 1] = (xy[jj, t, 1] - cy) * f
+            for c in range(2):
+                values[b, slot, t, 2 + c] = (velocity[jj, t, c] - velocity[a, t, c]) * f
+                values[b, slot, t, 4 + c] = (acceleration[jj, t, c] - acceleration[a, t, c]) * f
+
+
+@numba.njit
 def _build(positions: np.ndarray, valid: np.ndarray, link: np.ndarray, actors: np.ndarray,
-           signal_class: np.ndarray, candidate_order: np.ndarray, candidate_start: np.ndarray,
+           signal_class: np.ndarray, red: np.ndarray, on_route: np.ndarray,
+           candidate_order: np.ndarray, candidate_start: np.ndarray,
            candidate_count: np.ndarray, routes: tuple, stop_lines: np.ndarray,
-           origin: np.ndarray, half_width: float, out: tuple) -> None:
+           origin: np.ndarray, half_width: float, foe_matrix: np.ndarray, out: tuple) -> None:
     """Fill the feature arrays ``out`` (in :class:`Features` order) of every actor; actor b's
-    neighbour candidates are ``candidate_order[candidate_start[b]:][:candidate_count[b]]``
-    and ``signal_class[b]`` its link's state class, -1 where none is shown."""
+    neighbour and foe candidates are ``candidate_order[candidate_start[b]:][:candidate_count
+    [b]]``, ``signal_class[b]`` its link's state class, -1 where none is shown; per vehicle,
+    ``red``: its link shows r, ``on_route``: on a known link and not yet on its exit lane."""
     (history, history_mask, neighbours, neighbour_mask, neighbour_step_mask, lanes, lane_mask,
-     signal, signal_mask, position) = out
+     signal, signal_mask, position, foes, foe_mask, foe_step_mask) = out
     n_links = len(routes[-1])
     xy, velocity, acceleration = _kinematics(positions, valid)
     mask = valid[:, EXTRA_PAST:]
@@ -295,6 +363,15 @@ def _build(positions: np.ndarray, valid: np.ndarray, link: np.ndarray, actors: n
         for line in range(n_links):
             s[i, line], offset[i, line], _, _ = project_point(current[i, 0], current[i, 1], line,
                                                               routes)
+    # A foe still before its stop line at red waits there: it is no foe of anyone yet.
+    eligible = present & on_route
+    for j in range(len(positions)):
+        if eligible[j] and red[j]:
+            lj = link[j]
+            mid_x = 0.5 * (stop_lines[lj, 0, 0] + stop_lines[lj, 1, 0])
+            mid_y = 0.5 * (stop_lines[lj, 0, 1] + stop_lines[lj, 1, 1])
+            if s[j, lj] < project_point(mid_x, mid_y, lj, routes)[0]:
+                eligible[j] = False
     points = np.empty((N_POLYLINES * VECTORS_PER_POLYLINE + 1, 2))
     for b in range(len(actors)):
         a = actors[b]
@@ -312,26 +389,16 @@ def _build(positions: np.ndarray, valid: np.ndarray, link: np.ndarray, actors: n
                 history[b, t, 2 + c] = velocity[a, t, c] * f
                 history[b, t, 4 + c] = acceleration[a, t, c] * f
 
-        nearest = (-1, -1)
+        nearest, nearest_foes = (-1, -1), (-1, -1)
         if known:
             lo = candidate_start[b]
-            nearest = _neighbours(a, candidate_order[lo:lo + candidate_count[b]], la, present,
-                                  current, s, offset, half_width)
-        for slot in range(N_NEIGHBOURS):
-            j = nearest[slot]
-            has = j >= 0
-            jj = j if has else 0  # absent: all zero and masked
-            neighbour_mask[b, slot] = has
-            for t in range(HISTORY_STEPS):
-                m = mask[jj, t] and has
-                f = 1.0 if m else 0.0
-                neighbour_step_mask[b, slot, t] = m
-                neighbours[b, slot, t, 0] = (xy[jj, t, 0] - cx) * f
-                neighbours[b, slot, t, 1] = (xy[jj, t, 1] - cy) * f
-                for c in range(2):
-                    neighbours[b, slot, t, 2 + c] = (velocity[jj, t, c] - velocity[a, t, c]) * f
-                    neighbours[b, slot, t, 4 + c] = (
-                        acceleration[jj, t, c] - acceleration[a, t, c]) * f
+            candidates = candidate_order[lo:lo + candidate_count[b]]
+            nearest = _neighbours(a, candidates, la, present, current, s, offset, half_width)
+            nearest_foes = _foes(a, candidates, link, eligible, current, foe_matrix[la])
+        _fill_others(b, a, nearest, cx, cy, xy, velocity, acceleration, mask, neighbours,
+                     neighbour_mask, neighbour_step_mask)
+        _fill_others(b, a, nearest_foes, cx, cy, xy, velocity, acceleration, mask, foes, foe_mask,
+                     foe_step_mask)
 
         base = s[a, la0]
         for k in range(len(points)):
@@ -412,10 +479,13 @@ def build_features(fmap: FeatureMap, scene: Scene, actors: np.ndarray | None = N
                          f"{fmap.n_links}")
     la = link[actors]
     b = len(actors)
-    shown = (la >= 0) & ~np.asarray(scene.reached_exit, dtype=bool)[actors]
+    on_route = (link >= 0) & ~np.asarray(scene.reached_exit, dtype=bool)
+    shown = on_route[actors]
     signal_class = np.full(b, -1, dtype=np.int64)
     if shown.any():
         signal_class[shown] = _signal_class(np.asarray(scene.signal)[actors[shown], la[shown]])
+    red = np.zeros(n, dtype=bool)
+    red[on_route] = np.asarray(scene.signal)[on_route, link[on_route]] == "r"
     if scene.scene is None:  # one scene (the closed loop): every vehicle is a candidate
         order = np.arange(n)
         start, count = np.zeros(b, dtype=np.int64), np.full(b, n, dtype=np.int64)
@@ -427,9 +497,9 @@ def build_features(fmap: FeatureMap, scene: Scene, actors: np.ndarray | None = N
         start, count = first[group].astype(np.int64), counts[group].astype(np.int64)
     out = Features(**{name: np.zeros((b, *shape), dtype)
                       for name, (shape, dtype) in feature_shapes().items()})
-    _build(positions, valid, link, actors, signal_class, order, start, count,
+    _build(positions, valid, link, actors, signal_class, red, on_route, order, start, count,
            fmap.route_set.arrays, fmap.stop_lines, fmap.origin, fmap.lane_half_width,
-           tuple(out.arrays().values()))
+           np.ascontiguousarray(fmap.foes, dtype=bool), tuple(out.arrays().values()))
     return out
 
 

@@ -33,6 +33,13 @@ penalty on the trained mode's mean (:func:`kinematic_penalty`): travel backwards
 and braking harder than SUMO's cars can, neither of which SUMO's futures ever show, while the
 likelihood alone barely notices a millimetre of backward creep per step (issue 11).
 
+Foes (:attr:`ModelConfig.foes`, issue 11): the neighbours are the vehicles ahead in the actor's
+lane, so neither model sees the oncoming traffic a permissive left turn yields to. With
+``foes`` both models add the same branch to h_enc: a :class:`NeighbourEncoder` of their own over
+the two nearest vehicles on crossing or merging links (the ``foes`` features), summed and
+projected by a Linear initialised to zero, so that a model fine-tuned with the branch starts
+from exactly the predictions of the checkpoint it starts from.
+
 Inputs are the :mod:`.features` arrays as torch tensors (:func:`to_batch`), in SI units; the
 models scale them by the fixed constants below.
 
@@ -56,7 +63,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .features import (FUTURE_STEPS, HISTORY_STEPS, N_NEIGHBOURS, N_POLYLINES,
+from .features import (FUTURE_STEPS, HISTORY_STEPS, N_FOES, N_NEIGHBOURS, N_POLYLINES,
                        POSITION_FEATURES, SIGNAL_CLASSES, STEP_FEATURES, VECTOR_FEATURES,
                        VECTOR_LENGTH, VECTORS_PER_POLYLINE, Features)
 from .constants import STEP_LENGTH, SUMO_DECEL
@@ -89,6 +96,9 @@ BACKWARD_SCALE_M = 1e-3
 EXCESS_DECEL_SCALE = 1.0
 
 Batch = dict[str, torch.Tensor]
+#: Prefixes of the foe branch's weights (:attr:`ModelConfig.foes`): the weights a fine-tuning
+#: run that adds the branch does not find in its start checkpoint.
+FOE_BRANCH = ("foe_encoder.", "foe_projection.")
 
 
 @dataclass(frozen=True)
@@ -117,6 +127,8 @@ class ModelConfig:
     # mean may drift by millimetres per step at almost no cost in likelihood, and the loop
     # then counts it as reversing; checkpoints from before the option have 1 cm.
     sigma_floor_m: float = SIGMA_FLOOR_M
+    # Read the foe features (module docstring); checkpoints from before the option have none.
+    foes: bool = False
 
     def __post_init__(self) -> None:
         if self.frame not in FRAMES:
@@ -183,6 +195,7 @@ def to_route_frame(batch: Batch, rotation: torch.Tensor) -> Batch:
     out = dict(batch)
     out["history"] = _rotate_pairs(batch["history"], rotation, 3)
     out["neighbours"] = _rotate_pairs(batch["neighbours"], rotation, 3)
+    out["foes"] = _rotate_pairs(batch["foes"], rotation, 3)
     lanes = batch["lanes"]
     sin, cos = lanes[..., 3], lanes[..., 4]
     c, s = rotation[:, 0].view(-1, 1, 1), rotation[:, 1].view(-1, 1, 1)
@@ -236,7 +249,8 @@ class SequenceEncoder(nn.Module):
 
 
 class NeighbourEncoder(nn.Module):
-    """One LSTM for every neighbour slot; absent neighbours are not run and embed as zeros.
+    """One LSTM for every slot of other vehicles (``slots`` of them: neighbours or foes);
+    absent vehicles are not run and embed as zeros.
 
     Besides the present neighbours one all-zero row is always encoded (and never used), so
     that the LSTM's batch is never empty without a branch on the data: the closed loop runs
@@ -244,9 +258,9 @@ class NeighbourEncoder(nn.Module):
     LSTM of batch 0. Shapes use the fixed feature sizes, keeping the exported graph small.
     """
 
-    def __init__(self, hidden: int) -> None:
+    def __init__(self, hidden: int, slots: int = N_NEIGHBOURS) -> None:
         super().__init__()
-        self.hidden = hidden
+        self.hidden, self.slots = hidden, slots
         self.encoder = SequenceEncoder(STEP_FEATURES + 1, hidden)
 
     def forward(self, neighbours: torch.Tensor, step_mask: torch.Tensor,
@@ -258,7 +272,7 @@ class NeighbourEncoder(nn.Module):
         encoded = self.encoder(torch.cat([flat, flat.new_zeros(1, *steps)])[rows])
         position = (torch.cumsum(slots.long(), 0) - 1).clamp(min=0)  # each slot's row, if any
         out = encoded[position] * slots.unsqueeze(1).to(encoded.dtype)
-        return out.reshape(-1, N_NEIGHBOURS, self.hidden)
+        return out.reshape(-1, self.slots, self.hidden)
 
 
 class MaskedMultiHeadAttention(nn.Module):
@@ -494,6 +508,11 @@ class TrajectoryModel(nn.Module):
             raise ValueError(f"config is for model {config.model!r}, not {self.name!r}")
         self.config = config
         self.latent = LatentDecoder(enc_dim, config)
+        if config.foes:
+            self.foe_encoder = NeighbourEncoder(config.hidden, N_FOES)  # FOE_BRANCH
+            self.foe_projection = nn.Linear(config.hidden, enc_dim)
+            nn.init.zeros_(self.foe_projection.weight)  # see the module docstring
+            nn.init.zeros_(self.foe_projection.bias)
 
     def encode(self, batch: Batch) -> torch.Tensor:
         """The scene encoding h_enc (B, enc_dim) of each model, in the autocast of ``h_enc``."""
@@ -511,7 +530,12 @@ class TrajectoryModel(nn.Module):
         training the encoders run in :attr:`ModelConfig.encoder_precision`."""
         with _encoder_autocast(self.config.encoder_precision, batch["history"].device,
                                self.training):
-            return self.encode(batch).float()
+            h = self.encode(batch)
+            if self.config.foes:
+                h_foes = self.foe_encoder(batch["foes"], batch["foe_step_mask"],
+                                          batch["foe_mask"]).sum(dim=1)
+                h = h + self.foe_projection(h_foes)
+            return h.float()
 
     def loss(self, batch: Batch, beta: float, generator: torch.Generator | None = None,
              penalty_weights: tuple[float, float] = (0.0, 0.0),

@@ -40,7 +40,7 @@ from .errors import InputError
 from .open_loop import exemplar_tensors, gather, open_loop_metrics
 from .features import FEATURE_VERSION
 from .fileio import atomic_write
-from .models import build_model
+from .models import FOE_BRANCH, build_model
 from .perturbation import perturb
 from .provenance import code_version
 
@@ -134,7 +134,8 @@ def _checked_init(config: TrainConfig, init: str | Path | None) -> dict | None:
     if hashlib.sha256(Path(init).read_bytes()).hexdigest() != config.init_sha256:
         raise InputError(f"{init} is not the checkpoint this fine-tuning configuration was "
                          f"made from: pass that one")
-    if TrainConfig.from_dict(ckpt["config"]).model != config.model:
+    start = TrainConfig.from_dict(ckpt["config"]).model
+    if start != config.model and replace(start, foes=config.model.foes) != config.model:
         raise InputError(f"{init} is of another architecture than the configuration")
     return ckpt
 
@@ -231,7 +232,11 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
         optimizer.load_state_dict(ckpt["optimizer"])
         metrics = list(ckpt["metrics"])
     elif start_weights is not None:
-        model.load_state_dict(start_weights["state_dict"])
+        # A fine-tuning run that adds the foe branch keeps that branch's fresh weights.
+        missing, unexpected = model.load_state_dict(start_weights["state_dict"], strict=False)
+        if unexpected or any(not k.startswith(FOE_BRANCH) for k in missing):
+            raise InputError(f"{init} does not fit the configuration's architecture "
+                             f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
     start = len(metrics)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / CONFIG_NAME, lambda tmp: tmp.write_text(json.dumps({
