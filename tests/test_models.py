@@ -575,10 +575,57 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
     with pytest.raises(InputError, match="not the checkpoint this fine-tuning"):
         train(tuned, recordings / "train", tmp_path / "other", "cpu", progress=False,
               init=tmp_path / "tuned" / "best.pt")
+    assert main(["train", *common, "--fine-tune", str(base), "--foes", "--out",
+                 str(tmp_path / "foes")]) == 0
+    with_foes = json.loads((tmp_path / "foes" / "config.json").read_text())["train_config"]
+    assert with_foes["model"] == {**trained["model"], "foes": True}
+    tuned_foes = read_checkpoint(tmp_path / "foes" / "best.pt")["state_dict"]
+    assert {k for k in tuned_foes if k.startswith("foe_")} and all(
+        k in tuned_foes for k in read_checkpoint(base)["state_dict"])
+    capsys.readouterr()
     no_epochs = [*common[:6], *common[8:]]
     for argv, message in (([*no_epochs, "--fine-tune", str(base)], "needs --epochs"),
                           ([*common, "--feasibility-weight", "1"], "needs the route frame"),
-                          ([*common, "--braking-limit", "9"], "at most SUMO's 4.5")):
+                          ([*common, "--braking-limit", "9"], "at most SUMO's 4.5"),
+                          ([*common, "--resume", str(base), "--foes"], "keeps its architecture"),
+                          ([*common, "--fine-tune", str(tmp_path / "foes" / "best.pt"),
+                            "--foes"], "reads the foes already")):
         assert main(["train", *argv, "--out", str(tmp_path / "bad")]) == 2
         err = capsys.readouterr().err
         assert len(err.strip().splitlines()) == 1 and message in err
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_the_foe_branch_starts_at_zero_and_then_reads_the_foes(name, batch):
+    """A model given the foe branch over another's weights predicts exactly what that one does
+    (the branch's projection starts at zero); once the projection is not zero, the foes change
+    the predictions of exactly the exemplars that have any, and only through the foe arrays."""
+    plain = make(name, **TINY)
+    with_foes = build_model(ModelConfig(model=name, foes=True, **TINY)).eval()
+    missing, unexpected = with_foes.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and missing and all(k.startswith(("foe_encoder.", "foe_projection."))
+                                              for k in missing)
+    has_foes = batch["foe_mask"].any(1)
+    assert 0 < int(has_foes.sum()) < len(has_foes)
+    with torch.no_grad():
+        torch.testing.assert_close(with_foes.most_likely(batch), plain.most_likely(batch),
+                                   atol=0, rtol=0)
+        torch.nn.init.normal_(with_foes.foe_projection.weight, std=0.1)
+        moved = (with_foes.most_likely(batch) - plain.most_likely(batch)).abs().amax((1, 2))
+    assert (moved[has_foes] > 0).all() and (moved[~has_foes] == 0).all()
+
+
+def test_version_1_checkpoints_drive_unless_they_read_foes(tmp_path):
+    """Feature version 2 only added the foe arrays: a version-1 checkpoint without the foe
+    branch loads; one claiming the branch on version-1 features is refused with the fix."""
+    config = default_config("inttrajsim", "ci", seed=0)
+    path = tmp_path / "v1.pt"
+    save_checkpoint(path, make("inttrajsim"), config, "sha", 1, [{"epoch": 1}], None)
+    old = torch.load(path, weights_only=True)
+    old["feature_version"] = 1
+    torch.save(old, path)
+    load_checkpoint(path, expected_model="inttrajsim")
+    old["config"]["model"]["foes"] = True
+    torch.save(old, tmp_path / "v1_foes.pt")
+    with pytest.raises(InputError, match="feature version 1.*retrain the model"):
+        load_checkpoint(tmp_path / "v1_foes.pt")
