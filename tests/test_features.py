@@ -176,6 +176,20 @@ def test_foes_are_the_nearest_vehicles_on_crossing_links_that_are_not_held_by_a_
                           actors=np.array([0])).foe_mask[0].tolist() == [True, False]
 
 
+def test_only_a_vehicle_that_must_yield_is_shown_foes(imap, fmap):
+    """Before its stop line a vehicle sees foes only at a permissive green: at r, y or G the
+    signal alone decides; past its line (in the junction) it sees them whatever the signal."""
+    before = (*track((20.4, 1.6), (-4.0, 0.0)), "WB", "L")  # 10 m before its line (x = 10.4)
+    inside = (*track((8.4, 1.6), (-4.0, 0.0)), "WB", "L")  # 2 m past it
+    oncoming = (*track((-17.2, -4.8), (12.0, 0.0)), "EB", "T")
+    for wb_left, shown_before in (("g", True), ("G", False), ("y", False), ("r", False)):
+        state = "G" * 3 + wb_left + "G" * 7
+        for actor, shown in ((before, shown_before), (inside, True)):
+            feats = build_features(fmap, scene_of(imap, fmap, [actor, oncoming], state),
+                                   actors=np.array([0]))
+            assert feats.foe_mask[0, 0] == shown, (wb_left, actor[0][-1])
+
+
 def test_neighbours_are_looked_for_only_within_each_scene(imap, fmap):
     """Stacked scenes of different sizes (the training path): a vehicle 5 m ahead in another
     scene is no neighbour, one in the actor's own scene is (the actor is that of the vehicle

@@ -28,9 +28,13 @@ Features of actor i at time t (all float32, SI units, translation invariant):
   :data:`ATTENTION_RADIUS`) on links that cross or merge with i's in the junction (netconvert's
   foe matrix, :attr:`FeatureMap.foes`), not yet on their exit lane and not waiting behind their
   own red (a vehicle before its stop line whose link shows ``r``); the same quantities as
-  ``neighbours``. ``foe_mask`` (B, 2), ``foe_step_mask`` (B, 2, 20). This is what a permissive
-  left turn yields to: the neighbours ahead in i's lane never include the oncoming traffic
-  (version 2; see :data:`FEATURE_VERSION`).
+  ``neighbours``. ``foe_mask`` (B, 2), ``foe_step_mask`` (B, 2, 20). Only an actor that has to
+  yield to them gets any: one whose link shows a permissive green ``g``, or one past its stop
+  line and not yet on its exit lane (in the junction); before the line at ``r``, ``y`` or ``G``
+  the signal alone decides, and a model shown the cross traffic there learned to creep over
+  the line at red (issue 11). This is what a permissive left turn yields to: the neighbours
+  ahead in i's lane never include the oncoming traffic (version 2; see
+  :data:`FEATURE_VERSION`).
 * ``lanes`` (B, 2, 3, 5): the next two polylines of i's route, each 3 connected vectors of
   :data:`VECTOR_LENGTH` m starting at i's projection on the route centre line; a vector is
   (start x, start y relative to i, length, sin, cos of its direction). ``lane_mask`` (B, 2).
@@ -107,6 +111,8 @@ POSITION_FEATURES = 4
 #: character beyond ASCII).
 _SIGNAL_CLASS_OF_CODE = np.full(129, -1, dtype=np.int64)
 _SIGNAL_CLASS_OF_CODE[[ord(c) for c in SIGNAL_CLASSES]] = np.arange(len(SIGNAL_CLASSES))
+#: Class index of the permissive green, the one state before the stop line that shows foes.
+PERMISSIVE_CLASS = SIGNAL_CLASSES.index("g")
 
 
 @dataclass(frozen=True)
@@ -363,15 +369,17 @@ def _build(positions: np.ndarray, valid: np.ndarray, link: np.ndarray, actors: n
         for line in range(n_links):
             s[i, line], offset[i, line], _, _ = project_point(current[i, 0], current[i, 1], line,
                                                               routes)
-    # A foe still before its stop line at red waits there: it is no foe of anyone yet.
-    eligible = present & on_route
+    stop_s = np.empty(n_links)  # each link's stop line (its centre) along its route
+    for line in range(n_links):
+        stop_s[line] = project_point(0.5 * (stop_lines[line, 0, 0] + stop_lines[line, 1, 0]),
+                                     0.5 * (stop_lines[line, 0, 1] + stop_lines[line, 1, 1]),
+                                     line, routes)[0]
+    past_line = np.zeros(len(positions), dtype=np.bool_)
     for j in range(len(positions)):
-        if eligible[j] and red[j]:
-            lj = link[j]
-            mid_x = 0.5 * (stop_lines[lj, 0, 0] + stop_lines[lj, 1, 0])
-            mid_y = 0.5 * (stop_lines[lj, 0, 1] + stop_lines[lj, 1, 1])
-            if s[j, lj] < project_point(mid_x, mid_y, lj, routes)[0]:
-                eligible[j] = False
+        if on_route[j]:
+            past_line[j] = s[j, link[j]] >= stop_s[link[j]]
+    # A foe still before its stop line at red waits there: it is no foe of anyone yet.
+    eligible = present & on_route & ~(red & ~past_line)
     points = np.empty((N_POLYLINES * VECTORS_PER_POLYLINE + 1, 2))
     for b in range(len(actors)):
         a = actors[b]
@@ -394,7 +402,8 @@ def _build(positions: np.ndarray, valid: np.ndarray, link: np.ndarray, actors: n
             lo = candidate_start[b]
             candidates = candidate_order[lo:lo + candidate_count[b]]
             nearest = _neighbours(a, candidates, la, present, current, s, offset, half_width)
-            nearest_foes = _foes(a, candidates, link, eligible, current, foe_matrix[la])
+            if on_route[a] and (signal_class[b] == PERMISSIVE_CLASS or past_line[a]):
+                nearest_foes = _foes(a, candidates, link, eligible, current, foe_matrix[la])
         _fill_others(b, a, nearest, cx, cy, xy, velocity, acceleration, mask, neighbours,
                      neighbour_mask, neighbour_step_mask)
         _fill_others(b, a, nearest_foes, cx, cy, xy, velocity, acceleration, mask, foes, foe_mask,

@@ -89,7 +89,14 @@ SWEEPS: dict[str, dict[str, dict]] = {
                               "inttrajsim-braking-penalty-x30-plans=inttrajsim:results/paper/"
                               "checkpoints_braking_penalty_x30/inttrajsim/best.pt@5",
                               "earlier-braking-penalty-x30-plans=earlier:results/paper/"
-                              "checkpoints_braking_penalty_x30/earlier/best.pt@5"],
+                              "checkpoints_braking_penalty_x30/earlier/best.pt@5",
+                              # both x30 models given the foe branch (the oncoming traffic of a
+                              # permissive left) and fine-tuned 2 more epochs (train
+                              # --fine-tune --foes --feasibility-weight 1 --braking-weight 30)
+                              "inttrajsim-foes-x30-plans=inttrajsim:results/paper/"
+                              "checkpoints_foes_x30/inttrajsim/best.pt@5",
+                              "earlier-foes-x30-plans=earlier:results/paper/"
+                              "checkpoints_foes_x30/earlier/best.pt@5"],
                   "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
     },
     "ci": {
