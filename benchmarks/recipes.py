@@ -117,6 +117,19 @@ for _model, _name, _folder in (("inttrajsim", "backward penalty", "backward_pena
                                 "braking_penalty_x30")):
     VARIANTS[f"{_model} recovery, forced stops dropped, {_name} + 0.5 s plans"] = (
         _model, f"results/paper/checkpoints_{_folder}/{_model}/best.pt", (), 5)
+#: The 30x recipe with the foe branch (the two nearest vehicles on crossing or merging links:
+#: the oncoming traffic a permissive left yields to): the forced-stops-dropped checkpoints
+#: fine-tuned 2 epochs with the penalty as for 30x, the branch added (train --fine-tune
+#: .../checkpoints_stops_dropped/MODEL/best.pt --foes --epochs 2 --feasibility-weight 1
+#: --braking-weight 30 --threads 2); and the 30x checkpoint given the branch and fine-tuned 2
+#: more epochs the same way (4 epochs of the penalty in all).
+for _model in ("inttrajsim", "earlier"):
+    VARIANTS[f"{_model} recovery, forced stops dropped, 30x braking penalty, foes "
+             f"+ 0.5 s plans"] = (_model, f"results/paper/checkpoints_foes_x30/{_model}/best.pt",
+                                  (), 5)
+VARIANTS["inttrajsim recovery, forced stops dropped, 30x braking penalty then foes and 2 more "
+         "epochs + 0.5 s plans"] = (
+    "inttrajsim", "results/paper/checkpoints_x30_then_foes/inttrajsim/best.pt", (), 5)
 #: The same recipe with the creep perturbation down to 1 mm/s (--creep-min-speed 0.001),
 #: stopped after 4 of 8 epochs for the session's time: an ablation trained shorter.
 _CREEP = "inttrajsim recovery, forced stops dropped, creep from 1 mm/s (4 epochs) + 0.5 s plans"

@@ -272,6 +272,18 @@ def _kinematics(positions: np.ndarray, valid: np.ndarray
 
 
 @numba.njit
+def _two_smallest(j: int, key: float, first: int, second: int, key_first: float,
+                  key_second: float) -> tuple[int, int, float, float]:
+    """The two vehicles with the smallest keys so far once j (with ``key``) is offered; ties
+    keep the earlier one."""
+    if key < key_first:
+        return j, first, key, key_first
+    if key < key_second:
+        return first, j, key_first, key
+    return first, second, key_first, key_second
+
+
+@numba.njit
 def _neighbours(a: int, candidates: np.ndarray, link: int, present: np.ndarray,
                 current: np.ndarray, s: np.ndarray, offset: np.ndarray,
                 half_width: float) -> tuple[int, int]:
@@ -292,12 +304,9 @@ def _neighbours(a: int, candidates: np.ndarray, link: int, present: np.ndarray,
         gap = _rounded(s[j, link] - s[a, link])
         lateral = _rounded(abs(offset[j, link] - offset[a, link]))
         dist = _rounded(np.hypot(current[j, 0] - current[a, 0], current[j, 1] - current[a, 1]))
-        if not (gap > 0.0 and lateral <= half_width and dist <= ATTENTION_RADIUS):
-            continue
-        if gap < gap_first:
-            first, second, gap_first, gap_second = j, first, gap, gap_first
-        elif gap < gap_second:
-            second, gap_second = j, gap
+        if gap > 0.0 and lateral <= half_width and dist <= ATTENTION_RADIUS:
+            first, second, gap_first, gap_second = _two_smallest(j, gap, first, second,
+                                                                 gap_first, gap_second)
     return first, second
 
 
@@ -313,12 +322,9 @@ def _foes(a: int, candidates: np.ndarray, link: np.ndarray, eligible: np.ndarray
         if j == a or not eligible[j] or not foe_links[link[j]]:
             continue
         dist = _rounded(np.hypot(current[j, 0] - current[a, 0], current[j, 1] - current[a, 1]))
-        if dist > ATTENTION_RADIUS:
-            continue
-        if dist < dist_first:
-            first, second, dist_first, dist_second = j, first, dist, dist_first
-        elif dist < dist_second:
-            second, dist_second = j, dist
+        if dist <= ATTENTION_RADIUS:
+            first, second, dist_first, dist_second = _two_smallest(j, dist, first, second,
+                                                                   dist_first, dist_second)
     return first, second
 
 
