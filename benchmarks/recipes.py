@@ -127,6 +127,10 @@ for _model in ("inttrajsim", "earlier"):
     VARIANTS[f"{_model} recovery, forced stops dropped, 30x braking penalty, foes "
              f"+ 0.5 s plans"] = (_model, f"results/paper/checkpoints_foes_x30/{_model}/best.pt",
                                   (), 5)
+#: The control: the 30x fine-tuning run again exactly as the foe run (2 torch threads), no foes.
+VARIANTS["inttrajsim recovery, forced stops dropped, 30x braking penalty, 2 threads + 0.5 s "
+         "plans"] = ("inttrajsim", "results/paper/checkpoints_x30_threads2/inttrajsim/best.pt",
+                     (), 5)
 VARIANTS["inttrajsim recovery, forced stops dropped, 30x braking penalty then foes and 2 more "
          "epochs + 0.5 s plans"] = (
     "inttrajsim", "results/paper/checkpoints_x30_then_foes/inttrajsim/best.pt", (), 5)
