@@ -90,13 +90,10 @@ SWEEPS: dict[str, dict[str, dict]] = {
                               "checkpoints_braking_penalty_x30/inttrajsim/best.pt@5",
                               "earlier-braking-penalty-x30-plans=earlier:results/paper/"
                               "checkpoints_braking_penalty_x30/earlier/best.pt@5",
-                              # both x30 models given the foe branch (the oncoming traffic of a
-                              # permissive left) and fine-tuned 2 more epochs (train
-                              # --fine-tune --foes --feasibility-weight 1 --braking-weight 30)
-                              "inttrajsim-foes-x30-plans=inttrajsim:results/paper/"
-                              "checkpoints_foes_x30/inttrajsim/best.pt@5",
-                              "earlier-foes-x30-plans=earlier:results/paper/"
-                              "checkpoints_foes_x30/earlier/best.pt@5"],
+                              # the same x30 fine-tuning run again at 2 torch threads (the
+                              # committed x30 run had 1): is the recipe's result the run's?
+                              "inttrajsim-braking-penalty-x30-rerun-plans=inttrajsim:results/"
+                              "paper/checkpoints_x30_threads2/inttrajsim/best.pt@5"],
                   "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
     },
     "ci": {
