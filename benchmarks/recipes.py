@@ -131,6 +131,10 @@ for _model in ("inttrajsim", "earlier"):
 VARIANTS["inttrajsim recovery, forced stops dropped, 30x braking penalty, 2 threads + 0.5 s "
          "plans"] = ("inttrajsim", "results/paper/checkpoints_x30_threads2/inttrajsim/best.pt",
                      (), 5)
+#: ... and once more with another seed (batches, perturbations, latent noise) at 1 thread.
+VARIANTS["inttrajsim recovery, forced stops dropped, 30x braking penalty, seed 1 + 0.5 s "
+         "plans"] = ("inttrajsim", "results/paper/checkpoints_x30_seed1/inttrajsim/best.pt",
+                     (), 5)
 VARIANTS["inttrajsim recovery, forced stops dropped, 30x braking penalty then foes and 2 more "
          "epochs + 0.5 s plans"] = (
     "inttrajsim", "results/paper/checkpoints_x30_then_foes/inttrajsim/best.pt", (), 5)
