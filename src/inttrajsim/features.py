@@ -31,8 +31,8 @@ Features of actor i at time t (all float32, SI units, translation invariant):
   ``neighbours``. ``foe_mask`` (B, 2), ``foe_step_mask`` (B, 2, 20). Only an actor that has to
   yield to them gets any: one whose link shows a permissive green ``g``, or one past its stop
   line and not yet on its exit lane (in the junction); before the line at ``r``, ``y`` or ``G``
-  the signal alone decides, and a model shown the cross traffic there learned to creep over
-  the line at red (issue 11). This is what a permissive left turn yields to: the neighbours
+  the signal alone decides (a first definition that showed the cross traffic there had its
+  cars creep over the line at red: docs/recipes.md). This is what a permissive left turn yields to: the neighbours
   ahead in i's lane never include the oncoming traffic (version 2; see
   :data:`FEATURE_VERSION`).
 * ``lanes`` (B, 2, 3, 5): the next two polylines of i's route, each 3 connected vectors of

@@ -509,7 +509,7 @@ class TrajectoryModel(nn.Module):
         self.config = config
         self.latent = LatentDecoder(enc_dim, config)
         if config.foes:
-            self.foe_encoder = NeighbourEncoder(config.hidden, N_FOES)  # FOE_BRANCH
+            self.foe_encoder = NeighbourEncoder(config.hidden, N_FOES)
             self.foe_projection = nn.Linear(config.hidden, enc_dim)
             nn.init.zeros_(self.foe_projection.weight)  # see the module docstring
             nn.init.zeros_(self.foe_projection.bias)

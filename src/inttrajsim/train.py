@@ -134,8 +134,8 @@ def _checked_init(config: TrainConfig, init: str | Path | None) -> dict | None:
     if hashlib.sha256(Path(init).read_bytes()).hexdigest() != config.init_sha256:
         raise InputError(f"{init} is not the checkpoint this fine-tuning configuration was "
                          f"made from: pass that one")
-    start = TrainConfig.from_dict(ckpt["config"]).model
-    if start != config.model and replace(start, foes=config.model.foes) != config.model:
+    start = TrainConfig.from_dict(ckpt["config"]).model  # the foe branch may be added
+    if replace(start, foes=config.model.foes) != config.model:
         raise InputError(f"{init} is of another architecture than the configuration")
     return ckpt
 
