@@ -131,10 +131,11 @@ for _model in ("inttrajsim", "earlier"):
 VARIANTS["inttrajsim recovery, forced stops dropped, 30x braking penalty, 2 threads + 0.5 s "
          "plans"] = ("inttrajsim", "results/paper/checkpoints_x30_threads2/inttrajsim/best.pt",
                      (), 5)
-#: ... and once more with another seed (batches, perturbations, latent noise) at 1 thread.
-VARIANTS["inttrajsim recovery, forced stops dropped, 30x braking penalty, seed 1 + 0.5 s "
-         "plans"] = ("inttrajsim", "results/paper/checkpoints_x30_seed1/inttrajsim/best.pt",
-                     (), 5)
+#: ... and with another seed (batches, perturbations, latent noise) at 1 and at 2 threads.
+for _threads, _suffix in ((1, ""), (2, "_threads2")):
+    VARIANTS[f"inttrajsim recovery, forced stops dropped, 30x braking penalty, seed 1"
+             f"{', 2 threads' if _threads == 2 else ''} + 0.5 s plans"] = (
+        "inttrajsim", f"results/paper/checkpoints_x30_seed1{_suffix}/inttrajsim/best.pt", (), 5)
 VARIANTS["inttrajsim recovery, forced stops dropped, 30x braking penalty then foes and 2 more "
          "epochs + 0.5 s plans"] = (
     "inttrajsim", "results/paper/checkpoints_x30_then_foes/inttrajsim/best.pt", (), 5)
