@@ -118,7 +118,8 @@ def fine_tune_config(checkpoint: str | Path, model: str, epochs: int, seed: int,
         raise InputError(f"{checkpoint} reads the foes already: fine-tune it without --foes")
     model_config = replace(trained.model, foes=True) if add_foes else trained.model
     return replace(trained, model=model_config, epochs=epochs, seed=seed,
-                   feasibility_weight=feasibility_weight, braking_weight=braking_weight, braking_limit=braking_limit,
+                   feasibility_weight=feasibility_weight, braking_weight=braking_weight,
+                   braking_limit=braking_limit,
                    anneal_epochs=0.0,
                    learning_rate=trained.learning_rate * trained.lr_decay**trained.epochs,
                    init_sha256=hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest())

@@ -32,9 +32,9 @@ Features of actor i at time t (all float32, SI units, translation invariant):
   yield to them gets any: one whose link shows a permissive green ``g``, or one past its stop
   line and not yet on its exit lane (in the junction); before the line at ``r``, ``y`` or ``G``
   the signal alone decides (a first definition that showed the cross traffic there had its
-  cars creep over the line at red: docs/recipes.md). This is what a permissive left turn yields to: the neighbours
-  ahead in i's lane never include the oncoming traffic (version 2; see
-  :data:`FEATURE_VERSION`).
+  cars creep over the line at red: docs/recipes.md). This is what a permissive left turn
+  yields to: the neighbours ahead in i's lane never include the oncoming traffic (version 2;
+  see :data:`FEATURE_VERSION`).
 * ``lanes`` (B, 2, 3, 5): the next two polylines of i's route, each 3 connected vectors of
   :data:`VECTOR_LENGTH` m starting at i's projection on the route centre line; a vector is
   (start x, start y relative to i, length, sin, cos of its direction). ``lane_mask`` (B, 2).
@@ -130,9 +130,14 @@ class FeatureMap:
     lane_half_width: float  # half the lane width: the neighbour corridor around the actor
     foes: np.ndarray  # (n_links, n_links) bool: the links cross or merge in the junction
     route_set: PolylineSet = field(init=False, repr=False)  # the routes, projected onto at once
+    stop_s: np.ndarray = field(init=False, repr=False)  # (n_links,): stop line along its route
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "route_set", PolylineSet(self.routes))
+        route_set = PolylineSet(self.routes)
+        object.__setattr__(self, "route_set", route_set)
+        # Each link's stop line (its centre) as an arc length along the link's own route.
+        along = route_set.project(self.stop_lines.mean(axis=1))[0]
+        object.__setattr__(self, "stop_s", np.ascontiguousarray(np.diagonal(along)))
 
     @classmethod
     def from_map(cls, imap: IntersectionMap) -> FeatureMap:
@@ -357,11 +362,13 @@ def _build(positions: np.ndarray, valid: np.ndarray, link: np.ndarray, actors: n
            signal_class: np.ndarray, red: np.ndarray, on_route: np.ndarray,
            candidate_order: np.ndarray, candidate_start: np.ndarray,
            candidate_count: np.ndarray, routes: tuple, stop_lines: np.ndarray,
-           origin: np.ndarray, half_width: float, foe_matrix: np.ndarray, out: tuple) -> None:
+           origin: np.ndarray, half_width: float, foe_matrix: np.ndarray, stop_s: np.ndarray,
+           out: tuple) -> None:
     """Fill the feature arrays ``out`` (in :class:`Features` order) of every actor; actor b's
     neighbour and foe candidates are ``candidate_order[candidate_start[b]:][:candidate_count
     [b]]``, ``signal_class[b]`` its link's state class, -1 where none is shown; per vehicle,
-    ``red``: its link shows r, ``on_route``: on a known link and not yet on its exit lane."""
+    ``red``: its link shows r, ``on_route``: on a known link and not yet on its exit lane;
+    ``stop_s``: each link's stop line along its route (:attr:`FeatureMap.stop_s`)."""
     (history, history_mask, neighbours, neighbour_mask, neighbour_step_mask, lanes, lane_mask,
      signal, signal_mask, position, foes, foe_mask, foe_step_mask) = out
     n_links = len(routes[-1])
@@ -375,11 +382,6 @@ def _build(positions: np.ndarray, valid: np.ndarray, link: np.ndarray, actors: n
         for line in range(n_links):
             s[i, line], offset[i, line], _, _ = project_point(current[i, 0], current[i, 1], line,
                                                               routes)
-    stop_s = np.empty(n_links)  # each link's stop line (its centre) along its route
-    for line in range(n_links):
-        stop_s[line] = project_point(0.5 * (stop_lines[line, 0, 0] + stop_lines[line, 1, 0]),
-                                     0.5 * (stop_lines[line, 0, 1] + stop_lines[line, 1, 1]),
-                                     line, routes)[0]
     past_line = np.zeros(len(positions), dtype=np.bool_)
     for j in range(len(positions)):
         if on_route[j]:
@@ -514,7 +516,7 @@ def build_features(fmap: FeatureMap, scene: Scene, actors: np.ndarray | None = N
                       for name, (shape, dtype) in feature_shapes().items()})
     _build(positions, valid, link, actors, signal_class, red, on_route, order, start, count,
            fmap.route_set.arrays, fmap.stop_lines, fmap.origin, fmap.lane_half_width,
-           np.ascontiguousarray(fmap.foes, dtype=bool), tuple(out.arrays().values()))
+           np.ascontiguousarray(fmap.foes, dtype=bool), fmap.stop_s, tuple(out.arrays().values()))
     return out
 
 

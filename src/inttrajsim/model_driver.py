@@ -113,7 +113,8 @@ class OnnxPlan:
 #: at the vehicle, is dropped (the vehicle stands instead of reversing). ``decel_limit``: a
 #: step may not be slower than the vehicle's last one by more than
 #: :data:`.constants.SUMO_DECEL` per second (a shorter step is lengthened to that speed along
-#: its own direction, along the route where it has none): the braking capability SUMO gives the same cars.
+#: its own direction, along the route where it has none): the braking capability SUMO gives
+#: the same cars.
 RULES = ("decel_limit", "hold_at_red", "no_reverse")
 #: Speed (m/s) below which ``hold_at_red`` holds a car still.
 HOLD_SPEED = 1.0

@@ -91,7 +91,8 @@ SWEEPS: dict[str, dict[str, dict]] = {
                               "earlier-braking-penalty-x30-plans=earlier:results/paper/"
                               "checkpoints_braking_penalty_x30/earlier/best.pt@5",
                               # the same x30 fine-tuning run again at 2 torch threads (the
-                              # committed x30 run had 1): is the recipe's result the run's?
+                              # committed x30 run had 1): its red lights show the result is
+                              # that run's, not the recipe's (docs/recipes.md)
                               "inttrajsim-braking-penalty-x30-rerun-plans=inttrajsim:results/"
                               "paper/checkpoints_x30_threads2/inttrajsim/best.pt@5"],
                   "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
