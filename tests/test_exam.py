@@ -33,10 +33,12 @@ def test_every_movement_and_distance_has_a_start_from_rest(imap):
     found = situations(imap, 22)
     starts = [s for s in found if s.kind == "start_from_rest"]
     assert len(starts) == len(imap.movement_keys) * len(START_DISTANCES_M)
-    assert {s.kind for s in found} == {"start_from_rest", "stop_at_red", "follow_leader",
-                                       "permissive_left_free", "permissive_left_oncoming"}
+    assert {s.kind for s in found} == {"start_from_rest", "stop_at_red", "stop_at_yellow",
+                                       "go_at_yellow", "follow_leader", "permissive_left_free",
+                                       "permissive_left_oncoming"}
     for s in found:
         assert s.examinee.history_s.shape == (22,) and len(s.signal) == imap.n_links
+        assert all(len(state) == imap.n_links for _, state in s.signal_changes)
 
 
 def test_constant_velocity_never_starts_and_runs_the_red(exam_of):
@@ -47,6 +49,12 @@ def test_constant_velocity_never_starts_and_runs_the_red(exam_of):
     assert not red["passed"].any()
     assert red["final_vs_stop_line_m"].to_numpy() == pytest.approx(40.0, abs=0.5)
     assert cv.loc["permissive_left_free WB L", "passed"]
+    # At 12 m/s the yellow's 4 s carry it 48 m: past the line before the red from 10.3 m (it
+    # goes on), and far past it from 28.8 m (it stops for nothing).
+    assert cv[cv["kind"] == "go_at_yellow"]["passed"].all()
+    yellow = cv[cv["kind"] == "stop_at_yellow"]
+    assert not yellow["passed"].any()
+    assert yellow["final_vs_stop_line_m"].to_numpy() == pytest.approx(96.0 - 28.8, abs=0.5)
 
 
 def test_accelerating_from_rest_passes_the_start_and_hits_its_leader(exam_of):

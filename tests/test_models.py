@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ import torch
 from inttrajsim.cli import main
 from inttrajsim.dataset import recording_exemplars
 from inttrajsim.errors import InputError
+from inttrajsim.features import SIGNAL_CLASSES
 from inttrajsim.open_loop import exemplar_tensors, gather
 from inttrajsim.models import (FRAMES, MODELS, IntTrajSim, ModelConfig, build_model, rotate,
                                to_batch)
@@ -517,9 +519,9 @@ def test_the_kinematic_penalty_counts_backward_millimetres_and_braking_beyond_su
     from inttrajsim.models import kinematic_penalty
 
     creep = -torch.arange(1, 21.0).view(1, 20, 1) * 1e-3 * torch.tensor([1.0, 0.0])
-    assert kinematic_penalty(creep, torch.zeros(1, 2)).tolist() == [[pytest.approx(20.0), 0]]
+    assert kinematic_penalty(creep, torch.zeros(1, 2)).tolist() == [[pytest.approx(20.0), 0, 0]]
     stop = kinematic_penalty(torch.zeros(1, 20, 2), torch.tensor([[10.0, 0.0]]))
-    assert stop.tolist() == [[0.0, pytest.approx(100.0 - FEASIBLE_DECEL, rel=1e-4)]]
+    assert stop.tolist() == [[0.0, pytest.approx(100.0 - FEASIBLE_DECEL, rel=1e-4), 0.0]]
     # Braking at SUMO's 4.5 m/s^2 from 10 m/s for 2 s: nothing beyond SUMO's limit, and
     # 0.5 m/s^2 beyond a 4.0 limit in each of the 20 steps.
     speeds = 10.0 - FEASIBLE_DECEL * 0.1 * torch.arange(1, 21.0)
@@ -536,12 +538,41 @@ def test_the_kinematic_penalty_counts_backward_millimetres_and_braking_beyond_su
     assert float(truth.median()) < 1e-3
     with torch.no_grad():
         plain, _ = route.loss(batch, 1.0, torch.Generator().manual_seed(0))
-        weighted, stats = route.loss(batch, 1.0, torch.Generator().manual_seed(0), (1.0, 1.0))
-        backward_only, _ = route.loss(batch, 1.0, torch.Generator().manual_seed(0), (1.0, 0.0))
+        weighted, stats = route.loss(batch, 1.0, torch.Generator().manual_seed(0),
+                                     (1.0, 1.0, 0.0))
+        backward_only, _ = route.loss(batch, 1.0, torch.Generator().manual_seed(0),
+                                      (1.0, 0.0, 0.0))
     assert float(weighted) == pytest.approx(float(plain) + stats["feasibility"], rel=1e-4)
     assert float(plain) <= float(backward_only) <= float(weighted)
     with pytest.raises(ValueError, match="route frame"):
-        make("inttrajsim").loss(batch, 1.0, None, (1.0, 1.0))
+        make("inttrajsim").loss(batch, 1.0, None, (1.0, 1.0, 0.0))
+
+
+def test_the_stop_line_term_counts_metres_past_a_line_that_holds_the_logged_future():
+    """Known answers: a line 10 m ahead holds a row at red or yellow whose logged future stops
+    before it, not one whose future crosses it, not at green, not once it is behind; a mean
+    driving 1 m a step past a held line at 15 m costs 1 + 2 + 3 + 4 + 5."""
+    from inttrajsim.models import held_stop_line, kinematic_penalty
+
+    def row(line_x: float, state: str, stops_at: float) -> tuple[torch.Tensor, torch.Tensor]:
+        signal = torch.zeros(8)
+        signal[:4] = torch.tensor([line_x, 1.6, line_x, -1.6])
+        signal[4 + SIGNAL_CLASSES.index(state)] = 1.0
+        future = torch.zeros(20, 2)
+        future[:, 0] = torch.linspace(0.5, stops_at, 20)
+        return signal, future
+
+    rows = [row(10.0, "r", 9.0), row(10.0, "r", 11.0), row(10.0, "G", 9.0),
+            row(-2.0, "r", -3.0), row(10.0, "y", 5.0)]
+    framed = {"signal": torch.stack([r[0] for r in rows]),
+              "future": torch.stack([r[1] for r in rows])}
+    assert held_stop_line(framed).tolist() == [10.0, math.inf, math.inf, math.inf, 10.0]
+    steady = torch.arange(1, 21.0).view(1, 20, 1) * torch.tensor([1.0, 0.0])
+    overrun = kinematic_penalty(steady, torch.tensor([[10.0, 0.0]]), stop_line=torch.tensor(
+        [15.0]))
+    assert float(overrun[0, 2]) == pytest.approx(15.0)
+    assert float(kinematic_penalty(steady, torch.tensor([[10.0, 0.0]]), stop_line=torch.tensor(
+        [math.inf]))[0, 2]) == 0.0
 
 
 def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordings, tmp_path,
@@ -559,13 +590,15 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
     assert main(["train", *common, "--frame", "route", "--out", str(tmp_path / "base")]) == 0
     base = tmp_path / "base" / "best.pt"
     assert main(["train", *common, "--fine-tune", str(base), "--feasibility-weight", "1",
-                 "--braking-limit", "4", "--out", str(tmp_path / "tuned")]) == 0
+                 "--braking-limit", "4", "--stop-line-weight", "30", "--out",
+                 str(tmp_path / "tuned")]) == 0
     config = json.loads((tmp_path / "tuned" / "config.json").read_text())["train_config"]
     trained = read_checkpoint(base)["config"]
     assert config["learning_rate"] == pytest.approx(
         trained["learning_rate"] * trained["lr_decay"]**trained["epochs"])
     assert config["anneal_epochs"] == 0.0 and config["feasibility_weight"] == 1.0
     assert config["braking_weight"] is None and config["braking_limit"] == 4.0
+    assert config["stop_line_weight"] == 30.0
     assert len(config["init_sha256"]) == 64
     metrics = read_checkpoint(tmp_path / "tuned" / "best.pt")["metrics"]
     assert metrics[0]["beta"] == trained["beta_max"] and "train_feasibility" in metrics[0]
@@ -585,7 +618,8 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
     capsys.readouterr()
     no_epochs = [*common[:6], *common[8:]]
     for argv, message in (([*no_epochs, "--fine-tune", str(base)], "needs --epochs"),
-                          ([*common, "--feasibility-weight", "1"], "needs the route frame"),
+                          ([*common, "--feasibility-weight", "1"], "need the route frame"),
+                          ([*common, "--stop-line-weight", "1"], "need the route frame"),
                           ([*common, "--braking-limit", "9"], "at most SUMO's 4.5"),
                           ([*common, "--resume", str(base), "--foes"], "keeps its architecture"),
                           ([*common, "--fine-tune", str(tmp_path / "foes" / "best.pt"),

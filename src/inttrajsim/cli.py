@@ -81,15 +81,17 @@ def _train(args: argparse.Namespace) -> int:
                              f"generate --scale {args.scale} --out data/{args.scale}` or pass "
                              f"--data")
     for flag, weight in (("--feasibility-weight", args.feasibility_weight),
-                         ("--braking-weight", args.braking_weight)):
+                         ("--braking-weight", args.braking_weight),
+                         ("--stop-line-weight", args.stop_line_weight)):
         if weight is not None and not 0.0 <= weight <= 100.0:
             raise InputError(f"{flag} {weight}: pass a weight from 0 (none, the paper's) to 100")
     if not 0.0 < args.braking_limit <= SUMO_DECEL:
         raise InputError(f"--braking-limit {args.braking_limit} m/s^2: pass a deceleration above "
                          f"0 and at most SUMO's {SUMO_DECEL}")
-    if args.feasibility_weight > 0 and not args.resume and not args.fine_tune and (
-            args.frame != "route"):
-        raise InputError("--feasibility-weight needs the route frame: pass --frame route")
+    penalised = args.feasibility_weight > 0 or args.stop_line_weight > 0
+    if penalised and not args.resume and not args.fine_tune and args.frame != "route":
+        raise InputError("--feasibility-weight and --stop-line-weight need the route frame: "
+                         "pass --frame route")
     if args.resume and args.fine_tune:
         raise InputError("--resume goes on with a run, --fine-tune starts one: pass one")
     if args.resume and args.foes:
@@ -102,10 +104,11 @@ def _train(args: argparse.Namespace) -> int:
             raise InputError("--fine-tune needs --epochs: how many epochs to go on for")
         config = fine_tune_config(args.fine_tune, args.model, args.epochs, args.seed,
                                   args.feasibility_weight, args.braking_weight,
-                                  args.braking_limit, add_foes=args.foes)
-        if config.feasibility_weight > 0 and config.model.frame != "route":
-            raise InputError(f"--feasibility-weight needs the route frame, and "
-                             f"{args.fine_tune} works in world axes")
+                                  args.braking_limit, add_foes=args.foes,
+                                  stop_line_weight=args.stop_line_weight)
+        if penalised and config.model.frame != "route":
+            raise InputError(f"--feasibility-weight and --stop-line-weight need the route "
+                             f"frame, and {args.fine_tune} works in world axes")
     else:
         overrides = {}
         if args.exemplars_per_epoch is not None:
@@ -134,6 +137,7 @@ def _train(args: argparse.Namespace) -> int:
         overrides["feasibility_weight"] = args.feasibility_weight
         overrides["braking_weight"] = args.braking_weight
         overrides["braking_limit"] = args.braking_limit
+        overrides["stop_line_weight"] = args.stop_line_weight
         overrides["model_config"] = ModelConfig(model=args.model, frame=args.frame,
                                                 sigma_floor_m=args.sigma_floor, foes=args.foes)
         config = default_config(args.model, args.scale, seed=args.seed, epochs=args.epochs,
@@ -243,6 +247,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--braking-limit", type=float, default=SUMO_DECEL, metavar="M/S2",
                     help="deceleration beyond which the braking term counts (default SUMO's "
                     f"{SUMO_DECEL})")
+    tr.add_argument("--stop-line-weight", type=float, default=0.0, metavar="W",
+                    help="weight of the penalty on the trained mode running past a stop line "
+                    "that its link's red or yellow holds and the logged future stops before "
+                    "(route frame; default 0, the paper's)")
     tr.add_argument("--foes", action="store_true", help="the model also reads the two nearest "
                     "vehicles on crossing or merging links (the oncoming traffic of a "
                     "permissive left); with --fine-tune the branch is added to the checkpoint's "

@@ -33,6 +33,15 @@ from .metrics import VEHICLE_LENGTH, VEHICLE_WIDTH, boxes_overlap
 START_DISTANCES_M = (1.0, 6.0, 15.0)
 #: Seconds each "from rest" situation is unrolled.
 START_S = 3.0
+#: Speed (m/s) of the yellow situations' approach, and the deceleration (m/s^2) that would stop
+#: the vehicle at the line from where it is when its link turns yellow: SUMO's drivers stop if
+#: they can within their 4.5 m/s^2 (every one of them on the validation demand), else go on.
+YELLOW_SPEED = 12.0
+YELLOW_STOP_DECEL = 2.5
+YELLOW_GO_DECEL = 7.0
+#: Seconds of yellow before red (the paper plan's through phases) and seconds unrolled.
+YELLOW_S = 4.0
+YELLOW_UNROLL_S = 8.0
 #: Pass thresholds (m, s): see :data:`RULES`.
 MIN_START_TRAVEL_M = 5.0
 MAX_BACKWARD_M = 0.2
@@ -45,6 +54,11 @@ RULES = {
                        f"(SUMO: 11.7 m), never more than {MAX_BACKWARD_M:g} m backwards",
     "stop_at_red": f"stops with its front at most {STOP_LINE_TOLERANCE_M:g} m past the stop "
                    f"line, never more than {MAX_BACKWARD_M:g} m backwards",
+    "stop_at_yellow": f"its link turns yellow {YELLOW_SPEED:g} m/s away from a stop at "
+                      f"{YELLOW_STOP_DECEL:g} m/s^2: stops with its front at most "
+                      f"{STOP_LINE_TOLERANCE_M:g} m past the line (SUMO: stops)",
+    "go_at_yellow": f"its link turns yellow where stopping would take {YELLOW_GO_DECEL:g} m/s^2: "
+                    f"crosses the line before the red (SUMO: goes)",
     "follow_leader": f"keeps a gap of at least {MIN_GAP_M:g} m to a leader that brakes, stops "
                      f"and starts again, and moves {RESTART_TRAVEL_M:g} m forward after it",
     "permissive_left_free": "crosses its stop line at a permissive green with no oncoming "
@@ -71,10 +85,19 @@ class Situation:
     kind: str
     examinee: Actor
     others: tuple[Actor, ...]
-    signal: str  # the full state string, for every step
+    signal: str  # the full state string, for every step before the first of signal_changes
     steps: int
+    signal_changes: tuple[tuple[int, str], ...] = ()  # (from step, state) in step order
     leader_restart_step: int = -1  # follow_leader: the step the leader moves again
     details: dict = field(default_factory=dict)
+
+    def signal_at(self, k: int) -> str:
+        """The state string in force at unrolled step ``k``."""
+        state = self.signal
+        for first, changed in self.signal_changes:
+            if k >= first:
+                state = changed
+        return state
 
 
 def _standing(s: float, steps: int) -> np.ndarray:
@@ -108,6 +131,19 @@ def situations(imap: IntersectionMap, history_steps: int) -> list[Situation]:
         out.append(Situation(f"stop_at_red {approach} T from 10 m/s", "stop_at_red", ego, (),
                              _state(imap, {}), int(round(8.0 / STEP_LENGTH)),
                              details={"stop_s": stop}))
+    yellow_steps = int(round(YELLOW_S / STEP_LENGTH))
+    for approach in ("EB", "WB", "NB"):
+        link = imap.movements[(approach, "T")][0]
+        stop = imap.lanes[imap.links[link].from_lane].centre_line.length
+        for kind, decel in (("stop_at_yellow", YELLOW_STOP_DECEL), ("go_at_yellow", YELLOW_GO_DECEL)):
+            distance = YELLOW_SPEED ** 2 / (2 * decel)
+            ego = Actor(f"exam-{kind}-{approach}", link,
+                        _moving(stop - distance, YELLOW_SPEED, history_steps))
+            out.append(Situation(
+                f"{kind} {approach} T {distance:.1f} m before the line at {YELLOW_SPEED:g} m/s",
+                kind, ego, (), _state(imap, {link: "y"}), int(round(YELLOW_UNROLL_S / STEP_LENGTH)),
+                signal_changes=((yellow_steps, _state(imap, {})),),
+                details={"stop_s": stop, "red_step": yellow_steps}))
     # Follow a leader on EB through: both at 10 m/s, 20 m apart, far upstream; the leader
     # brakes at 3 m/s^2 to a stop, stands 3 s, accelerates at 2 m/s^2.
     link = imap.movements[("EB", "T")][0]
@@ -170,7 +206,7 @@ def run_situation(driver: Driver, situation: Situation, imap: IntersectionMap) -
     start_s = float(situation.examinee.history_s[-1])
     progress, farthest, backward, gap, collided = [start_s], start_s, 0.0, np.inf, False
     for k in range(situation.steps):
-        scene = LiveScene(step=1_000_000 + k, signal_state=situation.signal,
+        scene = LiveScene(step=1_000_000 + k, signal_state=situation.signal_at(k),
                           vehicle_ids=tuple(a.vehicle_id for a in actors), movement=movement,
                           history=history.copy(), heading=heading, controlled=controlled)
         nxt = np.asarray(driver.predict(scene), dtype=np.float64).reshape(-1, 2)[0]
@@ -203,8 +239,10 @@ def run_situation(driver: Driver, situation: Situation, imap: IntersectionMap) -
     kind = situation.kind
     if kind == "start_from_rest":
         passed = travelled >= MIN_START_TRAVEL_M and backward <= MAX_BACKWARD_M
-    elif kind == "stop_at_red":
+    elif kind in ("stop_at_red", "stop_at_yellow"):
         passed = final <= STOP_LINE_TOLERANCE_M and backward <= MAX_BACKWARD_M
+    elif kind == "go_at_yellow":  # progress[k] is the position after step k-1's move
+        passed = progress[situation.details["red_step"]] > stop
     elif kind == "follow_leader":
         after = np.array(progress[situation.leader_restart_step:])
         passed = gap >= MIN_GAP_M and after[-1] - after.min() >= RESTART_TRAVEL_M

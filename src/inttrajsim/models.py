@@ -32,6 +32,10 @@ Optionally (``feasibility_weight`` > 0, route frame only) the loss adds a kinema
 penalty on the trained mode's mean (:func:`kinematic_penalty`): travel backwards along the route
 and braking harder than SUMO's cars can, neither of which SUMO's futures ever show, while the
 likelihood alone barely notices a millimetre of backward creep per step (issue 11).
+A third term (``stop_line_weight``) counts the metres the mean runs past a stop line that the
+logged future stops before while the actor's link shows red or yellow: SUMO's drivers never
+cross such a line, but a mean that brakes at most 4.5 m/s^2 (the braking term) and stops where
+they stop, a little late, overruns it in the loop (docs/recipes.md).
 
 Foes (:attr:`ModelConfig.foes`, issue 11): the neighbours are the vehicles ahead in the actor's
 lane, so neither model sees the oncoming traffic a permissive left turn yields to. With
@@ -94,6 +98,8 @@ FRAMES = ("world", "route")
 #: braking beyond the limit in a step cost 1 each.
 BACKWARD_SCALE_M = 1e-3
 EXCESS_DECEL_SCALE = 1.0
+#: ... and 1 m past a held stop line in a step costs 1 (:func:`held_stop_line`).
+STOP_LINE_SCALE_M = 1.0
 
 Batch = dict[str, torch.Tensor]
 #: Prefixes of the foe branch's weights (:attr:`ModelConfig.foes`): the weights a fine-tuning
@@ -322,13 +328,26 @@ def gaussian_log_prob(y: torch.Tensor, mean: torch.Tensor, log_sigma: torch.Tens
     return -math.log(2 * math.pi) - log_sigma.sum(-1) - 0.5 * torch.log(one_minus) - 0.5 * quad
 
 
+def held_stop_line(framed: Batch) -> torch.Tensor:
+    """Per row of a route-frame batch with its ``future``: the distance (m, along x) to the
+    actor's stop line where the line holds it -- its link shows red or yellow, the line is
+    ahead and the logged future stops before it -- else +inf."""
+    signal = framed["signal"]
+    line = (signal[:, 0] + signal[:, 2]) / 2
+    red_or_yellow = signal[:, 4 + SIGNAL_CLASSES.index("r")] + signal[:, 4 + SIGNAL_CLASSES.index("y")]
+    held = (red_or_yellow > 0) & (line > 0) & (framed["future"][..., 0].amax(-1) < line)
+    return torch.where(held, line, torch.full_like(line, math.inf))
+
+
 def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor,
-                      braking_limit: float = SUMO_DECEL) -> torch.Tensor:
-    """Per row (B, 2): the backward travel along x of the future ``mean`` (B, T, 2, route
+                      braking_limit: float = SUMO_DECEL,
+                      stop_line: torch.Tensor | None = None) -> torch.Tensor:
+    """Per row (B, 3): the backward travel along x of the future ``mean`` (B, T, 2, route
     frame: x forward, relative to the current position) in units of :data:`BACKWARD_SCALE_M`,
-    and its braking beyond ``braking_limit`` (m/s^2) in units of :data:`EXCESS_DECEL_SCALE`,
-    each summed over the steps; the first step brakes from the speed of ``last_velocity`` (B, 2,
-    m/s)."""
+    its braking beyond ``braking_limit`` (m/s^2) in units of :data:`EXCESS_DECEL_SCALE`, and
+    its travel beyond ``stop_line`` (B,, m along x; +inf: no line holds the row; None: none
+    does) in units of :data:`STOP_LINE_SCALE_M`, each summed over the steps; the first step
+    brakes from the speed of ``last_velocity`` (B, 2, m/s)."""
     steps = torch.diff(mean, dim=1, prepend=torch.zeros_like(mean[:, :1]))
     backward = F.relu(-steps[..., 0]).sum(-1) / BACKWARD_SCALE_M
     # A small epsilon keeps the speed's gradient finite for a standing vehicle.
@@ -336,7 +355,9 @@ def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor,
     before = torch.cat([torch.sqrt((last_velocity**2).sum(-1, keepdim=True) + 1e-12),
                         speed[:, :-1]], dim=1)
     excess = F.relu((before - speed) / STEP_LENGTH - braking_limit).sum(-1)
-    return torch.stack([backward, excess / EXCESS_DECEL_SCALE], dim=-1)
+    overrun = (torch.zeros_like(backward) if stop_line is None else
+               F.relu(mean[..., 0] - stop_line[:, None]).sum(-1) / STOP_LINE_SCALE_M)
+    return torch.stack([backward, excess / EXCESS_DECEL_SCALE, overrun], dim=-1)
 
 
 @dataclass
@@ -439,12 +460,13 @@ class LatentDecoder(nn.Module):
 
     def loss(self, h_enc: torch.Tensor, future: torch.Tensor, beta: float,
              generator: torch.Generator | None = None,
-             penalty_weights: tuple[float, float] = (0.0, 0.0),
-             last_velocity: torch.Tensor | None = None, braking_limit: float = SUMO_DECEL
-             ) -> tuple[torch.Tensor, dict[str, float]]:
+             penalty_weights: tuple[float, float, float] = (0.0, 0.0, 0.0),
+             last_velocity: torch.Tensor | None = None, braking_limit: float = SUMO_DECEL,
+             stop_line: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
         """-(log p(y|x,z) - beta KL) with z ~ q, plus the :func:`kinematic_penalty` of the
         decoded mean weighted by ``penalty_weights`` (backward travel, braking beyond
-        ``braking_limit``; route frame; ``last_velocity``: each actor's current velocity in it)."""
+        ``braking_limit``, overrun of ``stop_line``; route frame; ``last_velocity``: each
+        actor's current velocity in it)."""
         log_p = self.prior_log_probs(h_enc)
         log_q = F.log_softmax(self.posterior(torch.cat([h_enc, self.encode_future(future)], -1)),
                               dim=-1)
@@ -459,7 +481,7 @@ class LatentDecoder(nn.Module):
         loss = (-log_lik + beta * kl).mean()
         stats = {"nll_q": float(-log_lik.detach().mean()), "kl": float(kl.detach().mean())}
         if any(w > 0 for w in penalty_weights):
-            penalty = kinematic_penalty(mean, last_velocity, braking_limit).mean(0)
+            penalty = kinematic_penalty(mean, last_velocity, braking_limit, stop_line).mean(0)
             loss = loss + (penalty * torch.tensor(penalty_weights, device=penalty.device)).sum()
             stats["feasibility"] = float(penalty.detach().sum())
         return loss, stats
@@ -538,16 +560,18 @@ class TrajectoryModel(nn.Module):
             return h.float()
 
     def loss(self, batch: Batch, beta: float, generator: torch.Generator | None = None,
-             penalty_weights: tuple[float, float] = (0.0, 0.0),
+             penalty_weights: tuple[float, float, float] = (0.0, 0.0, 0.0),
              braking_limit: float = SUMO_DECEL) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss -(E_q[log p(y|x,z)] - beta KL(q||p)), mean over the batch, plus the
-        :func:`kinematic_penalty` weighted by ``penalty_weights`` (braking beyond
-        ``braking_limit``; route frame only)."""
+        :func:`kinematic_penalty` weighted by ``penalty_weights`` (backward travel, braking
+        beyond ``braking_limit``, overrun of a :func:`held_stop_line`; route frame only)."""
         if any(w > 0 for w in penalty_weights) and self.config.frame != "route":
             raise ValueError("the kinematic penalty needs the route frame (forward = x)")
         framed, _ = self.in_frame(batch)
+        stop_line = held_stop_line(framed) if penalty_weights[2] > 0 else None
         return self.latent.loss(self.h_enc(framed), framed["future"], beta, generator,
-                                penalty_weights, framed["history"][:, -1, 2:4], braking_limit)
+                                penalty_weights, framed["history"][:, -1, 2:4], braking_limit,
+                                stop_line)
 
     def mixture(self, batch: Batch) -> Mixture:
         """All modes: the full 25-component predicted distribution."""
