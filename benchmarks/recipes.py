@@ -139,6 +139,15 @@ for _threads, _suffix in ((1, ""), (2, "_threads2")):
 VARIANTS["inttrajsim recovery, forced stops dropped, 30x braking penalty then foes and 2 more "
          "epochs + 0.5 s plans"] = (
     "inttrajsim", "results/paper/checkpoints_x30_then_foes/inttrajsim/best.pt", (), 5)
+#: The 30x recipe with the stop-line term of the penalty as heavy (--stop-line-weight 30: the
+#: trained mode must not run past a line that red or yellow holds and the logged future stops
+#: before), both models, seeds 0 and 1, 2 torch threads.
+for _model in ("inttrajsim", "earlier"):
+    for _seed in (0, 1):
+        VARIANTS[f"{_model} recovery, forced stops dropped, 30x braking + 30x stop-line penalty"
+                 f"{', seed 1' if _seed else ''} + 0.5 s plans"] = (
+            _model, f"results/paper/checkpoints_stopline_x30{'_seed1' if _seed else ''}/"
+                    f"{_model}/best.pt", (), 5)
 #: The same recipe with the creep perturbation down to 1 mm/s (--creep-min-speed 0.001),
 #: stopped after 4 of 8 epochs for the session's time: an ablation trained shorter.
 _CREEP = "inttrajsim recovery, forced stops dropped, creep from 1 mm/s (4 epochs) + 0.5 s plans"

@@ -548,10 +548,12 @@ def test_the_kinematic_penalty_counts_backward_millimetres_and_braking_beyond_su
         make("inttrajsim").loss(batch, 1.0, None, (1.0, 1.0, 0.0))
 
 
-def test_the_stop_line_term_counts_metres_past_a_line_that_holds_the_logged_future():
+def test_the_stop_line_term_counts_metres_a_plan_could_not_stop_by_a_holding_line():
     """Known answers: a line 10 m ahead holds a row at red or yellow whose logged future stops
-    before it, not one whose future crosses it, not at green, not once it is behind; a mean
-    driving 1 m a step past a held line at 15 m costs 1 + 2 + 3 + 4 + 5."""
+    before it, not one whose future crosses it, not at green, not once it is behind, and a
+    logged future that could not stop by it moves the limit to where it could; a mean driving
+    10 m/s for 2 s, 25 m from a held line, could stop only 20 + 100 / 9 m ahead."""
+    from inttrajsim.constants import SUMO_DECEL as FEASIBLE_DECEL
     from inttrajsim.models import held_stop_line, kinematic_penalty
 
     def row(line_x: float, state: str, stops_at: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -559,18 +561,24 @@ def test_the_stop_line_term_counts_metres_past_a_line_that_holds_the_logged_futu
         signal[:4] = torch.tensor([line_x, 1.6, line_x, -1.6])
         signal[4 + SIGNAL_CLASSES.index(state)] = 1.0
         future = torch.zeros(20, 2)
-        future[:, 0] = torch.linspace(0.5, stops_at, 20)
+        future[:, 0] = torch.clamp(torch.linspace(0.5, 1.5 * stops_at, 20), max=stops_at)
         return signal, future
 
     rows = [row(10.0, "r", 9.0), row(10.0, "r", 11.0), row(10.0, "G", 9.0),
             row(-2.0, "r", -3.0), row(10.0, "y", 5.0)]
+    late = torch.zeros(20, 2)
+    late[:, 0] = torch.arange(1, 21.0) * 0.45  # 4.5 m/s, 9 m: stops only 9 + 4.5^2 / 9 ahead
+    rows.append((rows[0][0], late))
     framed = {"signal": torch.stack([r[0] for r in rows]),
               "future": torch.stack([r[1] for r in rows])}
-    assert held_stop_line(framed).tolist() == [10.0, math.inf, math.inf, math.inf, 10.0]
+    limits = held_stop_line(framed).tolist()
+    assert limits[:5] == [10.0, math.inf, math.inf, math.inf, 10.0]
+    assert limits[5] == pytest.approx(9.0 + 4.5**2 / (2 * FEASIBLE_DECEL), rel=1e-5)
     steady = torch.arange(1, 21.0).view(1, 20, 1) * torch.tensor([1.0, 0.0])
     overrun = kinematic_penalty(steady, torch.tensor([[10.0, 0.0]]), stop_line=torch.tensor(
-        [15.0]))
-    assert float(overrun[0, 2]) == pytest.approx(15.0)
+        [25.0]))
+    assert float(overrun[0, 2]) == pytest.approx(20.0 + 100.0 / (2 * FEASIBLE_DECEL) - 25.0,
+                                                 rel=1e-4)
     assert float(kinematic_penalty(steady, torch.tensor([[10.0, 0.0]]), stop_line=torch.tensor(
         [math.inf]))[0, 2]) == 0.0
 

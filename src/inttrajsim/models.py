@@ -32,10 +32,12 @@ Optionally (``feasibility_weight`` > 0, route frame only) the loss adds a kinema
 penalty on the trained mode's mean (:func:`kinematic_penalty`): travel backwards along the route
 and braking harder than SUMO's cars can, neither of which SUMO's futures ever show, while the
 likelihood alone barely notices a millimetre of backward creep per step (issue 11).
-A third term (``stop_line_weight``) counts the metres the mean runs past a stop line that the
-logged future stops before while the actor's link shows red or yellow: SUMO's drivers never
-cross such a line, but a mean that brakes at most 4.5 m/s^2 (the braking term) and stops where
-they stop, a little late, overruns it in the loop (docs/recipes.md).
+A third term (``stop_line_weight``) holds the mean to a stop line that the logged future stops
+before while the actor's link shows red or yellow: where the mean's 2 s end, braking at the
+limit from its last speed must still stop the vehicle by the line (or no later than the logged
+future's would). SUMO's drivers brake late, at exactly their 4.5 m/s^2; a mean that imitates
+them but brakes a little softer (the braking term forbids harder) overruns the line in the
+loop, and the constraint at the plan's end is what makes braking earlier pay (docs/recipes.md).
 
 Foes (:attr:`ModelConfig.foes`, issue 11): the neighbours are the vehicles ahead in the actor's
 lane, so neither model sees the oncoming traffic a permissive left turn yields to. With
@@ -98,7 +100,8 @@ FRAMES = ("world", "route")
 #: braking beyond the limit in a step cost 1 each.
 BACKWARD_SCALE_M = 1e-3
 EXCESS_DECEL_SCALE = 1.0
-#: ... and 1 m past a held stop line in a step costs 1 (:func:`held_stop_line`).
+#: ... and a plan that leaves the actor unable to stop within 1 m past a held stop line costs 1
+#: (:func:`held_stop_line`).
 STOP_LINE_SCALE_M = 1.0
 
 Batch = dict[str, torch.Tensor]
@@ -328,15 +331,26 @@ def gaussian_log_prob(y: torch.Tensor, mean: torch.Tensor, log_sigma: torch.Tens
     return -math.log(2 * math.pi) - log_sigma.sum(-1) - 0.5 * torch.log(one_minus) - 0.5 * quad
 
 
-def held_stop_line(framed: Batch) -> torch.Tensor:
-    """Per row of a route-frame batch with its ``future``: the distance (m, along x) to the
-    actor's stop line where the line holds it -- its link shows red or yellow, the line is
-    ahead and the logged future stops before it -- else +inf."""
+def stopping_point(future: torch.Tensor, braking_limit: float = SUMO_DECEL) -> torch.Tensor:
+    """Per row: where (m along x) a future (B, T, 2, route frame) would come to rest if it
+    braked at ``braking_limit`` from its last step's forward speed."""
+    speed = F.relu(future[:, -1, 0] - future[:, -2, 0]) / STEP_LENGTH
+    return future[:, -1, 0] + speed**2 / (2.0 * braking_limit)
+
+
+def held_stop_line(framed: Batch, braking_limit: float = SUMO_DECEL) -> torch.Tensor:
+    """Per row of a route-frame batch with its ``future``: how far (m along x) a plan may
+    leave the actor able to stop, where its stop line holds it -- its link shows red or
+    yellow, the line is ahead and the logged future stops before it -- else +inf. The limit
+    is the line, or the logged future's own :func:`stopping_point` where that lies beyond."""
     signal = framed["signal"]
     line = (signal[:, 0] + signal[:, 2]) / 2
-    red_or_yellow = signal[:, 4 + SIGNAL_CLASSES.index("r")] + signal[:, 4 + SIGNAL_CLASSES.index("y")]
-    held = (red_or_yellow > 0) & (line > 0) & (framed["future"][..., 0].amax(-1) < line)
-    return torch.where(held, line, torch.full_like(line, math.inf))
+    red_or_yellow = (signal[:, 4 + SIGNAL_CLASSES.index("r")]
+                     + signal[:, 4 + SIGNAL_CLASSES.index("y")])
+    future = framed["future"]
+    held = (red_or_yellow > 0) & (line > 0) & (future[..., 0].amax(-1) < line)
+    limit = torch.maximum(line, stopping_point(future, braking_limit))
+    return torch.where(held, limit, torch.full_like(line, math.inf))
 
 
 def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor,
@@ -344,10 +358,11 @@ def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor,
                       stop_line: torch.Tensor | None = None) -> torch.Tensor:
     """Per row (B, 3): the backward travel along x of the future ``mean`` (B, T, 2, route
     frame: x forward, relative to the current position) in units of :data:`BACKWARD_SCALE_M`,
-    its braking beyond ``braking_limit`` (m/s^2) in units of :data:`EXCESS_DECEL_SCALE`, and
-    its travel beyond ``stop_line`` (B,, m along x; +inf: no line holds the row; None: none
-    does) in units of :data:`STOP_LINE_SCALE_M`, each summed over the steps; the first step
-    brakes from the speed of ``last_velocity`` (B, 2, m/s)."""
+    its braking beyond ``braking_limit`` (m/s^2) in units of :data:`EXCESS_DECEL_SCALE`, each
+    summed over the steps (the first step brakes from the speed of ``last_velocity``, B, 2,
+    m/s), and how far its :func:`stopping_point` lies beyond ``stop_line`` (B,, m along x, a
+    :func:`held_stop_line`; +inf: no line holds the row; None: none does) in units of
+    :data:`STOP_LINE_SCALE_M`."""
     steps = torch.diff(mean, dim=1, prepend=torch.zeros_like(mean[:, :1]))
     backward = F.relu(-steps[..., 0]).sum(-1) / BACKWARD_SCALE_M
     # A small epsilon keeps the speed's gradient finite for a standing vehicle.
@@ -356,7 +371,7 @@ def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor,
                         speed[:, :-1]], dim=1)
     excess = F.relu((before - speed) / STEP_LENGTH - braking_limit).sum(-1)
     overrun = (torch.zeros_like(backward) if stop_line is None else
-               F.relu(mean[..., 0] - stop_line[:, None]).sum(-1) / STOP_LINE_SCALE_M)
+               F.relu(stopping_point(mean, braking_limit) - stop_line) / STOP_LINE_SCALE_M)
     return torch.stack([backward, excess / EXCESS_DECEL_SCALE, overrun], dim=-1)
 
 
@@ -568,7 +583,7 @@ class TrajectoryModel(nn.Module):
         if any(w > 0 for w in penalty_weights) and self.config.frame != "route":
             raise ValueError("the kinematic penalty needs the route frame (forward = x)")
         framed, _ = self.in_frame(batch)
-        stop_line = held_stop_line(framed) if penalty_weights[2] > 0 else None
+        stop_line = held_stop_line(framed, braking_limit) if penalty_weights[2] > 0 else None
         return self.latent.loss(self.h_enc(framed), framed["future"], beta, generator,
                                 penalty_weights, framed["history"][:, -1, 2:4], braking_limit,
                                 stop_line)
