@@ -94,7 +94,17 @@ SWEEPS: dict[str, dict[str, dict]] = {
                               # committed x30 run had 1): its red lights show the result is
                               # that run's, not the recipe's (docs/recipes.md)
                               "inttrajsim-braking-penalty-x30-rerun-plans=inttrajsim:results/"
-                              "paper/checkpoints_x30_threads2/inttrajsim/best.pt@5"],
+                              "paper/checkpoints_x30_threads2/inttrajsim/best.pt@5",
+                              # x30 plus the stop-line term as heavy (--stop-line-weight 30:
+                              # end each 2 s able to stop by a line that red or yellow holds;
+                              # validation seeds 7/8: red light 2.9 -> 0.1 %), both models, and
+                              # IntTrajSim's run again with seed 1
+                              "inttrajsim-stop-line-plans=inttrajsim:results/paper/"
+                              "checkpoints_stopline_x30/inttrajsim/best.pt@5",
+                              "earlier-stop-line-plans=earlier:results/paper/"
+                              "checkpoints_stopline_x30/earlier/best.pt@5",
+                              "inttrajsim-stop-line-seed1-plans=inttrajsim:results/paper/"
+                              "checkpoints_stopline_x30_seed1/inttrajsim/best.pt@5"],
                   "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
     },
     "ci": {
