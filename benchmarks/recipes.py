@@ -148,6 +148,10 @@ for _model in ("inttrajsim", "earlier"):
                  f"{', seed 1' if _seed else ''} + 0.5 s plans"] = (
             _model, f"results/paper/checkpoints_stopline_x30{'_seed1' if _seed else ''}/"
                     f"{_model}/best.pt", (), 5)
+#: ... and with the foe branch too (--foes), IntTrajSim, seed 0.
+VARIANTS["inttrajsim recovery, forced stops dropped, 30x braking + 30x stop-line penalty, foes "
+         "+ 0.5 s plans"] = (
+    "inttrajsim", "results/paper/checkpoints_stopline_foes/inttrajsim/best.pt", (), 5)
 #: The same recipe with the creep perturbation down to 1 mm/s (--creep-min-speed 0.001),
 #: stopped after 4 of 8 epochs for the session's time: an ablation trained shorter.
 _CREEP = "inttrajsim recovery, forced stops dropped, creep from 1 mm/s (4 epochs) + 0.5 s plans"
