@@ -248,9 +248,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="deceleration beyond which the braking term counts (default SUMO's "
                     f"{SUMO_DECEL})")
     tr.add_argument("--stop-line-weight", type=float, default=0.0, metavar="W",
-                    help="weight of the penalty on the trained mode running past a stop line "
-                    "that its link's red or yellow holds and the logged future stops before "
-                    "(route frame; default 0, the paper's)")
+                    help="weight of the penalty on the trained mode ending its 2 s unable to "
+                    "stop, at the braking limit, by a line that its link's red or yellow holds "
+                    "and the logged future stops before (route frame; default 0, the paper's)")
     tr.add_argument("--foes", action="store_true", help="the model also reads the two nearest "
                     "vehicles on crossing or merging links (the oncoming traffic of a "
                     "permissive left); with --fine-tune the branch is added to the checkpoint's "

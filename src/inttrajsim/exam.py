@@ -10,7 +10,8 @@ runs in milliseconds, so the exam can judge a recipe before hours of paper-scale
 The ground rules are physics and traffic rules, the behaviour of SUMO's Krauss drivers in the
 same situations (:data:`RULES`): from rest at a green with a free road a vehicle moves off
 (SUMO's accelerate at 2.6 m/s^2: 11.7 m in 3 s), never backwards; at a red it stops before the
-stop line; behind a leader it keeps a gap and goes again when the leader does; at a permissive
+stop line; when its link turns yellow it stops if it can within SUMO's 4.5 m/s^2 and goes on
+if it cannot; behind a leader it keeps a gap and goes again when the leader does; at a permissive
 green without oncoming traffic it turns; with oncoming traffic it never collides.
 :func:`run_exam` scores each situation pass or fail with the distance travelled forward along
 the examinee's link, the largest backward travel, the final position relative to the stop
@@ -135,13 +136,15 @@ def situations(imap: IntersectionMap, history_steps: int) -> list[Situation]:
     for approach in ("EB", "WB", "NB"):
         link = imap.movements[(approach, "T")][0]
         stop = imap.lanes[imap.links[link].from_lane].centre_line.length
-        for kind, decel in (("stop_at_yellow", YELLOW_STOP_DECEL), ("go_at_yellow", YELLOW_GO_DECEL)):
+        for kind, decel in (("stop_at_yellow", YELLOW_STOP_DECEL),
+                            ("go_at_yellow", YELLOW_GO_DECEL)):
             distance = YELLOW_SPEED ** 2 / (2 * decel)
             ego = Actor(f"exam-{kind}-{approach}", link,
                         _moving(stop - distance, YELLOW_SPEED, history_steps))
             out.append(Situation(
                 f"{kind} {approach} T {distance:.1f} m before the line at {YELLOW_SPEED:g} m/s",
-                kind, ego, (), _state(imap, {link: "y"}), int(round(YELLOW_UNROLL_S / STEP_LENGTH)),
+                kind, ego, (), _state(imap, {link: "y"}),
+                int(round(YELLOW_UNROLL_S / STEP_LENGTH)),
                 signal_changes=((yellow_steps, _state(imap, {})),),
                 details={"stop_s": stop, "red_step": yellow_steps}))
     # Follow a leader on EB through: both at 10 m/s, 20 m apart, far upstream; the leader

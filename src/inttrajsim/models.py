@@ -100,7 +100,7 @@ FRAMES = ("world", "route")
 #: braking beyond the limit in a step cost 1 each.
 BACKWARD_SCALE_M = 1e-3
 EXCESS_DECEL_SCALE = 1.0
-#: ... and a plan that leaves the actor unable to stop within 1 m past a held stop line costs 1
+#: ... and each metre that a plan's stopping point lies beyond a held stop line costs 1
 #: (:func:`held_stop_line`).
 STOP_LINE_SCALE_M = 1.0
 
