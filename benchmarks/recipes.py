@@ -141,11 +141,11 @@ VARIANTS["inttrajsim recovery, forced stops dropped, 30x braking penalty then fo
     "inttrajsim", "results/paper/checkpoints_x30_then_foes/inttrajsim/best.pt", (), 5)
 #: The 30x recipe with the stop-line term of the penalty as heavy (--stop-line-weight 30: the
 #: trained mode must end its 2 s able to stop by a line that red or yellow holds and the logged
-#: future stops before), IntTrajSim with seeds 0 and 1, the earlier model with seed 0; 2 threads.
-for _model, _seed in (("inttrajsim", 0), ("inttrajsim", 1), ("earlier", 0)):
+#: future stops before), IntTrajSim with seeds 0-2, the earlier model with seed 0; 2 threads.
+for _model, _seed in (("inttrajsim", 0), ("inttrajsim", 1), ("inttrajsim", 2), ("earlier", 0)):
     VARIANTS[f"{_model} recovery, forced stops dropped, 30x braking + 30x stop-line penalty"
-             f"{', seed 1' if _seed else ''} + 0.5 s plans"] = (
-        _model, f"results/paper/checkpoints_stopline_x30{'_seed1' if _seed else ''}/"
+             f"{f', seed {_seed}' if _seed else ''} + 0.5 s plans"] = (
+        _model, f"results/paper/checkpoints_stopline_x30{f'_seed{_seed}' if _seed else ''}/"
                 f"{_model}/best.pt", (), 5)
 #: ... and with the foe branch too (--foes), IntTrajSim, seed 0.
 VARIANTS["inttrajsim recovery, forced stops dropped, 30x braking + 30x stop-line penalty, foes "

@@ -98,13 +98,15 @@ SWEEPS: dict[str, dict[str, dict]] = {
                               # x30 plus the stop-line term as heavy (--stop-line-weight 30:
                               # end each 2 s able to stop by a line that red or yellow holds;
                               # validation seeds 7/8: red light 2.9 -> 0.1 %), both models, and
-                              # IntTrajSim's run again with seed 1
+                              # IntTrajSim's run again with seeds 1 and 2
                               "inttrajsim-stop-line-plans=inttrajsim:results/paper/"
                               "checkpoints_stopline_x30/inttrajsim/best.pt@5",
                               "earlier-stop-line-plans=earlier:results/paper/"
                               "checkpoints_stopline_x30/earlier/best.pt@5",
                               "inttrajsim-stop-line-seed1-plans=inttrajsim:results/paper/"
-                              "checkpoints_stopline_x30_seed1/inttrajsim/best.pt@5"],
+                              "checkpoints_stopline_x30_seed1/inttrajsim/best.pt@5",
+                              "inttrajsim-stop-line-seed2-plans=inttrajsim:results/paper/"
+                              "checkpoints_stopline_x30_seed2/inttrajsim/best.pt@5"],
                   "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
     },
     "ci": {
