@@ -109,6 +109,11 @@ def _moving(s_now: float, speed: float, steps: int) -> np.ndarray:
     return s_now - speed * STEP_LENGTH * np.arange(steps)[::-1]
 
 
+def _stop_s(imap: IntersectionMap, link: int) -> float:
+    """Arc length of ``link``'s stop line along its centre line: the end of its approach lane."""
+    return imap.lanes[imap.links[link].from_lane].centre_line.length
+
+
 def _state(imap: IntersectionMap, chars: dict[int, str], default: str = "r") -> str:
     return "".join(chars.get(k, default) for k in range(imap.n_links))
 
@@ -119,7 +124,7 @@ def situations(imap: IntersectionMap, history_steps: int) -> list[Situation]:
     start_steps = int(round(START_S / STEP_LENGTH))
     for key in imap.movement_keys:
         link = imap.movements[key][0]
-        stop = imap.lanes[imap.links[link].from_lane].centre_line.length
+        stop = _stop_s(imap, link)
         for d in START_DISTANCES_M:
             name = f"start_from_rest {key[0]} {key[1]} {d:g} m"
             ego = Actor(f"exam-{key[0]}{key[1]}-{d:g}", link, _standing(stop - d, history_steps))
@@ -127,7 +132,7 @@ def situations(imap: IntersectionMap, history_steps: int) -> list[Situation]:
                                  start_steps, details={"stop_s": stop}))
     for approach in ("EB", "WB", "NB"):
         link = imap.movements[(approach, "T")][0]
-        stop = imap.lanes[imap.links[link].from_lane].centre_line.length
+        stop = _stop_s(imap, link)
         ego = Actor(f"exam-red-{approach}", link, _moving(stop - 40.0, 10.0, history_steps))
         out.append(Situation(f"stop_at_red {approach} T from 10 m/s", "stop_at_red", ego, (),
                              _state(imap, {}), int(round(8.0 / STEP_LENGTH)),
@@ -135,7 +140,7 @@ def situations(imap: IntersectionMap, history_steps: int) -> list[Situation]:
     yellow_steps = int(round(YELLOW_S / STEP_LENGTH))
     for approach in ("EB", "WB", "NB"):
         link = imap.movements[(approach, "T")][0]
-        stop = imap.lanes[imap.links[link].from_lane].centre_line.length
+        stop = _stop_s(imap, link)
         for kind, decel in (("stop_at_yellow", YELLOW_STOP_DECEL),
                             ("go_at_yellow", YELLOW_GO_DECEL)):
             distance = YELLOW_SPEED ** 2 / (2 * decel)
@@ -150,7 +155,7 @@ def situations(imap: IntersectionMap, history_steps: int) -> list[Situation]:
     # Follow a leader on EB through: both at 10 m/s, 20 m apart, far upstream; the leader
     # brakes at 3 m/s^2 to a stop, stands 3 s, accelerates at 2 m/s^2.
     link = imap.movements[("EB", "T")][0]
-    stop = imap.lanes[imap.links[link].from_lane].centre_line.length
+    stop = _stop_s(imap, link)
     lead_now = stop - 45.0
     v = np.r_[np.full(5, 10.0), np.maximum(10.0 - 3.0 * STEP_LENGTH * np.arange(1, 41), 0.0)]
     v = np.r_[v, np.zeros(30)]
@@ -165,7 +170,7 @@ def situations(imap: IntersectionMap, history_steps: int) -> list[Situation]:
         details={"stop_s": stop}))
     # Permissive WB left, without and with a stream of EB through vehicles at 12 m/s.
     wbl = imap.movements[("WB", "L")][0]
-    wb_stop = imap.lanes[imap.links[wbl].from_lane].centre_line.length
+    wb_stop = _stop_s(imap, wbl)
     permissive = _state(imap, {k: "g" if k == wbl else "G" for k in (
         wbl, *imap.movements[("EB", "T")], *imap.movements[("EB", "R")])})
     steps = int(round(6.0 / STEP_LENGTH))
@@ -173,7 +178,7 @@ def situations(imap: IntersectionMap, history_steps: int) -> list[Situation]:
     out.append(Situation("permissive_left_free WB L", "permissive_left_free", ego, (),
                          permissive, steps, details={"stop_s": wb_stop}))
     ebt = imap.movements[("EB", "T")][-1]  # the inner through lane, nearest the WB left
-    eb_stop = imap.lanes[imap.links[ebt].from_lane].centre_line.length
+    eb_stop = _stop_s(imap, ebt)
     oncoming = tuple(
         Actor(f"exam-oncoming-{k}", ebt, _moving(eb_stop - 10.0 - 36.0 * k, 12.0, history_steps),
               eb_stop - 10.0 - 36.0 * k + 12.0 * STEP_LENGTH * np.arange(1, steps + 1))
