@@ -519,9 +519,9 @@ def test_the_kinematic_penalty_counts_backward_millimetres_and_braking_beyond_su
     from inttrajsim.models import kinematic_penalty
 
     creep = -torch.arange(1, 21.0).view(1, 20, 1) * 1e-3 * torch.tensor([1.0, 0.0])
-    assert kinematic_penalty(creep, torch.zeros(1, 2)).tolist() == [[pytest.approx(20.0), 0, 0]]
+    assert kinematic_penalty(creep, torch.zeros(1, 2)).tolist() == [[pytest.approx(20.0), 0, 0, 0]]
     stop = kinematic_penalty(torch.zeros(1, 20, 2), torch.tensor([[10.0, 0.0]]))
-    assert stop.tolist() == [[0.0, pytest.approx(100.0 - FEASIBLE_DECEL, rel=1e-4), 0.0]]
+    assert stop.tolist() == [[0.0, pytest.approx(100.0 - FEASIBLE_DECEL, rel=1e-4), 0.0, 0.0]]
     # Braking at SUMO's 4.5 m/s^2 from 10 m/s for 2 s: nothing beyond SUMO's limit, and
     # 0.5 m/s^2 beyond a 4.0 limit in each of the 20 steps.
     speeds = 10.0 - FEASIBLE_DECEL * 0.1 * torch.arange(1, 21.0)
@@ -539,13 +539,13 @@ def test_the_kinematic_penalty_counts_backward_millimetres_and_braking_beyond_su
     with torch.no_grad():
         plain, _ = route.loss(batch, 1.0, torch.Generator().manual_seed(0))
         weighted, stats = route.loss(batch, 1.0, torch.Generator().manual_seed(0),
-                                     (1.0, 1.0, 0.0))
+                                     (1.0, 1.0, 0.0, 0.0))
         backward_only, _ = route.loss(batch, 1.0, torch.Generator().manual_seed(0),
-                                      (1.0, 0.0, 0.0))
+                                      (1.0, 0.0, 0.0, 0.0))
     assert float(weighted) == pytest.approx(float(plain) + stats["feasibility"], rel=1e-4)
     assert float(plain) <= float(backward_only) <= float(weighted)
     with pytest.raises(ValueError, match="route frame"):
-        make("inttrajsim").loss(batch, 1.0, None, (1.0, 1.0, 0.0))
+        make("inttrajsim").loss(batch, 1.0, None, (1.0, 1.0, 0.0, 0.0))
 
 
 def test_the_stop_line_term_counts_metres_a_plan_could_not_stop_by_a_holding_line():
@@ -583,6 +583,35 @@ def test_the_stop_line_term_counts_metres_a_plan_could_not_stop_by_a_holding_lin
         [math.inf]))[0, 2]) == 0.0
 
 
+def test_the_yield_term_holds_a_plan_to_where_the_logged_future_rests_at_a_permissive_green():
+    """Known answers: at `g` a logged future that brakes to rest 6 m ahead holds its row at
+    6 m, one still rolling at its end does not, nor one resting at `G` or `r`; a mean driving
+    10 m/s for 2 s could stop only 20 + 100 / 9 m ahead, 25.1 m beyond the rest, in the fourth
+    column alone."""
+    from inttrajsim.constants import SUMO_DECEL as FEASIBLE_DECEL
+    from inttrajsim.models import held_yield_point, kinematic_penalty
+
+    def row(state: str, rests_at: float | None) -> tuple[torch.Tensor, torch.Tensor]:
+        signal = torch.zeros(8)
+        signal[:4] = torch.tensor([-4.0, 1.6, -4.0, -1.6])  # already past its stop line
+        signal[4 + SIGNAL_CLASSES.index(state)] = 1.0
+        future = torch.zeros(20, 2)
+        future[:, 0] = (torch.arange(1, 21.0) * 0.3 if rests_at is None else
+                        torch.clamp(torch.linspace(0.5, 1.5 * rests_at, 20), max=rests_at))
+        return signal, future
+
+    rows = [row("g", 6.0), row("g", None), row("G", 6.0), row("r", 6.0), row("g", 0.0)]
+    framed = {"signal": torch.stack([r[0] for r in rows]),
+              "future": torch.stack([r[1] for r in rows])}
+    assert held_yield_point(framed).tolist() == [6.0, math.inf, math.inf, math.inf, 0.0]
+    steady = torch.arange(1, 21.0).view(1, 20, 1) * torch.tensor([1.0, 0.0])
+    overrun = kinematic_penalty(steady, torch.tensor([[10.0, 0.0]]),
+                                yield_point=torch.tensor([6.0]))
+    assert float(overrun[0, 2]) == 0.0
+    assert float(overrun[0, 3]) == pytest.approx(20.0 + 100.0 / (2 * FEASIBLE_DECEL) - 6.0,
+                                                 rel=1e-4)
+
+
 def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordings, tmp_path,
                                                                          monkeypatch, capsys):
     """`train --fine-tune best.pt --epochs 1 --feasibility-weight 1`: the recipe of the
@@ -598,7 +627,8 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
     assert main(["train", *common, "--frame", "route", "--out", str(tmp_path / "base")]) == 0
     base = tmp_path / "base" / "best.pt"
     assert main(["train", *common, "--fine-tune", str(base), "--feasibility-weight", "1",
-                 "--braking-limit", "4", "--stop-line-weight", "30", "--out",
+                 "--braking-limit", "4", "--stop-line-weight", "30", "--yield-weight", "30",
+                 "--out",
                  str(tmp_path / "tuned")]) == 0
     config = json.loads((tmp_path / "tuned" / "config.json").read_text())["train_config"]
     trained = read_checkpoint(base)["config"]
@@ -606,7 +636,7 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
         trained["learning_rate"] * trained["lr_decay"]**trained["epochs"])
     assert config["anneal_epochs"] == 0.0 and config["feasibility_weight"] == 1.0
     assert config["braking_weight"] is None and config["braking_limit"] == 4.0
-    assert config["stop_line_weight"] == 30.0
+    assert config["stop_line_weight"] == 30.0 and config["yield_weight"] == 30.0
     assert len(config["init_sha256"]) == 64
     metrics = read_checkpoint(tmp_path / "tuned" / "best.pt")["metrics"]
     assert metrics[0]["beta"] == trained["beta_max"] and "train_feasibility" in metrics[0]
@@ -628,6 +658,8 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
     for argv, message in (([*no_epochs, "--fine-tune", str(base)], "needs --epochs"),
                           ([*common, "--feasibility-weight", "1"], "need the route frame"),
                           ([*common, "--stop-line-weight", "1"], "need the route frame"),
+                          ([*common, "--yield-weight", "1"], "need the route frame"),
+                          ([*common, "--yield-weight", "101"], "from 0 (none"),
                           ([*common, "--braking-limit", "9"], "at most SUMO's 4.5"),
                           ([*common, "--resume", str(base), "--foes"], "keeps its architecture"),
                           ([*common, "--fine-tune", str(tmp_path / "foes" / "best.pt"),

@@ -71,15 +71,19 @@ class TrainConfig:
     # Weight of its stop-line term (:func:`.models.held_stop_line`); 0 in the paper's recipe
     # and in checkpoints from before the option.
     stop_line_weight: float = 0.0
+    # Weight of its yield term (:func:`.models.held_yield_point`); 0 in the paper's recipe and
+    # in checkpoints from before the option.
+    yield_weight: float = 0.0
     # sha256 of the checkpoint whose weights a fine-tuning run started from (:func:`
     # fine_tune_config`); None for a run from freshly initialised weights.
     init_sha256: str | None = None
 
     @property
-    def penalty_weights(self) -> tuple[float, float, float]:
-        """The kinematic penalty's weights: backward travel, braking, stop-line overrun."""
+    def penalty_weights(self) -> tuple[float, float, float, float]:
+        """The kinematic penalty's weights: backward travel, braking, stop-line overrun, yield
+        overrun."""
         braking = self.feasibility_weight if self.braking_weight is None else self.braking_weight
-        return self.feasibility_weight, braking, self.stop_line_weight
+        return self.feasibility_weight, braking, self.stop_line_weight, self.yield_weight
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -111,7 +115,7 @@ def resume_config(checkpoint: str | Path, model: str, epochs: int | None = None
 def fine_tune_config(checkpoint: str | Path, model: str, epochs: int, seed: int,
                      feasibility_weight: float, braking_weight: float | None = None,
                      braking_limit: float = SUMO_DECEL, add_foes: bool = False,
-                     stop_line_weight: float = 0.0) -> TrainConfig:
+                     stop_line_weight: float = 0.0, yield_weight: float = 0.0) -> TrainConfig:
     """A run that goes on from the weights of ``checkpoint`` (not its optimizer) for ``epochs``
     more with its recipe and ``feasibility_weight``: the learning rate goes on from where its
     decay left it and beta stays at its maximum (the annealing is over). ``add_foes``: the
@@ -124,6 +128,7 @@ def fine_tune_config(checkpoint: str | Path, model: str, epochs: int, seed: int,
     return replace(trained, model=model_config, epochs=epochs, seed=seed,
                    feasibility_weight=feasibility_weight, braking_weight=braking_weight,
                    braking_limit=braking_limit, stop_line_weight=stop_line_weight,
+                   yield_weight=yield_weight,
                    anneal_epochs=0.0,
                    learning_rate=trained.learning_rate * trained.lr_decay**trained.epochs,
                    init_sha256=hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest())

@@ -82,16 +82,17 @@ def _train(args: argparse.Namespace) -> int:
                              f"--data")
     for flag, weight in (("--feasibility-weight", args.feasibility_weight),
                          ("--braking-weight", args.braking_weight),
-                         ("--stop-line-weight", args.stop_line_weight)):
+                         ("--stop-line-weight", args.stop_line_weight),
+                         ("--yield-weight", args.yield_weight)):
         if weight is not None and not 0.0 <= weight <= 100.0:
             raise InputError(f"{flag} {weight}: pass a weight from 0 (none, the paper's) to 100")
     if not 0.0 < args.braking_limit <= SUMO_DECEL:
         raise InputError(f"--braking-limit {args.braking_limit} m/s^2: pass a deceleration above "
                          f"0 and at most SUMO's {SUMO_DECEL}")
-    penalised = args.feasibility_weight > 0 or args.stop_line_weight > 0
+    penalised = args.feasibility_weight > 0 or args.stop_line_weight > 0 or args.yield_weight > 0
     if penalised and not args.resume and not args.fine_tune and args.frame != "route":
-        raise InputError("--feasibility-weight and --stop-line-weight need the route frame: "
-                         "pass --frame route")
+        raise InputError("--feasibility-weight, --stop-line-weight and --yield-weight need the "
+                         "route frame: pass --frame route")
     if args.resume and args.fine_tune:
         raise InputError("--resume goes on with a run, --fine-tune starts one: pass one")
     if args.resume and args.foes:
@@ -105,10 +106,11 @@ def _train(args: argparse.Namespace) -> int:
         config = fine_tune_config(args.fine_tune, args.model, args.epochs, args.seed,
                                   args.feasibility_weight, args.braking_weight,
                                   args.braking_limit, add_foes=args.foes,
-                                  stop_line_weight=args.stop_line_weight)
+                                  stop_line_weight=args.stop_line_weight,
+                                  yield_weight=args.yield_weight)
         if penalised and config.model.frame != "route":
-            raise InputError(f"--feasibility-weight and --stop-line-weight need the route "
-                             f"frame, and {args.fine_tune} works in world axes")
+            raise InputError(f"--feasibility-weight, --stop-line-weight and --yield-weight need "
+                             f"the route frame, and {args.fine_tune} works in world axes")
     else:
         overrides = {}
         if args.exemplars_per_epoch is not None:
@@ -138,6 +140,7 @@ def _train(args: argparse.Namespace) -> int:
         overrides["braking_weight"] = args.braking_weight
         overrides["braking_limit"] = args.braking_limit
         overrides["stop_line_weight"] = args.stop_line_weight
+        overrides["yield_weight"] = args.yield_weight
         overrides["model_config"] = ModelConfig(model=args.model, frame=args.frame,
                                                 sigma_floor_m=args.sigma_floor, foes=args.foes)
         config = default_config(args.model, args.scale, seed=args.seed, epochs=args.epochs,
@@ -251,6 +254,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="weight of the penalty on the trained mode ending its 2 s unable to "
                     "stop, at the braking limit, by a line that its link's red or yellow holds "
                     "and the logged future stops before (route frame; default 0, the paper's)")
+    tr.add_argument("--yield-weight", type=float, default=0.0, metavar="W",
+                    help="weight of the penalty on the trained mode ending its 2 s unable to "
+                    "stop, at the braking limit, where the logged future comes to rest at a "
+                    "permissive green (a left yielding; route frame; default 0, the paper's)")
     tr.add_argument("--foes", action="store_true", help="the model also reads the two nearest "
                     "vehicles on crossing or merging links (the oncoming traffic of a "
                     "permissive left); with --fine-tune the branch is added to the checkpoint's "

@@ -38,6 +38,10 @@ limit from its last speed must still stop the vehicle by the line (or no later t
 future's would). SUMO's drivers brake late, at exactly their 4.5 m/s^2; a mean that imitates
 them but brakes a little softer (the braking term forbids harder) overruns the line in the
 loop, and the constraint at the plan's end is what makes braking earlier pay (docs/recipes.md).
+A fourth (``yield_weight``) does the same at a permissive green, where SUMO's left turner yields
+to oncoming traffic: where the logged future comes to rest, the mean must end able to stop where
+it rests (:func:`held_yield_point`). Open loop the stop-line checkpoints ran 2.8 m (median)
+past such a rest and still rolled at 2 m/s at its end, with or without the foe input.
 
 Foes (:attr:`ModelConfig.foes`, issue 11): the neighbours are the vehicles ahead in the actor's
 lane, so neither model sees the oncoming traffic a permissive left turn yields to. With
@@ -103,6 +107,9 @@ EXCESS_DECEL_SCALE = 1.0
 #: ... and each metre that a plan's stopping point lies beyond a held stop line costs 1
 #: (:func:`held_stop_line`).
 STOP_LINE_SCALE_M = 1.0
+#: A logged future whose last step's forward speed is below this (m/s) ends at rest
+#: (:func:`held_yield_point`).
+REST_SPEED = 0.3
 
 Batch = dict[str, torch.Tensor]
 #: Prefixes of the foe branch's weights (:attr:`ModelConfig.foes`): the weights a fine-tuning
@@ -353,16 +360,30 @@ def held_stop_line(framed: Batch, braking_limit: float = SUMO_DECEL) -> torch.Te
     return torch.where(held, limit, torch.full_like(line, math.inf))
 
 
+def held_yield_point(framed: Batch, braking_limit: float = SUMO_DECEL) -> torch.Tensor:
+    """Per row of a route-frame batch with its ``future``: where (m along x) a plan must leave
+    the actor able to stop, where its link shows a permissive green and the logged future ends
+    at rest (forward speed below :data:`REST_SPEED`): that future's own :func:`stopping_point`,
+    where SUMO's driver waits for a gap in the oncoming traffic (or behind a leader that does);
+    else +inf."""
+    future = framed["future"]
+    permissive = framed["signal"][:, 4 + SIGNAL_CLASSES.index("g")] > 0
+    at_rest = (future[:, -1, 0] - future[:, -2, 0]) / STEP_LENGTH < REST_SPEED
+    limit = stopping_point(future, braking_limit)
+    return torch.where(permissive & at_rest, limit, torch.full_like(limit, math.inf))
+
+
 def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor,
                       braking_limit: float = SUMO_DECEL,
-                      stop_line: torch.Tensor | None = None) -> torch.Tensor:
-    """Per row (B, 3): the backward travel along x of the future ``mean`` (B, T, 2, route
+                      stop_line: torch.Tensor | None = None,
+                      yield_point: torch.Tensor | None = None) -> torch.Tensor:
+    """Per row (B, 4): the backward travel along x of the future ``mean`` (B, T, 2, route
     frame: x forward, relative to the current position) in units of :data:`BACKWARD_SCALE_M`,
     its braking beyond ``braking_limit`` (m/s^2) in units of :data:`EXCESS_DECEL_SCALE`, each
     summed over the steps (the first step brakes from the speed of ``last_velocity``, B, 2,
-    m/s), and how far its :func:`stopping_point` lies beyond ``stop_line`` (B,, m along x, a
-    :func:`held_stop_line`; +inf: no line holds the row; None: none does) in units of
-    :data:`STOP_LINE_SCALE_M`."""
+    m/s), and how far its :func:`stopping_point` lies beyond ``stop_line`` and beyond
+    ``yield_point`` (each B,, m along x, a :func:`held_stop_line` and a :func:`held_yield_point`;
+    +inf: nothing holds the row; None: nothing does) in units of :data:`STOP_LINE_SCALE_M`."""
     steps = torch.diff(mean, dim=1, prepend=torch.zeros_like(mean[:, :1]))
     backward = F.relu(-steps[..., 0]).sum(-1) / BACKWARD_SCALE_M
     # A small epsilon keeps the speed's gradient finite for a standing vehicle.
@@ -370,9 +391,10 @@ def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor,
     before = torch.cat([torch.sqrt((last_velocity**2).sum(-1, keepdim=True) + 1e-12),
                         speed[:, :-1]], dim=1)
     excess = F.relu((before - speed) / STEP_LENGTH - braking_limit).sum(-1)
-    overrun = (torch.zeros_like(backward) if stop_line is None else
-               F.relu(stopping_point(mean, braking_limit) - stop_line) / STOP_LINE_SCALE_M)
-    return torch.stack([backward, excess / EXCESS_DECEL_SCALE, overrun], dim=-1)
+    stop = stopping_point(mean, braking_limit)
+    overruns = [torch.zeros_like(backward) if held is None else
+                F.relu(stop - held) / STOP_LINE_SCALE_M for held in (stop_line, yield_point)]
+    return torch.stack([backward, excess / EXCESS_DECEL_SCALE, *overruns], dim=-1)
 
 
 @dataclass
@@ -475,13 +497,14 @@ class LatentDecoder(nn.Module):
 
     def loss(self, h_enc: torch.Tensor, future: torch.Tensor, beta: float,
              generator: torch.Generator | None = None,
-             penalty_weights: tuple[float, float, float] = (0.0, 0.0, 0.0),
+             penalty_weights: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0),
              last_velocity: torch.Tensor | None = None, braking_limit: float = SUMO_DECEL,
-             stop_line: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+             stop_line: torch.Tensor | None = None, yield_point: torch.Tensor | None = None
+             ) -> tuple[torch.Tensor, dict[str, float]]:
         """-(log p(y|x,z) - beta KL) with z ~ q, plus the :func:`kinematic_penalty` of the
         decoded mean weighted by ``penalty_weights`` (backward travel, braking beyond
-        ``braking_limit``, overrun of ``stop_line``; route frame; ``last_velocity``: each
-        actor's current velocity in it)."""
+        ``braking_limit``, overrun of ``stop_line`` and of ``yield_point``; route frame;
+        ``last_velocity``: each actor's current velocity in it)."""
         log_p = self.prior_log_probs(h_enc)
         log_q = F.log_softmax(self.posterior(torch.cat([h_enc, self.encode_future(future)], -1)),
                               dim=-1)
@@ -496,7 +519,8 @@ class LatentDecoder(nn.Module):
         loss = (-log_lik + beta * kl).mean()
         stats = {"nll_q": float(-log_lik.detach().mean()), "kl": float(kl.detach().mean())}
         if any(w > 0 for w in penalty_weights):
-            penalty = kinematic_penalty(mean, last_velocity, braking_limit, stop_line).mean(0)
+            penalty = kinematic_penalty(mean, last_velocity, braking_limit, stop_line,
+                                        yield_point).mean(0)
             loss = loss + (penalty * torch.tensor(penalty_weights, device=penalty.device)).sum()
             stats["feasibility"] = float(penalty.detach().sum())
         return loss, stats
@@ -575,18 +599,21 @@ class TrajectoryModel(nn.Module):
             return h.float()
 
     def loss(self, batch: Batch, beta: float, generator: torch.Generator | None = None,
-             penalty_weights: tuple[float, float, float] = (0.0, 0.0, 0.0),
+             penalty_weights: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0),
              braking_limit: float = SUMO_DECEL) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss -(E_q[log p(y|x,z)] - beta KL(q||p)), mean over the batch, plus the
         :func:`kinematic_penalty` weighted by ``penalty_weights`` (backward travel, braking
-        beyond ``braking_limit``, overrun of a :func:`held_stop_line`; route frame only)."""
+        beyond ``braking_limit``, overrun of a :func:`held_stop_line` and of a
+        :func:`held_yield_point`; route frame only)."""
         if any(w > 0 for w in penalty_weights) and self.config.frame != "route":
             raise ValueError("the kinematic penalty needs the route frame (forward = x)")
         framed, _ = self.in_frame(batch)
         stop_line = held_stop_line(framed, braking_limit) if penalty_weights[2] > 0 else None
+        yield_point = (held_yield_point(framed, braking_limit) if penalty_weights[3] > 0
+                       else None)
         return self.latent.loss(self.h_enc(framed), framed["future"], beta, generator,
                                 penalty_weights, framed["history"][:, -1, 2:4], braking_limit,
-                                stop_line)
+                                stop_line, yield_point)
 
     def mixture(self, batch: Batch) -> Mixture:
         """All modes: the full 25-component predicted distribution."""
