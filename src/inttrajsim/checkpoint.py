@@ -74,6 +74,10 @@ class TrainConfig:
     # Weight of its yield term (:func:`.models.held_yield_point`); 0 in the paper's recipe and
     # in checkpoints from before the option.
     yield_weight: float = 0.0
+    # Times each training exemplar at a permissive green that shows a foe is drawn an epoch
+    # (:func:`.train.permissive_with_foes`): about 1 % of the exemplars, too few for the foe
+    # input to be learned; 1 in the paper's recipe and in checkpoints from before the option.
+    permissive_foe_repeats: int = 1
     # sha256 of the checkpoint whose weights a fine-tuning run started from (:func:`
     # fine_tune_config`); None for a run from freshly initialised weights.
     init_sha256: str | None = None
@@ -115,7 +119,8 @@ def resume_config(checkpoint: str | Path, model: str, epochs: int | None = None
 def fine_tune_config(checkpoint: str | Path, model: str, epochs: int, seed: int,
                      feasibility_weight: float, braking_weight: float | None = None,
                      braking_limit: float = SUMO_DECEL, add_foes: bool = False,
-                     stop_line_weight: float = 0.0, yield_weight: float = 0.0) -> TrainConfig:
+                     stop_line_weight: float = 0.0, yield_weight: float = 0.0,
+                     permissive_foe_repeats: int = 1) -> TrainConfig:
     """A run that goes on from the weights of ``checkpoint`` (not its optimizer) for ``epochs``
     more with its recipe and ``feasibility_weight``: the learning rate goes on from where its
     decay left it and beta stays at its maximum (the annealing is over). ``add_foes``: the
@@ -128,7 +133,7 @@ def fine_tune_config(checkpoint: str | Path, model: str, epochs: int, seed: int,
     return replace(trained, model=model_config, epochs=epochs, seed=seed,
                    feasibility_weight=feasibility_weight, braking_weight=braking_weight,
                    braking_limit=braking_limit, stop_line_weight=stop_line_weight,
-                   yield_weight=yield_weight,
+                   yield_weight=yield_weight, permissive_foe_repeats=permissive_foe_repeats,
                    anneal_epochs=0.0,
                    learning_rate=trained.learning_rate * trained.lr_decay**trained.epochs,
                    init_sha256=hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest())

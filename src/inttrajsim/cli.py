@@ -86,6 +86,9 @@ def _train(args: argparse.Namespace) -> int:
                          ("--yield-weight", args.yield_weight)):
         if weight is not None and not 0.0 <= weight <= 100.0:
             raise InputError(f"{flag} {weight}: pass a weight from 0 (none, the paper's) to 100")
+    if not 1 <= args.permissive_foe_repeats <= 100:
+        raise InputError(f"--permissive-foe-repeats {args.permissive_foe_repeats}: pass a count "
+                         f"from 1 (each exemplar once, the paper's) to 100")
     if not 0.0 < args.braking_limit <= SUMO_DECEL:
         raise InputError(f"--braking-limit {args.braking_limit} m/s^2: pass a deceleration above "
                          f"0 and at most SUMO's {SUMO_DECEL}")
@@ -107,7 +110,8 @@ def _train(args: argparse.Namespace) -> int:
                                   args.feasibility_weight, args.braking_weight,
                                   args.braking_limit, add_foes=args.foes,
                                   stop_line_weight=args.stop_line_weight,
-                                  yield_weight=args.yield_weight)
+                                  yield_weight=args.yield_weight,
+                                  permissive_foe_repeats=args.permissive_foe_repeats)
         if penalised and config.model.frame != "route":
             raise InputError(f"--feasibility-weight, --stop-line-weight and --yield-weight need "
                              f"the route frame, and {args.fine_tune} works in world axes")
@@ -141,10 +145,14 @@ def _train(args: argparse.Namespace) -> int:
         overrides["braking_limit"] = args.braking_limit
         overrides["stop_line_weight"] = args.stop_line_weight
         overrides["yield_weight"] = args.yield_weight
+        overrides["permissive_foe_repeats"] = args.permissive_foe_repeats
         overrides["model_config"] = ModelConfig(model=args.model, frame=args.frame,
                                                 sigma_floor_m=args.sigma_floor, foes=args.foes)
         config = default_config(args.model, args.scale, seed=args.seed, epochs=args.epochs,
                                 **overrides)
+    if config.permissive_foe_repeats > 1 and not config.model.foes:
+        raise InputError("--permissive-foe-repeats repeats the exemplars that show foes to a "
+                         "model that reads none: pass --foes too")
     last = train(config, data, args.out, device=args.device, resume=args.resume,
                  progress=not args.quiet, threads=args.threads, init=args.fine_tune)
     print(f"{args.out}: {config.model.model} trained for {last.get('epoch', 0)} epochs, "
@@ -258,6 +266,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="weight of the penalty on the trained mode ending its 2 s unable to "
                     "stop, at the braking limit, where the logged future comes to rest at a "
                     "permissive green (a left yielding; route frame; default 0, the paper's)")
+    tr.add_argument("--permissive-foe-repeats", type=int, default=1, metavar="K",
+                    help="draw each exemplar at a permissive green that shows a foe K times an "
+                    "epoch (about 1 %% of the exemplars; needs --foes; default 1, the paper's)")
     tr.add_argument("--foes", action="store_true", help="the model also reads the two nearest "
                     "vehicles on crossing or merging links (the oncoming traffic of a "
                     "permissive left); with --fine-tune the branch is added to the checkpoint's "

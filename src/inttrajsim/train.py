@@ -38,7 +38,7 @@ from .checkpoint import (BEST_NAME, CONFIG_NAME, LAST_NAME, METRICS_NAME, TrainC
                          read_checkpoint, resolve_device, save_checkpoint)
 from .errors import InputError
 from .open_loop import exemplar_tensors, gather, open_loop_metrics
-from .features import FEATURE_VERSION
+from .features import FEATURE_VERSION, PERMISSIVE_CLASS
 from .fileio import atomic_write
 from .models import FOE_BRANCH, build_model
 from .perturbation import perturb
@@ -163,6 +163,13 @@ def _split(config: TrainConfig, dirs: list[Path], sets: list) -> tuple[np.ndarra
         0, len(val_idx) - 1, min(config.val_exemplars, len(val_idx))).astype(int))]
 
 
+def permissive_with_foes(arrays: dict[str, np.ndarray]) -> np.ndarray:
+    """Mask of the exemplars whose actor's link shows a permissive green and that show at
+    least one foe: the left turns that may have to yield (:attr:`.checkpoint.TrainConfig.
+    permissive_foe_repeats`)."""
+    return (arrays["signal"][:, 4 + PERMISSIVE_CLASS] > 0) & arrays["foe_mask"].any(axis=1)
+
+
 def _train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
                  tensors: dict[str, torch.Tensor], order: np.ndarray, config: TrainConfig,
                  epoch: int, steps_per_epoch: int, dev: torch.device,
@@ -220,8 +227,13 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
             raise InputError(f"{source} was trained on other recordings than "
                              f"{', '.join(map(str, dirs))}: pass the --data it was trained on")
     train_idx, val_idx = _split(config, dirs, sets)
-    tensors = exemplar_tensors(sets[0].arrays if len(sets) == 1 else {
-        k: np.concatenate([ex.arrays[k] for ex in sets]) for k in sets[0].arrays})
+    arrays = sets[0].arrays if len(sets) == 1 else {
+        k: np.concatenate([ex.arrays[k] for ex in sets]) for k in sets[0].arrays}
+    if config.permissive_foe_repeats > 1:
+        yielding = train_idx[permissive_with_foes(arrays)[train_idx]]
+        train_idx = np.concatenate([train_idx, np.repeat(yielding,
+                                                         config.permissive_foe_repeats - 1)])
+    tensors = exemplar_tensors(arrays)
 
     torch.manual_seed(config.seed)
     model = build_model(config.model).to(dev)
