@@ -151,6 +151,15 @@ for _model, _seed in (("inttrajsim", 0), ("inttrajsim", 1), ("inttrajsim", 2), (
 VARIANTS["inttrajsim recovery, forced stops dropped, 30x braking + 30x stop-line penalty, foes "
          "+ 0.5 s plans"] = (
     "inttrajsim", "results/paper/checkpoints_stopline_foes/inttrajsim/best.pt", (), 5)
+#: The stop-line recipe with foes and the yield term as heavy (--yield-weight 30: at a permissive
+#: green the trained mode must end able to stop where the logged future rests), IntTrajSim,
+#: seed 0; then with the exemplars at a permissive green that show a foe drawn 10 times as often
+#: (--permissive-foe-repeats 10).
+for _label, _folder in (("", "checkpoints_yield_foes"),
+                        (", permissive foes x10", "checkpoints_yield_x10")):
+    VARIANTS[f"inttrajsim recovery, forced stops dropped, 30x braking + 30x stop-line + 30x "
+             f"yield penalty, foes{_label} + 0.5 s plans"] = (
+        "inttrajsim", f"results/paper/{_folder}/inttrajsim/best.pt", (), 5)
 #: The same recipe with the creep perturbation down to 1 mm/s (--creep-min-speed 0.001),
 #: stopped after 4 of 8 epochs for the session's time: an ablation trained shorter.
 _CREEP = "inttrajsim recovery, forced stops dropped, creep from 1 mm/s (4 epochs) + 0.5 s plans"

@@ -612,6 +612,19 @@ def test_the_yield_term_holds_a_plan_to_where_the_logged_future_rests_at_a_permi
                                                  rel=1e-4)
 
 
+def test_the_exemplars_repeated_for_yielding_are_permissive_greens_that_show_a_foe():
+    """Known answer: of a permissive green with a foe, one without, and a protected green and
+    a red with foes, only the first is a left turn that may have to yield."""
+    from inttrajsim.train import permissive_with_foes
+
+    signal = np.zeros((4, 8), dtype=np.float32)
+    for row, state in enumerate("ggGr"):
+        signal[row, 4 + SIGNAL_CLASSES.index(state)] = 1.0
+    foe_mask = np.array([[True, False], [False, False], [True, True], [False, True]])
+    assert permissive_with_foes({"signal": signal, "foe_mask": foe_mask}).tolist() == [
+        True, False, False, False]
+
+
 def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordings, tmp_path,
                                                                          monkeypatch, capsys):
     """`train --fine-tune best.pt --epochs 1 --feasibility-weight 1`: the recipe of the
@@ -660,6 +673,8 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
                           ([*common, "--stop-line-weight", "1"], "need the route frame"),
                           ([*common, "--yield-weight", "1"], "need the route frame"),
                           ([*common, "--yield-weight", "101"], "from 0 (none"),
+                          ([*common, "--permissive-foe-repeats", "0"], "from 1 (each"),
+                          ([*common, "--permissive-foe-repeats", "3"], "pass --foes too"),
                           ([*common, "--braking-limit", "9"], "at most SUMO's 4.5"),
                           ([*common, "--resume", str(base), "--foes"], "keeps its architecture"),
                           ([*common, "--fine-tune", str(tmp_path / "foes" / "best.pt"),

@@ -74,9 +74,10 @@ class TrainConfig:
     # Weight of its yield term (:func:`.models.held_yield_point`); 0 in the paper's recipe and
     # in checkpoints from before the option.
     yield_weight: float = 0.0
-    # Times each training exemplar at a permissive green that shows a foe is drawn an epoch
-    # (:func:`.train.permissive_with_foes`): about 1 % of the exemplars, too few for the foe
-    # input to be learned; 1 in the paper's recipe and in checkpoints from before the option.
+    # How many times as often as the others a training exemplar at a permissive green that
+    # shows a foe is drawn (:func:`.train.permissive_with_foes`: it enters the pool an epoch
+    # draws from this many times): 1.1 % of the paper recording's exemplars, too few for the
+    # foe input to be learned; 1 in the paper's recipe and in checkpoints from before it.
     permissive_foe_repeats: int = 1
     # sha256 of the checkpoint whose weights a fine-tuning run started from (:func:`
     # fine_tune_config`); None for a run from freshly initialised weights.

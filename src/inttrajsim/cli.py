@@ -267,8 +267,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "stop, at the braking limit, where the logged future comes to rest at a "
                     "permissive green (a left yielding; route frame; default 0, the paper's)")
     tr.add_argument("--permissive-foe-repeats", type=int, default=1, metavar="K",
-                    help="draw each exemplar at a permissive green that shows a foe K times an "
-                    "epoch (about 1 %% of the exemplars; needs --foes; default 1, the paper's)")
+                    help="draw the exemplars at a permissive green that show a foe K times as "
+                    "often as the others (1.1 %% of the paper recording's; needs --foes; "
+                    "default 1, the paper's)")
     tr.add_argument("--foes", action="store_true", help="the model also reads the two nearest "
                     "vehicles on crossing or merging links (the oncoming traffic of a "
                     "permissive left); with --fine-tune the branch is added to the checkpoint's "
