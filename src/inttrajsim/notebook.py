@@ -106,7 +106,13 @@ SWEEPS: dict[str, dict[str, dict]] = {
                               "inttrajsim-stop-line-seed1-plans=inttrajsim:results/paper/"
                               "checkpoints_stopline_x30_seed1/inttrajsim/best.pt@5",
                               "inttrajsim-stop-line-seed2-plans=inttrajsim:results/paper/"
-                              "checkpoints_stopline_x30_seed2/inttrajsim/best.pt@5"],
+                              "checkpoints_stopline_x30_seed2/inttrajsim/best.pt@5",
+                              # the stop-line recipe with foes, the yield term (--yield-weight
+                              # 30) and the permissive exemplars that show a foe drawn 10
+                              # times as often, 4 epochs (validation: exam's yielding left
+                              # passes; docs/recipes.md)
+                              "inttrajsim-yield-plans=inttrajsim:results/paper/"
+                              "checkpoints_yield_x10_4epochs/inttrajsim/best.pt@5"],
                   "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
     },
     "ci": {
