@@ -16,6 +16,7 @@ period included: the figures compare recipes, they do not measure generalisation
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -24,10 +25,11 @@ from inttrajsim.checkpoint import load_checkpoint
 from inttrajsim.constants import STEP_LENGTH
 from inttrajsim.dataset import load_exemplars
 from inttrajsim.features import PERMISSIVE_CLASS
+from inttrajsim.models import REST_SPEED
 from inttrajsim.open_loop import exemplar_tensors, gather
 
-#: A future whose slowest (last) step is below this speed (m/s) comes to rest (ends at rest).
-REST_SPEED = 1.0
+#: A future whose slowest step is below this speed (m/s) has come (nearly) to rest.
+HALT_SPEED = 1.0
 #: Distance bins (m) of the nearest approaching foe; inf: none approaches.
 FOE_BINS = ((0.0, 20.0), (20.0, 35.0), (35.0, 50.0), (np.inf, np.inf))
 
@@ -45,6 +47,12 @@ def main() -> None:
     parser.add_argument("--data", default="data/paper/train")
     parser.add_argument("checkpoints", nargs="*")
     args = parser.parse_args()
+    if not (Path(args.data) / "recording.json").exists():
+        parser.error(f"no recording in {args.data}: pass --data a folder `inttrajsim generate` "
+                     f"wrote (data/paper/train)")
+    missing = [path for path in args.checkpoints if not Path(path).is_file()]
+    if missing:
+        parser.error(f"no checkpoint {missing[0]}: pass the best.pt of a training run")
     torch.set_num_threads(2)
     arrays = load_exemplars(args.data, progress=False).arrays
     rows = np.flatnonzero(arrays["signal"][:, 4 + PERMISSIVE_CLASS] > 0)
@@ -55,7 +63,7 @@ def main() -> None:
     line_ahead = (((signal[:, :2] + signal[:, 2:4]) / 2) * heading).sum(axis=1)
     foe = _approaching_foe_distance(arrays["foes"][rows], arrays["foe_mask"][rows])
     step_speed = np.hypot(*np.diff(future, axis=1).transpose(2, 0, 1)) / STEP_LENGTH
-    rests = step_speed.min(axis=1) < REST_SPEED
+    rests = step_speed.min(axis=1) < HALT_SPEED
     places = {"before the line 5-25 m, 4-9 m/s": (speed > 4) & (speed < 9) & (line_ahead > 5)
               & (line_ahead < 25),
               "past the line 0-12 m, 3-8 m/s": (speed > 3) & (speed < 8) & (line_ahead < 0)
@@ -68,7 +76,7 @@ def main() -> None:
             print(f"  SUMO, {place}, {label}: {int(chosen.sum())} exemplars, "
                   f"{100 * rests[chosen].mean():.1f} % come to rest within 2 s")
     yielding = rows[places["past the line 0-12 m, 3-8 m/s"] & (foe >= 20) & (foe < 50)]
-    braking = rows[(speed > 2) & (step_speed[:, -1] < 0.3)]
+    braking = rows[(speed > 2) & (step_speed[:, -1] < REST_SPEED)]
     tensors = exemplar_tensors(arrays)
     for path in args.checkpoints:
         model, _ = load_checkpoint(path)
@@ -81,7 +89,7 @@ def main() -> None:
         own = heading[np.searchsorted(rows, braking)]
         beyond = ((plan_braking[:, -1].numpy() - arrays["future"][braking, -1]) * own).sum(1)
         print(f"{path}: past the line with a foe approaching 20-50 m ({len(yielding)}): most "
-              f"likely mode ends at rest in {100 * (end_speed < REST_SPEED).mean():.0f} %; "
+              f"likely mode ends at rest in {100 * (end_speed < HALT_SPEED).mean():.0f} %; "
               f"braking to rest at g ({len(braking)}): ends {np.median(beyond):.2f} m beyond "
               f"the logged rest (median)")
 

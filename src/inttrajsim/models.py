@@ -40,8 +40,8 @@ them but brakes a little softer (the braking term forbids harder) overruns the l
 loop, and the constraint at the plan's end is what makes braking earlier pay (docs/recipes.md).
 A fourth (``yield_weight``) does the same at a permissive green, where SUMO's left turner yields
 to oncoming traffic: where the logged future comes to rest, the mean must end able to stop where
-it rests (:func:`held_yield_point`). Open loop the stop-line checkpoints ran 2.8 m (median)
-past such a rest and still rolled at 2 m/s at its end, with or without the foe input.
+it rests (:func:`held_yield_point`). Open loop the stop-line checkpoints end 2.9-3.1 m (median)
+past such a rest, with or without the foe input (benchmarks/yielding.py).
 
 Foes (:attr:`ModelConfig.foes`, issue 11): the neighbours are the vehicles ahead in the actor's
 lane, so neither model sees the oncoming traffic a permissive left turn yields to. With
