@@ -585,7 +585,8 @@ def test_the_stop_line_term_counts_metres_a_plan_could_not_stop_by_a_holding_lin
 
 def test_the_yield_term_holds_a_plan_to_where_the_logged_future_rests_at_a_permissive_green():
     """Known answers: at `g` a logged future that brakes to rest 6 m ahead holds its row at
-    6 m, one still rolling at its end does not, nor one resting at `G` or `r`; a mean driving
+    6 m, one still rolling at its end does not, nor one resting at `G` or `r` unless the term
+    holds everywhere; a mean driving
     10 m/s for 2 s could stop only 20 + 100 / 9 m ahead, 25.1 m beyond the rest, in the fourth
     column alone."""
     from inttrajsim.constants import SUMO_DECEL as FEASIBLE_DECEL
@@ -604,6 +605,7 @@ def test_the_yield_term_holds_a_plan_to_where_the_logged_future_rests_at_a_permi
     framed = {"signal": torch.stack([r[0] for r in rows]),
               "future": torch.stack([r[1] for r in rows])}
     assert held_yield_point(framed).tolist() == [6.0, math.inf, math.inf, math.inf, 0.0]
+    assert held_yield_point(framed, everywhere=True).tolist() == [6.0, math.inf, 6.0, 6.0, 0.0]
     steady = torch.arange(1, 21.0).view(1, 20, 1) * torch.tensor([1.0, 0.0])
     overrun = kinematic_penalty(steady, torch.tensor([[10.0, 0.0]]),
                                 yield_point=torch.tensor([6.0]))
@@ -675,6 +677,7 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
                           ([*common, "--yield-weight", "101"], "from 0 (none"),
                           ([*common, "--permissive-foe-repeats", "0"], "from 1 (each"),
                           ([*common, "--permissive-foe-repeats", "3"], "pass --foes too"),
+                          ([*common, "--yield-everywhere"], "pass --yield-weight too"),
                           ([*common, "--braking-limit", "9"], "at most SUMO's 4.5"),
                           ([*common, "--resume", str(base), "--foes"], "keeps its architecture"),
                           ([*common, "--fine-tune", str(tmp_path / "foes" / "best.pt"),

@@ -74,6 +74,9 @@ class TrainConfig:
     # Weight of its yield term (:func:`.models.held_yield_point`); 0 in the paper's recipe and
     # in checkpoints from before the option.
     yield_weight: float = 0.0
+    # The yield term holds wherever the logged future comes to rest, at any signal (behind a
+    # standing leader too), not only at a permissive green; False in checkpoints before it.
+    yield_everywhere: bool = False
     # How many times as often as the others a training exemplar at a permissive green that
     # shows a foe is drawn (:func:`.train.permissive_with_foes`: it enters the pool an epoch
     # draws from this many times): 1.1 % of the paper recording's exemplars, too few for the
@@ -121,7 +124,8 @@ def fine_tune_config(checkpoint: str | Path, model: str, epochs: int, seed: int,
                      feasibility_weight: float, braking_weight: float | None = None,
                      braking_limit: float = SUMO_DECEL, add_foes: bool = False,
                      stop_line_weight: float = 0.0, yield_weight: float = 0.0,
-                     permissive_foe_repeats: int = 1) -> TrainConfig:
+                     permissive_foe_repeats: int = 1, yield_everywhere: bool = False
+                     ) -> TrainConfig:
     """A run that goes on from the weights of ``checkpoint`` (not its optimizer) for ``epochs``
     more with its recipe and ``feasibility_weight``: the learning rate goes on from where its
     decay left it and beta stays at its maximum (the annealing is over). ``add_foes``: the
@@ -135,6 +139,7 @@ def fine_tune_config(checkpoint: str | Path, model: str, epochs: int, seed: int,
                    feasibility_weight=feasibility_weight, braking_weight=braking_weight,
                    braking_limit=braking_limit, stop_line_weight=stop_line_weight,
                    yield_weight=yield_weight, permissive_foe_repeats=permissive_foe_repeats,
+                   yield_everywhere=yield_everywhere,
                    anneal_epochs=0.0,
                    learning_rate=trained.learning_rate * trained.lr_decay**trained.epochs,
                    init_sha256=hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest())

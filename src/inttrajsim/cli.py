@@ -111,7 +111,8 @@ def _train(args: argparse.Namespace) -> int:
                                   args.braking_limit, add_foes=args.foes,
                                   stop_line_weight=args.stop_line_weight,
                                   yield_weight=args.yield_weight,
-                                  permissive_foe_repeats=args.permissive_foe_repeats)
+                                  permissive_foe_repeats=args.permissive_foe_repeats,
+                                  yield_everywhere=args.yield_everywhere)
         if penalised and config.model.frame != "route":
             raise InputError(f"--feasibility-weight, --stop-line-weight and --yield-weight need "
                              f"the route frame, and {args.fine_tune} works in world axes")
@@ -146,10 +147,14 @@ def _train(args: argparse.Namespace) -> int:
         overrides["stop_line_weight"] = args.stop_line_weight
         overrides["yield_weight"] = args.yield_weight
         overrides["permissive_foe_repeats"] = args.permissive_foe_repeats
+        overrides["yield_everywhere"] = args.yield_everywhere
         overrides["model_config"] = ModelConfig(model=args.model, frame=args.frame,
                                                 sigma_floor_m=args.sigma_floor, foes=args.foes)
         config = default_config(args.model, args.scale, seed=args.seed, epochs=args.epochs,
                                 **overrides)
+    if config.yield_everywhere and config.yield_weight == 0:
+        raise InputError("--yield-everywhere widens the yield term: pass --yield-weight too "
+                         "(e.g. 30)")
     if config.permissive_foe_repeats > 1 and not config.model.foes:
         raise InputError("--permissive-foe-repeats repeats the exemplars that show foes to a "
                          "model that reads none: pass --foes too")
@@ -266,6 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="weight of the penalty on the trained mode ending its 2 s unable to "
                     "stop, at the braking limit, where the logged future comes to rest at a "
                     "permissive green (a left yielding; route frame; default 0, the paper's)")
+    tr.add_argument("--yield-everywhere", action="store_true",
+                    help="the yield term holds wherever the logged future comes to rest, at "
+                    "any signal (behind a standing leader too), not only at a permissive green")
     tr.add_argument("--permissive-foe-repeats", type=int, default=1, metavar="K",
                     help="draw the exemplars at a permissive green that show a foe K times as "
                     "often as the others (1.1 %% of the paper recording's; needs --foes; "

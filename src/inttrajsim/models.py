@@ -360,17 +360,19 @@ def held_stop_line(framed: Batch, braking_limit: float = SUMO_DECEL) -> torch.Te
     return torch.where(held, limit, torch.full_like(line, math.inf))
 
 
-def held_yield_point(framed: Batch, braking_limit: float = SUMO_DECEL) -> torch.Tensor:
+def held_yield_point(framed: Batch, braking_limit: float = SUMO_DECEL,
+                     everywhere: bool = False) -> torch.Tensor:
     """Per row of a route-frame batch with its ``future``: where (m along x) a plan must leave
-    the actor able to stop, where its link shows a permissive green and the logged future ends
-    at rest (forward speed below :data:`REST_SPEED`): that future's own :func:`stopping_point`,
-    where SUMO's driver waits for a gap in the oncoming traffic (or behind a leader that does);
-    else +inf."""
+    the actor able to stop, where its link shows a permissive green (``everywhere``: whatever
+    it shows) and the logged future ends at rest (forward speed below :data:`REST_SPEED`): that
+    future's own :func:`stopping_point`, where SUMO's driver waits for a gap in the oncoming
+    traffic, or behind a leader that stands; else +inf."""
     future = framed["future"]
-    permissive = framed["signal"][:, 4 + SIGNAL_CLASSES.index("g")] > 0
-    at_rest = (future[:, -1, 0] - future[:, -2, 0]) / STEP_LENGTH < REST_SPEED
+    held = (future[:, -1, 0] - future[:, -2, 0]) / STEP_LENGTH < REST_SPEED
+    if not everywhere:
+        held = held & (framed["signal"][:, 4 + SIGNAL_CLASSES.index("g")] > 0)
     limit = stopping_point(future, braking_limit)
-    return torch.where(permissive & at_rest, limit, torch.full_like(limit, math.inf))
+    return torch.where(held, limit, torch.full_like(limit, math.inf))
 
 
 def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor,
@@ -600,17 +602,19 @@ class TrajectoryModel(nn.Module):
 
     def loss(self, batch: Batch, beta: float, generator: torch.Generator | None = None,
              penalty_weights: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0),
-             braking_limit: float = SUMO_DECEL) -> tuple[torch.Tensor, dict[str, float]]:
+             braking_limit: float = SUMO_DECEL, yield_everywhere: bool = False
+             ) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss -(E_q[log p(y|x,z)] - beta KL(q||p)), mean over the batch, plus the
         :func:`kinematic_penalty` weighted by ``penalty_weights`` (backward travel, braking
         beyond ``braking_limit``, overrun of a :func:`held_stop_line` and of a
-        :func:`held_yield_point`; route frame only)."""
+        :func:`held_yield_point`, at a permissive green or ``yield_everywhere``; route frame
+        only)."""
         if any(w > 0 for w in penalty_weights) and self.config.frame != "route":
             raise ValueError("the kinematic penalty needs the route frame (forward = x)")
         framed, _ = self.in_frame(batch)
         stop_line = held_stop_line(framed, braking_limit) if penalty_weights[2] > 0 else None
-        yield_point = (held_yield_point(framed, braking_limit) if penalty_weights[3] > 0
-                       else None)
+        yield_point = (held_yield_point(framed, braking_limit, yield_everywhere)
+                       if penalty_weights[3] > 0 else None)
         return self.latent.loss(self.h_enc(framed), framed["future"], beta, generator,
                                 penalty_weights, framed["history"][:, -1, 2:4], braking_limit,
                                 stop_line, yield_point)

@@ -187,7 +187,8 @@ def _train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
         beta = beta_at(config, epoch * steps_per_epoch + i, steps_per_epoch)
         batch = gather(tensors, order[i * config.batch_size:(i + 1) * config.batch_size], dev)
         batch = perturb(batch, config.perturb_share, perturbation, config.creep_min_speed)
-        loss, stats = model.loss(batch, beta, noise, config.penalty_weights, config.braking_limit)
+        loss, stats = model.loss(batch, beta, noise, config.penalty_weights, config.braking_limit,
+                                 config.yield_everywhere)
         if not torch.isfinite(loss):
             raise RuntimeError(f"non-finite training loss at epoch {epoch + 1}, batch {i}: "
                                f"lower the learning rate or the gradient clip")
