@@ -154,10 +154,12 @@ VARIANTS["inttrajsim recovery, forced stops dropped, 30x braking + 30x stop-line
 #: The stop-line recipe with foes and the yield term as heavy (--yield-weight 30: at a permissive
 #: green the trained mode must end able to stop where the logged future rests), IntTrajSim,
 #: seed 0; then with the exemplars at a permissive green that show a foe drawn 10 times as often
-#: (--permissive-foe-repeats 10; best epoch 1 of 2), and that run resumed to 4 epochs.
+#: (--permissive-foe-repeats 10; best epoch 1 of 2), that run resumed to 4 epochs, and a
+#: 4-epoch run with the yield term wherever the logged future rests (--yield-everywhere).
 for _label, _folder in (("", "checkpoints_yield_foes"),
                         (", permissive foes x10", "checkpoints_yield_x10"),
-                        (", permissive foes x10, 4 epochs", "checkpoints_yield_x10_4epochs")):
+                        (", permissive foes x10, 4 epochs", "checkpoints_yield_x10_4epochs"),
+                        (", permissive foes x10, 4 epochs, everywhere", "checkpoints_rest")):
     VARIANTS[f"inttrajsim recovery, forced stops dropped, 30x braking + 30x stop-line + 30x "
              f"yield penalty, foes{_label} + 0.5 s plans"] = (
         "inttrajsim", f"results/paper/{_folder}/inttrajsim/best.pt", (), 5)

@@ -112,7 +112,11 @@ SWEEPS: dict[str, dict[str, dict]] = {
                               # times as often, 4 epochs (validation: exam's yielding left
                               # passes; docs/recipes.md)
                               "inttrajsim-yield-plans=inttrajsim:results/paper/"
-                              "checkpoints_yield_x10_4epochs/inttrajsim/best.pt@5"],
+                              "checkpoints_yield_x10_4epochs/inttrajsim/best.pt@5",
+                              # ... with the yield term wherever the logged future rests
+                              # (--yield-everywhere; validation: exam 39/39)
+                              "inttrajsim-rest-plans=inttrajsim:results/paper/"
+                              "checkpoints_rest/inttrajsim/best.pt@5"],
                   "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
     },
     "ci": {
