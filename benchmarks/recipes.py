@@ -163,6 +163,10 @@ for _label, _folder in (("", "checkpoints_yield_foes"),
     VARIANTS[f"inttrajsim recovery, forced stops dropped, 30x braking + 30x stop-line + 30x "
              f"yield penalty, foes{_label} + 0.5 s plans"] = (
         "inttrajsim", f"results/paper/{_folder}/inttrajsim/best.pt", (), 5)
+#: ... the last of them for the earlier model too.
+VARIANTS["earlier recovery, forced stops dropped, 30x braking + 30x stop-line + 30x yield penalty, "
+         "foes, permissive foes x10, 4 epochs, everywhere + 0.5 s plans"] = (
+    "earlier", "results/paper/checkpoints_rest/earlier/best.pt", (), 5)
 #: The same recipe with the creep perturbation down to 1 mm/s (--creep-min-speed 0.001),
 #: stopped after 4 of 8 epochs for the session's time: an ablation trained shorter.
 _CREEP = "inttrajsim recovery, forced stops dropped, creep from 1 mm/s (4 epochs) + 0.5 s plans"

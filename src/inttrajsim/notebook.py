@@ -114,9 +114,11 @@ SWEEPS: dict[str, dict[str, dict]] = {
                               "inttrajsim-yield-plans=inttrajsim:results/paper/"
                               "checkpoints_yield_x10_4epochs/inttrajsim/best.pt@5",
                               # ... with the yield term wherever the logged future rests
-                              # (--yield-everywhere; validation: exam 39/39)
+                              # (--yield-everywhere; validation: exam 39/39), both models
                               "inttrajsim-rest-plans=inttrajsim:results/paper/"
-                              "checkpoints_rest/inttrajsim/best.pt@5"],
+                              "checkpoints_rest/inttrajsim/best.pt@5",
+                              "earlier-rest-plans=earlier:results/paper/"
+                              "checkpoints_rest/earlier/best.pt@5"],
                   "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
     },
     "ci": {
