@@ -155,18 +155,17 @@ VARIANTS["inttrajsim recovery, forced stops dropped, 30x braking + 30x stop-line
 #: green the trained mode must end able to stop where the logged future rests), IntTrajSim,
 #: seed 0; then with the exemplars at a permissive green that show a foe drawn 10 times as often
 #: (--permissive-foe-repeats 10; best epoch 1 of 2), that run resumed to 4 epochs, and a
-#: 4-epoch run with the yield term wherever the logged future rests (--yield-everywhere).
-for _label, _folder in (("", "checkpoints_yield_foes"),
-                        (", permissive foes x10", "checkpoints_yield_x10"),
-                        (", permissive foes x10, 4 epochs", "checkpoints_yield_x10_4epochs"),
-                        (", permissive foes x10, 4 epochs, everywhere", "checkpoints_rest")):
-    VARIANTS[f"inttrajsim recovery, forced stops dropped, 30x braking + 30x stop-line + 30x "
+#: 4-epoch run with the yield term wherever the logged future rests (--yield-everywhere), that
+#: one for the earlier model too.
+for _model, _label, _folder in (
+        ("inttrajsim", "", "checkpoints_yield_foes"),
+        ("inttrajsim", ", permissive foes x10", "checkpoints_yield_x10"),
+        ("inttrajsim", ", permissive foes x10, 4 epochs", "checkpoints_yield_x10_4epochs"),
+        *((_m, ", permissive foes x10, 4 epochs, everywhere", "checkpoints_rest")
+          for _m in ("inttrajsim", "earlier"))):
+    VARIANTS[f"{_model} recovery, forced stops dropped, 30x braking + 30x stop-line + 30x "
              f"yield penalty, foes{_label} + 0.5 s plans"] = (
-        "inttrajsim", f"results/paper/{_folder}/inttrajsim/best.pt", (), 5)
-#: ... the last of them for the earlier model too.
-VARIANTS["earlier recovery, forced stops dropped, 30x braking + 30x stop-line + 30x yield penalty, "
-         "foes, permissive foes x10, 4 epochs, everywhere + 0.5 s plans"] = (
-    "earlier", "results/paper/checkpoints_rest/earlier/best.pt", (), 5)
+        _model, f"results/paper/{_folder}/{_model}/best.pt", (), 5)
 #: The same recipe with the creep perturbation down to 1 mm/s (--creep-min-speed 0.001),
 #: stopped after 4 of 8 epochs for the session's time: an ablation trained shorter.
 _CREEP = "inttrajsim recovery, forced stops dropped, creep from 1 mm/s (4 epochs) + 0.5 s plans"
