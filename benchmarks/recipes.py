@@ -156,13 +156,15 @@ VARIANTS["inttrajsim recovery, forced stops dropped, 30x braking + 30x stop-line
 #: seed 0; then with the exemplars at a permissive green that show a foe drawn 10 times as often
 #: (--permissive-foe-repeats 10; best epoch 1 of 2), that run resumed to 4 epochs, and a
 #: 4-epoch run with the yield term wherever the logged future rests (--yield-everywhere), that
-#: one for the earlier model too.
+#: one for the earlier model too and for IntTrajSim again with seed 1.
 for _model, _label, _folder in (
         ("inttrajsim", "", "checkpoints_yield_foes"),
         ("inttrajsim", ", permissive foes x10", "checkpoints_yield_x10"),
         ("inttrajsim", ", permissive foes x10, 4 epochs", "checkpoints_yield_x10_4epochs"),
         *((_m, ", permissive foes x10, 4 epochs, everywhere", "checkpoints_rest")
-          for _m in ("inttrajsim", "earlier"))):
+          for _m in ("inttrajsim", "earlier")),
+        ("inttrajsim", ", permissive foes x10, 4 epochs, everywhere, seed 1",
+         "checkpoints_rest_seed1")):
     VARIANTS[f"{_model} recovery, forced stops dropped, 30x braking + 30x stop-line + 30x "
              f"yield penalty, foes{_label} + 0.5 s plans"] = (
         _model, f"results/paper/{_folder}/{_model}/best.pt", (), 5)
