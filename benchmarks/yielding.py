@@ -76,7 +76,8 @@ def main() -> None:
             print(f"  SUMO, {place}, {label}: {int(chosen.sum())} exemplars, "
                   f"{100 * rests[chosen].mean():.1f} % come to rest within 2 s")
     yielding = rows[places["past the line 0-12 m, 3-8 m/s"] & (foe >= 20) & (foe < 50)]
-    braking = rows[(speed > 2) & (step_speed[:, -1] < REST_SPEED)]
+    brakes_to_rest = (speed > 2) & (step_speed[:, -1] < REST_SPEED)
+    braking = rows[brakes_to_rest]
     tensors = exemplar_tensors(arrays)
     for path in args.checkpoints:
         model, _ = load_checkpoint(path)
@@ -86,8 +87,8 @@ def main() -> None:
             plan_braking = model.most_likely(gather(tensors, braking, torch.device("cpu")))
         end_speed = torch.linalg.vector_norm(plan_yielding[:, -1] - plan_yielding[:, -2],
                                              dim=-1).numpy() / STEP_LENGTH
-        own = heading[np.searchsorted(rows, braking)]
-        beyond = ((plan_braking[:, -1].numpy() - arrays["future"][braking, -1]) * own).sum(1)
+        beyond = ((plan_braking[:, -1].numpy() - future[brakes_to_rest, -1])
+                  * heading[brakes_to_rest]).sum(1)
         print(f"{path}: past the line with a foe approaching 20-50 m ({len(yielding)}): most "
               f"likely mode ends at rest in {100 * (end_speed < HALT_SPEED).mean():.0f} %; "
               f"braking to rest at g ({len(braking)}): ends {np.median(beyond):.2f} m beyond "

@@ -586,9 +586,8 @@ def test_the_stop_line_term_counts_metres_a_plan_could_not_stop_by_a_holding_lin
 def test_the_yield_term_holds_a_plan_to_where_the_logged_future_rests_at_a_permissive_green():
     """Known answers: at `g` a logged future that brakes to rest 6 m ahead holds its row at
     6 m, one still rolling at its end does not, nor one resting at `G` or `r` unless the term
-    holds everywhere; a mean driving
-    10 m/s for 2 s could stop only 20 + 100 / 9 m ahead, 25.1 m beyond the rest, in the fourth
-    column alone."""
+    holds everywhere; a mean driving 10 m/s for 2 s could stop only 20 + 100 / 9 m ahead,
+    25.1 m beyond the rest, in the fourth column alone."""
     from inttrajsim.constants import SUMO_DECEL as FEASIBLE_DECEL
     from inttrajsim.models import held_yield_point, kinematic_penalty
 
@@ -643,8 +642,7 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
     base = tmp_path / "base" / "best.pt"
     assert main(["train", *common, "--fine-tune", str(base), "--feasibility-weight", "1",
                  "--braking-limit", "4", "--stop-line-weight", "30", "--yield-weight", "30",
-                 "--out",
-                 str(tmp_path / "tuned")]) == 0
+                 "--out", str(tmp_path / "tuned")]) == 0
     config = json.loads((tmp_path / "tuned" / "config.json").read_text())["train_config"]
     trained = read_checkpoint(base)["config"]
     assert config["learning_rate"] == pytest.approx(

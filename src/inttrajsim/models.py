@@ -74,8 +74,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from .features import (FUTURE_STEPS, HISTORY_STEPS, N_FOES, N_NEIGHBOURS, N_POLYLINES,
-                       POSITION_FEATURES, SIGNAL_CLASSES, STEP_FEATURES, VECTOR_FEATURES,
-                       VECTOR_LENGTH, VECTORS_PER_POLYLINE, Features)
+                       PERMISSIVE_CLASS, POSITION_FEATURES, SIGNAL_CLASSES, STEP_FEATURES,
+                       VECTOR_FEATURES, VECTOR_LENGTH, VECTORS_PER_POLYLINE, Features)
 from .constants import STEP_LENGTH, SUMO_DECEL
 from .intersection_map import STUDY_HALF_WIDTH
 
@@ -370,7 +370,7 @@ def held_yield_point(framed: Batch, braking_limit: float = SUMO_DECEL,
     future = framed["future"]
     held = (future[:, -1, 0] - future[:, -2, 0]) / STEP_LENGTH < REST_SPEED
     if not everywhere:
-        held = held & (framed["signal"][:, 4 + SIGNAL_CLASSES.index("g")] > 0)
+        held = held & (framed["signal"][:, 4 + PERMISSIVE_CLASS] > 0)
     limit = stopping_point(future, braking_limit)
     return torch.where(held, limit, torch.full_like(limit, math.inf))
 
