@@ -519,9 +519,9 @@ def test_the_kinematic_penalty_counts_backward_millimetres_and_braking_beyond_su
     from inttrajsim.models import kinematic_penalty
 
     creep = -torch.arange(1, 21.0).view(1, 20, 1) * 1e-3 * torch.tensor([1.0, 0.0])
-    assert kinematic_penalty(creep, torch.zeros(1, 2)).tolist() == [[pytest.approx(20.0), 0, 0, 0]]
+    assert kinematic_penalty(creep, torch.zeros(1, 2)).tolist() == [[pytest.approx(20.0), 0, 0, 0, 0]]
     stop = kinematic_penalty(torch.zeros(1, 20, 2), torch.tensor([[10.0, 0.0]]))
-    assert stop.tolist() == [[0.0, pytest.approx(100.0 - FEASIBLE_DECEL, rel=1e-4), 0.0, 0.0]]
+    assert stop.tolist() == [[0.0, pytest.approx(100.0 - FEASIBLE_DECEL, rel=1e-4), 0.0, 0.0, 0.0]]
     # Braking at SUMO's 4.5 m/s^2 from 10 m/s for 2 s: nothing beyond SUMO's limit, and
     # 0.5 m/s^2 beyond a 4.0 limit in each of the 20 steps.
     speeds = 10.0 - FEASIBLE_DECEL * 0.1 * torch.arange(1, 21.0)
@@ -539,13 +539,13 @@ def test_the_kinematic_penalty_counts_backward_millimetres_and_braking_beyond_su
     with torch.no_grad():
         plain, _ = route.loss(batch, 1.0, torch.Generator().manual_seed(0))
         weighted, stats = route.loss(batch, 1.0, torch.Generator().manual_seed(0),
-                                     (1.0, 1.0, 0.0, 0.0))
+                                     (1.0, 1.0, 0.0, 0.0, 0.0))
         backward_only, _ = route.loss(batch, 1.0, torch.Generator().manual_seed(0),
-                                      (1.0, 0.0, 0.0, 0.0))
+                                      (1.0, 0.0, 0.0, 0.0, 0.0))
     assert float(weighted) == pytest.approx(float(plain) + stats["feasibility"], rel=1e-4)
     assert float(plain) <= float(backward_only) <= float(weighted)
     with pytest.raises(ValueError, match="route frame"):
-        make("inttrajsim").loss(batch, 1.0, None, (1.0, 1.0, 0.0, 0.0))
+        make("inttrajsim").loss(batch, 1.0, None, (1.0, 1.0, 0.0, 0.0, 0.0))
 
 
 def test_the_stop_line_term_counts_metres_a_plan_could_not_stop_by_a_holding_line():
@@ -611,6 +611,49 @@ def test_the_yield_term_holds_a_plan_to_where_the_logged_future_rests_at_a_permi
     assert float(overrun[0, 2]) == 0.0
     assert float(overrun[0, 3]) == pytest.approx(20.0 + 100.0 / (2 * FEASIBLE_DECEL) - 6.0,
                                                  rel=1e-4)
+
+
+def test_the_leader_term_holds_a_plan_behind_where_the_leader_ahead_could_stop():
+    """Known answers: a leader 30 m ahead at 9 m/s (the actor at 10 m/s, so -1 m/s relative)
+    could stop 9^2 / 9 = 9 m further, and the plan must stop a car length and SUMO's 2.5 m
+    behind that: 31.5 m; a logged future stopping beyond moves the limit to it; a slot behind
+    the actor, an absent or a masked one holds nothing, and the nearer of two leaders counts.
+    A mean driving 10 m/s for 2 s could stop only 20 + 100 / 9 m ahead: 0 beyond 31.5 m,
+    11.1 m beyond 20 m, in the fifth column alone."""
+    from inttrajsim.constants import SUMO_DECEL as FEASIBLE_DECEL
+    from inttrajsim.models import held_leader_point, kinematic_penalty
+
+    def row(leaders: list[tuple[float, float]], stops_at: float
+            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        history = torch.zeros(20, 6)
+        history[:, 2] = 10.0
+        neighbours = torch.zeros(2, 20, 6)
+        mask = torch.zeros(2, dtype=torch.bool)
+        for k, (x, speed) in enumerate(leaders):
+            neighbours[k, :, 0], neighbours[k, :, 2], mask[k] = x, speed - 10.0, True
+        future = torch.zeros(20, 2)
+        future[:, 0] = torch.clamp(torch.linspace(1.0, 2.0 * stops_at, 20), max=stops_at)
+        return history, neighbours, mask, future
+
+    rows = [row([(30.0, 9.0)], 5.0), row([(30.0, 9.0)], 40.0), row([(-8.0, 9.0)], 5.0),
+            row([], 5.0), row([(40.0, 9.0), (30.0, 9.0)], 5.0), row([(30.0, 0.0)], 5.0)]
+    framed = {"history": torch.stack([r[0] for r in rows]),
+              "neighbours": torch.stack([r[1] for r in rows]),
+              "neighbour_mask": torch.stack([r[2] for r in rows]),
+              "neighbour_step_mask": torch.stack([r[2] for r in rows])[:, :, None].expand(-1, -1, 20),
+              "future": torch.stack([r[3] for r in rows])}
+    behind = 30.0 + 81.0 / (2 * FEASIBLE_DECEL) - 5.0 - 2.5
+    limits = held_leader_point(framed)
+    assert limits.tolist() == [pytest.approx(behind), pytest.approx(40.0), math.inf, math.inf,
+                               pytest.approx(behind), pytest.approx(22.5)]
+    masked = dict(framed, neighbour_step_mask=torch.zeros(6, 2, 20, dtype=torch.bool))
+    assert torch.isinf(held_leader_point(masked)).all()
+    steady = torch.arange(1, 21.0).view(1, 20, 1).expand(2, -1, -1) * torch.tensor([1.0, 0.0])
+    overrun = kinematic_penalty(steady, torch.tensor([[10.0, 0.0]] * 2),
+                                leader_point=torch.tensor([31.5, 20.0]))
+    assert overrun[:, :4].abs().max() < 1e-3
+    assert overrun[:, 4].tolist() == [pytest.approx(0.0, abs=1e-4),
+                                      pytest.approx(100.0 / (2 * FEASIBLE_DECEL), rel=1e-4)]
 
 
 def test_the_exemplars_repeated_for_yielding_are_permissive_greens_that_show_a_foe():

@@ -82,16 +82,20 @@ class TrainConfig:
     # draws from this many times): 1.1 % of the paper recording's exemplars, too few for the
     # foe input to be learned; 1 in the paper's recipe and in checkpoints from before it.
     permissive_foe_repeats: int = 1
+    # Weight of its leader term (:func:`.models.held_leader_point`); 0 in the paper's recipe
+    # and in checkpoints from before the option.
+    leader_weight: float = 0.0
     # sha256 of the checkpoint whose weights a fine-tuning run started from (:func:`
     # fine_tune_config`); None for a run from freshly initialised weights.
     init_sha256: str | None = None
 
     @property
-    def penalty_weights(self) -> tuple[float, float, float, float]:
+    def penalty_weights(self) -> tuple[float, float, float, float, float]:
         """The kinematic penalty's weights: backward travel, braking, stop-line overrun, yield
-        overrun."""
+        overrun, leader overrun."""
         braking = self.feasibility_weight if self.braking_weight is None else self.braking_weight
-        return self.feasibility_weight, braking, self.stop_line_weight, self.yield_weight
+        return (self.feasibility_weight, braking, self.stop_line_weight, self.yield_weight,
+                self.leader_weight)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -124,8 +128,8 @@ def fine_tune_config(checkpoint: str | Path, model: str, epochs: int, seed: int,
                      feasibility_weight: float, braking_weight: float | None = None,
                      braking_limit: float = SUMO_DECEL, add_foes: bool = False,
                      stop_line_weight: float = 0.0, yield_weight: float = 0.0,
-                     permissive_foe_repeats: int = 1, yield_everywhere: bool = False
-                     ) -> TrainConfig:
+                     permissive_foe_repeats: int = 1, yield_everywhere: bool = False,
+                     leader_weight: float = 0.0) -> TrainConfig:
     """A run that goes on from the weights of ``checkpoint`` (not its optimizer) for ``epochs``
     more with its recipe and ``feasibility_weight``: the learning rate goes on from where its
     decay left it and beta stays at its maximum (the annealing is over). ``add_foes``: the
@@ -139,7 +143,7 @@ def fine_tune_config(checkpoint: str | Path, model: str, epochs: int, seed: int,
                    feasibility_weight=feasibility_weight, braking_weight=braking_weight,
                    braking_limit=braking_limit, stop_line_weight=stop_line_weight,
                    yield_weight=yield_weight, permissive_foe_repeats=permissive_foe_repeats,
-                   yield_everywhere=yield_everywhere,
+                   yield_everywhere=yield_everywhere, leader_weight=leader_weight,
                    anneal_epochs=0.0,
                    learning_rate=trained.learning_rate * trained.lr_decay**trained.epochs,
                    init_sha256=hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest())

@@ -83,7 +83,8 @@ def _train(args: argparse.Namespace) -> int:
     for flag, weight in (("--feasibility-weight", args.feasibility_weight),
                          ("--braking-weight", args.braking_weight),
                          ("--stop-line-weight", args.stop_line_weight),
-                         ("--yield-weight", args.yield_weight)):
+                         ("--yield-weight", args.yield_weight),
+                         ("--leader-weight", args.leader_weight)):
         if weight is not None and not 0.0 <= weight <= 100.0:
             raise InputError(f"{flag} {weight}: pass a weight from 0 (none, the paper's) to 100")
     if not 1 <= args.permissive_foe_repeats <= 100:
@@ -92,10 +93,11 @@ def _train(args: argparse.Namespace) -> int:
     if not 0.0 < args.braking_limit <= SUMO_DECEL:
         raise InputError(f"--braking-limit {args.braking_limit} m/s^2: pass a deceleration above "
                          f"0 and at most SUMO's {SUMO_DECEL}")
-    penalised = args.feasibility_weight > 0 or args.stop_line_weight > 0 or args.yield_weight > 0
+    penalised = any(w > 0 for w in (args.feasibility_weight, args.stop_line_weight,
+                                    args.yield_weight, args.leader_weight))
+    penalty_flags = "--feasibility-weight, --stop-line-weight, --yield-weight and --leader-weight"
     if penalised and not args.resume and not args.fine_tune and args.frame != "route":
-        raise InputError("--feasibility-weight, --stop-line-weight and --yield-weight need the "
-                         "route frame: pass --frame route")
+        raise InputError(f"{penalty_flags} need the route frame: pass --frame route")
     if args.resume and args.fine_tune:
         raise InputError("--resume goes on with a run, --fine-tune starts one: pass one")
     if args.resume and args.foes:
@@ -112,10 +114,11 @@ def _train(args: argparse.Namespace) -> int:
                                   stop_line_weight=args.stop_line_weight,
                                   yield_weight=args.yield_weight,
                                   permissive_foe_repeats=args.permissive_foe_repeats,
-                                  yield_everywhere=args.yield_everywhere)
+                                  yield_everywhere=args.yield_everywhere,
+                                  leader_weight=args.leader_weight)
         if penalised and config.model.frame != "route":
-            raise InputError(f"--feasibility-weight, --stop-line-weight and --yield-weight need "
-                             f"the route frame, and {args.fine_tune} works in world axes")
+            raise InputError(f"{penalty_flags} need the route frame, and {args.fine_tune} works "
+                             f"in world axes")
     else:
         overrides = {}
         if args.exemplars_per_epoch is not None:
@@ -148,6 +151,7 @@ def _train(args: argparse.Namespace) -> int:
         overrides["yield_weight"] = args.yield_weight
         overrides["permissive_foe_repeats"] = args.permissive_foe_repeats
         overrides["yield_everywhere"] = args.yield_everywhere
+        overrides["leader_weight"] = args.leader_weight
         overrides["model_config"] = ModelConfig(model=args.model, frame=args.frame,
                                                 sigma_floor_m=args.sigma_floor, foes=args.foes)
         config = default_config(args.model, args.scale, seed=args.seed, epochs=args.epochs,
@@ -274,6 +278,11 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--yield-everywhere", action="store_true",
                     help="the yield term holds wherever the logged future comes to rest, at "
                     "any signal (behind a standing leader too), not only at a permissive green")
+    tr.add_argument("--leader-weight", type=float, default=0.0, metavar="W",
+                    help="weight of the penalty on the trained mode ending its 2 s unable to "
+                    "stop, at the braking limit, SUMO's 2.5 m behind where the vehicle ahead in "
+                    "its lane would stop (unless the logged future does not either; route "
+                    "frame; default 0, the paper's)")
     tr.add_argument("--permissive-foe-repeats", type=int, default=1, metavar="K",
                     help="draw the exemplars at a permissive green that show a foe K times as "
                     "often as the others (1.1 %% of the paper recording's; needs --foes; "

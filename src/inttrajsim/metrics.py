@@ -17,7 +17,7 @@ from functools import cached_property
 import numpy as np
 import pandas as pd
 
-from .constants import STEP_LENGTH
+from .constants import STEP_LENGTH, VEHICLE_LENGTH, VEHICLE_WIDTH
 from .intersection_map import IntersectionMap
 from .links import vehicle_links
 from .recording import Recording
@@ -48,9 +48,6 @@ SMOOTHING_WINDOW_S = 1.0
 REVERSING_MIN_FRAMES = 11
 #: Time-to-collision threshold (s) of a TTC event.
 TTC_THRESHOLD_S = 1.0
-#: Vehicle box (m) for TTC: SUMO's default passenger car is 5 m long and 1.8 m wide.
-VEHICLE_LENGTH = 5.0
-VEHICLE_WIDTH = 1.8
 #: Resolution (s) of the TTC search over [0, TTC_THRESHOLD_S).
 TTC_RESOLUTION_S = 0.05
 

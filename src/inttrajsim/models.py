@@ -42,6 +42,12 @@ A fourth (``yield_weight``) does the same at a permissive green, where SUMO's le
 to oncoming traffic: where the logged future comes to rest, the mean must end able to stop where
 it rests (:func:`held_yield_point`). Open loop the stop-line checkpoints end 2.9-3.1 m (median)
 past such a rest, with or without the foe input (benchmarks/yielding.py).
+A fifth (``leader_weight``) holds the mean behind the vehicle ahead in its lane: where the
+mean's 2 s end, braking at the limit must still stop it :data:`.constants.SUMO_MIN_GAP` behind
+where that leader would stop braking as hard from its current speed (or no later than the
+logged future's own stopping point), the safe distance of SUMO's Krauss drivers
+(:func:`held_leader_point`); a run of the yield recipe with another seed followed the exam's
+braking leader into it (docs/recipes.md).
 
 Foes (:attr:`ModelConfig.foes`, issue 11): the neighbours are the vehicles ahead in the actor's
 lane, so neither model sees the oncoming traffic a permissive left turn yields to. With
@@ -76,7 +82,7 @@ from torch import nn
 from .features import (FUTURE_STEPS, HISTORY_STEPS, N_FOES, N_NEIGHBOURS, N_POLYLINES,
                        PERMISSIVE_CLASS, POSITION_FEATURES, SIGNAL_CLASSES, STEP_FEATURES,
                        VECTOR_FEATURES, VECTOR_LENGTH, VECTORS_PER_POLYLINE, Features)
-from .constants import STEP_LENGTH, SUMO_DECEL
+from .constants import STEP_LENGTH, SUMO_DECEL, SUMO_MIN_GAP, VEHICLE_LENGTH
 from .intersection_map import STUDY_HALF_WIDTH
 
 #: Input scales: metres, m/s and m/s^2 divided by these are of order one for urban traffic.
@@ -110,6 +116,12 @@ STOP_LINE_SCALE_M = 1.0
 #: A logged future whose last step's forward speed is below this (m/s) ends at rest
 #: (:func:`held_yield_point`).
 REST_SPEED = 0.3
+#: Columns of :func:`kinematic_penalty`: backward travel, braking, stop-line, yield and leader
+#: overruns.
+PENALTY_TERMS = 5
+#: Slot ``k`` of the ``neighbours`` features holds the k-th nearest vehicle ahead in the lane;
+#: the last step is now, and velocities are relative to the actor's (:mod:`.features`).
+_NOW = -1
 
 Batch = dict[str, torch.Tensor]
 #: Prefixes of the foe branch's weights (:attr:`ModelConfig.foes`): the weights a fine-tuning
@@ -375,17 +387,36 @@ def held_yield_point(framed: Batch, braking_limit: float = SUMO_DECEL,
     return torch.where(held, limit, torch.full_like(limit, math.inf))
 
 
+def held_leader_point(framed: Batch, braking_limit: float = SUMO_DECEL) -> torch.Tensor:
+    """Per row of a route-frame batch with its ``future``: how far (m along x) a plan may
+    leave the actor able to stop, where a vehicle ahead in its lane holds it -- that leader's
+    own stopping point (braking at ``braking_limit`` from its forward speed now) less a car
+    length and :data:`.constants.SUMO_MIN_GAP`, the nearer of the two neighbour slots -- or the
+    logged future's own :func:`stopping_point` where that lies beyond; +inf without a leader."""
+    neighbours = framed["neighbours"][:, :, _NOW]
+    present = framed["neighbour_mask"] & framed["neighbour_step_mask"][:, :, _NOW]
+    forward_speed = F.relu(neighbours[..., 2] + framed["history"][:, None, _NOW, 2])
+    behind = (neighbours[..., 0] + forward_speed**2 / (2.0 * braking_limit)
+              - VEHICLE_LENGTH - SUMO_MIN_GAP)
+    nearest = torch.where(present & (neighbours[..., 0] > 0), behind,
+                          torch.full_like(behind, math.inf)).amin(-1)
+    limit = torch.maximum(nearest, stopping_point(framed["future"], braking_limit))
+    return torch.where(torch.isfinite(nearest), limit, nearest)
+
+
 def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor,
                       braking_limit: float = SUMO_DECEL,
                       stop_line: torch.Tensor | None = None,
-                      yield_point: torch.Tensor | None = None) -> torch.Tensor:
-    """Per row (B, 4): the backward travel along x of the future ``mean`` (B, T, 2, route
+                      yield_point: torch.Tensor | None = None,
+                      leader_point: torch.Tensor | None = None) -> torch.Tensor:
+    """Per row (B, 5): the backward travel along x of the future ``mean`` (B, T, 2, route
     frame: x forward, relative to the current position) in units of :data:`BACKWARD_SCALE_M`,
     its braking beyond ``braking_limit`` (m/s^2) in units of :data:`EXCESS_DECEL_SCALE`, each
     summed over the steps (the first step brakes from the speed of ``last_velocity``, B, 2,
-    m/s), and how far its :func:`stopping_point` lies beyond ``stop_line`` and beyond
-    ``yield_point`` (each B,, m along x, a :func:`held_stop_line` and a :func:`held_yield_point`;
-    +inf: nothing holds the row; None: nothing does) in units of :data:`STOP_LINE_SCALE_M`."""
+    m/s), and how far its :func:`stopping_point` lies beyond ``stop_line``, ``yield_point`` and
+    ``leader_point`` (each B,, m along x, a :func:`held_stop_line`, :func:`held_yield_point` and
+    :func:`held_leader_point`; +inf: nothing holds the row; None: nothing does) in units of
+    :data:`STOP_LINE_SCALE_M`."""
     steps = torch.diff(mean, dim=1, prepend=torch.zeros_like(mean[:, :1]))
     backward = F.relu(-steps[..., 0]).sum(-1) / BACKWARD_SCALE_M
     # A small epsilon keeps the speed's gradient finite for a standing vehicle.
@@ -395,7 +426,8 @@ def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor,
     excess = F.relu((before - speed) / STEP_LENGTH - braking_limit).sum(-1)
     stop = stopping_point(mean, braking_limit)
     overruns = [torch.zeros_like(backward) if held is None else
-                F.relu(stop - held) / STOP_LINE_SCALE_M for held in (stop_line, yield_point)]
+                F.relu(stop - held) / STOP_LINE_SCALE_M
+                for held in (stop_line, yield_point, leader_point)]
     return torch.stack([backward, excess / EXCESS_DECEL_SCALE, *overruns], dim=-1)
 
 
@@ -499,13 +531,13 @@ class LatentDecoder(nn.Module):
 
     def loss(self, h_enc: torch.Tensor, future: torch.Tensor, beta: float,
              generator: torch.Generator | None = None,
-             penalty_weights: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0),
+             penalty_weights: tuple[float, ...] = (0.0,) * PENALTY_TERMS,
              last_velocity: torch.Tensor | None = None, braking_limit: float = SUMO_DECEL,
-             stop_line: torch.Tensor | None = None, yield_point: torch.Tensor | None = None
+             held: tuple[torch.Tensor | None, ...] = ()
              ) -> tuple[torch.Tensor, dict[str, float]]:
         """-(log p(y|x,z) - beta KL) with z ~ q, plus the :func:`kinematic_penalty` of the
         decoded mean weighted by ``penalty_weights`` (backward travel, braking beyond
-        ``braking_limit``, overrun of ``stop_line`` and of ``yield_point``; route frame;
+        ``braking_limit``, overrun of the ``held`` stop line, yield and leader points; route frame;
         ``last_velocity``: each actor's current velocity in it)."""
         log_p = self.prior_log_probs(h_enc)
         log_q = F.log_softmax(self.posterior(torch.cat([h_enc, self.encode_future(future)], -1)),
@@ -521,8 +553,7 @@ class LatentDecoder(nn.Module):
         loss = (-log_lik + beta * kl).mean()
         stats = {"nll_q": float(-log_lik.detach().mean()), "kl": float(kl.detach().mean())}
         if any(w > 0 for w in penalty_weights):
-            penalty = kinematic_penalty(mean, last_velocity, braking_limit, stop_line,
-                                        yield_point).mean(0)
+            penalty = kinematic_penalty(mean, last_velocity, braking_limit, *held).mean(0)
             loss = loss + (penalty * torch.tensor(penalty_weights, device=penalty.device)).sum()
             stats["feasibility"] = float(penalty.detach().sum())
         return loss, stats
@@ -601,23 +632,24 @@ class TrajectoryModel(nn.Module):
             return h.float()
 
     def loss(self, batch: Batch, beta: float, generator: torch.Generator | None = None,
-             penalty_weights: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0),
+             penalty_weights: tuple[float, ...] = (0.0,) * PENALTY_TERMS,
              braking_limit: float = SUMO_DECEL, yield_everywhere: bool = False
              ) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss -(E_q[log p(y|x,z)] - beta KL(q||p)), mean over the batch, plus the
         :func:`kinematic_penalty` weighted by ``penalty_weights`` (backward travel, braking
         beyond ``braking_limit``, overrun of a :func:`held_stop_line` and of a
-        :func:`held_yield_point`, at a permissive green or ``yield_everywhere``; route frame
-        only)."""
+        :func:`held_yield_point`, at a permissive green or ``yield_everywhere``, and of a
+        :func:`held_leader_point`; route frame only)."""
         if any(w > 0 for w in penalty_weights) and self.config.frame != "route":
             raise ValueError("the kinematic penalty needs the route frame (forward = x)")
         framed, _ = self.in_frame(batch)
         stop_line = held_stop_line(framed, braking_limit) if penalty_weights[2] > 0 else None
         yield_point = (held_yield_point(framed, braking_limit, yield_everywhere)
                        if penalty_weights[3] > 0 else None)
+        leader_point = held_leader_point(framed, braking_limit) if penalty_weights[4] > 0 else None
         return self.latent.loss(self.h_enc(framed), framed["future"], beta, generator,
                                 penalty_weights, framed["history"][:, -1, 2:4], braking_limit,
-                                stop_line, yield_point)
+                                (stop_line, yield_point, leader_point))
 
     def mixture(self, batch: Batch) -> Mixture:
         """All modes: the full 25-component predicted distribution."""
