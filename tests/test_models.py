@@ -656,6 +656,32 @@ def test_the_leader_term_holds_a_plan_behind_where_the_leader_ahead_could_stop()
                                       pytest.approx(100.0 / (2 * FEASIBLE_DECEL), rel=1e-4)]
 
 
+def test_the_exemplars_repeated_for_following_show_a_near_leader_that_brakes():
+    """Known answers, the actor driving 10 m/s along x (its own acceleration -1 m/s^2): a leader
+    20 m ahead braking at 3 m/s^2 (-2 relative) counts; one braking at 1 m/s^2, one 40 m ahead,
+    one behind, an absent one, and a follower at 2 m/s do not; along y the same holds."""
+    from inttrajsim.train import braking_leaders
+
+    def row(x: float, relative_accel: float, speed: float = 10.0, present: bool = True,
+            along_y: bool = False) -> tuple[np.ndarray, np.ndarray, bool]:
+        axis = 1 if along_y else 0
+        history = np.zeros((20, 6), np.float32)
+        history[:, 2 + axis], history[:, 4 + axis] = speed, -1.0
+        neighbours = np.zeros((2, 20, 6), np.float32)
+        neighbours[0, :, axis], neighbours[0, :, 4 + axis] = x, relative_accel
+        return history, neighbours, present
+
+    rows = [row(25.0, -2.0), row(25.0, 0.0), row(45.0, -2.0), row(-10.0, -2.0),
+            row(25.0, -2.0, present=False), row(25.0, -2.0, speed=2.0),
+            row(25.0, -2.0, along_y=True)]
+    present = np.array([[r[2], False] for r in rows])
+    arrays = {"history": np.stack([r[0] for r in rows]),
+              "neighbours": np.stack([r[1] for r in rows]),
+              "neighbour_mask": present,
+              "neighbour_step_mask": np.repeat(present[:, :, None], 20, axis=2)}
+    assert braking_leaders(arrays).tolist() == [True, False, False, False, False, False, True]
+
+
 def test_the_exemplars_repeated_for_yielding_are_permissive_greens_that_show_a_foe():
     """Known answer: of a permissive green with a foe, one without, and a protected green and
     a red with foes, only the first is a left turn that may have to yield."""

@@ -82,6 +82,9 @@ class TrainConfig:
     # draws from this many times): 1.1 % of the paper recording's exemplars, too few for the
     # foe input to be learned; 1 in the paper's recipe and in checkpoints from before it.
     permissive_foe_repeats: int = 1
+    # The same for an exemplar whose actor drives behind a leader that brakes (:func:`.train.
+    # braking_leaders`: 0.96 % of the exemplars); 1 in the paper's recipe and before the option.
+    braking_leader_repeats: int = 1
     # Weight of its leader term (:func:`.models.held_leader_point`); 0 in the paper's recipe
     # and in checkpoints from before the option.
     leader_weight: float = 0.0
@@ -129,7 +132,8 @@ def fine_tune_config(checkpoint: str | Path, model: str, epochs: int, seed: int,
                      braking_limit: float = SUMO_DECEL, add_foes: bool = False,
                      stop_line_weight: float = 0.0, yield_weight: float = 0.0,
                      permissive_foe_repeats: int = 1, yield_everywhere: bool = False,
-                     leader_weight: float = 0.0) -> TrainConfig:
+                     leader_weight: float = 0.0, braking_leader_repeats: int = 1
+                     ) -> TrainConfig:
     """A run that goes on from the weights of ``checkpoint`` (not its optimizer) for ``epochs``
     more with its recipe and ``feasibility_weight``: the learning rate goes on from where its
     decay left it and beta stays at its maximum (the annealing is over). ``add_foes``: the
@@ -144,7 +148,7 @@ def fine_tune_config(checkpoint: str | Path, model: str, epochs: int, seed: int,
                    braking_limit=braking_limit, stop_line_weight=stop_line_weight,
                    yield_weight=yield_weight, permissive_foe_repeats=permissive_foe_repeats,
                    yield_everywhere=yield_everywhere, leader_weight=leader_weight,
-                   anneal_epochs=0.0,
+                   braking_leader_repeats=braking_leader_repeats, anneal_epochs=0.0,
                    learning_rate=trained.learning_rate * trained.lr_decay**trained.epochs,
                    init_sha256=hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest())
 

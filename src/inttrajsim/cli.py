@@ -87,9 +87,11 @@ def _train(args: argparse.Namespace) -> int:
                          ("--leader-weight", args.leader_weight)):
         if weight is not None and not 0.0 <= weight <= 100.0:
             raise InputError(f"{flag} {weight}: pass a weight from 0 (none, the paper's) to 100")
-    if not 1 <= args.permissive_foe_repeats <= 100:
-        raise InputError(f"--permissive-foe-repeats {args.permissive_foe_repeats}: pass a count "
-                         f"from 1 (each exemplar once, the paper's) to 100")
+    for flag, repeats in (("--permissive-foe-repeats", args.permissive_foe_repeats),
+                          ("--braking-leader-repeats", args.braking_leader_repeats)):
+        if not 1 <= repeats <= 100:
+            raise InputError(f"{flag} {repeats}: pass a count from 1 (each exemplar once, the "
+                             f"paper's) to 100")
     if not 0.0 < args.braking_limit <= SUMO_DECEL:
         raise InputError(f"--braking-limit {args.braking_limit} m/s^2: pass a deceleration above "
                          f"0 and at most SUMO's {SUMO_DECEL}")
@@ -115,7 +117,8 @@ def _train(args: argparse.Namespace) -> int:
                                   yield_weight=args.yield_weight,
                                   permissive_foe_repeats=args.permissive_foe_repeats,
                                   yield_everywhere=args.yield_everywhere,
-                                  leader_weight=args.leader_weight)
+                                  leader_weight=args.leader_weight,
+                                  braking_leader_repeats=args.braking_leader_repeats)
         if penalised and config.model.frame != "route":
             raise InputError(f"{penalty_flags} need the route frame, and {args.fine_tune} works "
                              f"in world axes")
@@ -152,6 +155,7 @@ def _train(args: argparse.Namespace) -> int:
         overrides["permissive_foe_repeats"] = args.permissive_foe_repeats
         overrides["yield_everywhere"] = args.yield_everywhere
         overrides["leader_weight"] = args.leader_weight
+        overrides["braking_leader_repeats"] = args.braking_leader_repeats
         overrides["model_config"] = ModelConfig(model=args.model, frame=args.frame,
                                                 sigma_floor_m=args.sigma_floor, foes=args.foes)
         config = default_config(args.model, args.scale, seed=args.seed, epochs=args.epochs,
@@ -287,6 +291,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="draw the exemplars at a permissive green that show a foe K times as "
                     "often as the others (1.1 %% of the paper recording's; needs --foes; "
                     "default 1, the paper's)")
+    tr.add_argument("--braking-leader-repeats", type=int, default=1, metavar="K",
+                    help="draw the exemplars whose vehicle follows a braking leader (within "
+                    "25 m, braking harder than 1.5 m/s^2; 0.96 %% of the paper recording's) K "
+                    "times as often as the others (default 1, the paper's)")
     tr.add_argument("--foes", action="store_true", help="the model also reads the two nearest "
                     "vehicles on crossing or merging links (the oncoming traffic of a "
                     "permissive left); with --fine-tune the branch is added to the checkpoint's "

@@ -36,6 +36,7 @@ from tqdm import tqdm
 
 from .checkpoint import (BEST_NAME, CONFIG_NAME, LAST_NAME, METRICS_NAME, TrainConfig,
                          read_checkpoint, resolve_device, save_checkpoint)
+from .constants import VEHICLE_LENGTH
 from .errors import InputError
 from .open_loop import exemplar_tensors, gather, open_loop_metrics
 from .features import FEATURE_VERSION, PERMISSIVE_CLASS
@@ -170,6 +171,30 @@ def permissive_with_foes(arrays: dict[str, np.ndarray]) -> np.ndarray:
     return (arrays["signal"][:, 4 + PERMISSIVE_CLASS] > 0) & arrays["foe_mask"].any(axis=1)
 
 
+#: A braking leader (:func:`braking_leaders`): the vehicle ahead in the lane, at most this far
+#: (m, bumper to bumper), braking harder than this (m/s^2) while the actor drives faster than
+#: this (m/s). 0.96 % of the paper recordings' exemplars.
+BRAKING_LEADER_GAP_M = 25.0
+BRAKING_LEADER_DECEL = 1.5
+BRAKING_LEADER_FOLLOWER_SPEED = 3.0
+
+
+def braking_leaders(arrays: dict[str, np.ndarray]) -> np.ndarray:
+    """Mask of the exemplars whose actor drives behind a leader that brakes
+    (:data:`BRAKING_LEADER_GAP_M` and the rest; along the actor's direction of travel): a
+    follower that must brake in time (:attr:`.checkpoint.TrainConfig.braking_leader_repeats`)."""
+    velocity = arrays["history"][:, -1, 2:4]
+    speed = np.hypot(velocity[:, 0], velocity[:, 1])
+    forward = velocity / np.maximum(speed, 1e-9)[:, None]
+    leader = arrays["neighbours"][:, 0, -1]
+    gap = (leader[:, 0:2] * forward).sum(1) - VEHICLE_LENGTH
+    # Neighbour accelerations are relative to the actor's own.
+    decel = -((leader[:, 4:6] + arrays["history"][:, -1, 4:6]) * forward).sum(1)
+    return (arrays["neighbour_mask"][:, 0] & arrays["neighbour_step_mask"][:, 0, -1]
+            & (speed > BRAKING_LEADER_FOLLOWER_SPEED) & (gap > 0) & (gap < BRAKING_LEADER_GAP_M)
+            & (decel > BRAKING_LEADER_DECEL))
+
+
 def _train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
                  tensors: dict[str, torch.Tensor], order: np.ndarray, config: TrainConfig,
                  epoch: int, steps_per_epoch: int, dev: torch.device,
@@ -230,10 +255,11 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
     train_idx, val_idx = _split(config, dirs, sets)
     arrays = sets[0].arrays if len(sets) == 1 else {
         k: np.concatenate([ex.arrays[k] for ex in sets]) for k in sets[0].arrays}
-    if config.permissive_foe_repeats > 1:
-        yielding = train_idx[permissive_with_foes(arrays)[train_idx]]
-        train_idx = np.concatenate([train_idx, np.repeat(yielding,
-                                                         config.permissive_foe_repeats - 1)])
+    repeated = [np.repeat(train_idx[chosen(arrays)[train_idx]], repeats - 1)
+                for chosen, repeats in ((permissive_with_foes, config.permissive_foe_repeats),
+                                        (braking_leaders, config.braking_leader_repeats))
+                if repeats > 1]
+    train_idx = np.concatenate([train_idx, *repeated])
     tensors = exemplar_tensors(arrays)
 
     torch.manual_seed(config.seed)
