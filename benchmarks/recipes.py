@@ -170,12 +170,17 @@ for _model, _label, _folder in (
         _model, f"results/paper/{_folder}/{_model}/best.pt", (), 5)
 #: The rest recipe (yield term everywhere) with the leader term as heavy (--leader-weight 30:
 #: the trained mode must end able to stop SUMO's 2.5 m behind where the vehicle ahead could
-#: stop), IntTrajSim with seeds 0-2, the earlier model with seed 0.
+#: stop), IntTrajSim seed 1 ("leader"); then with the exemplars behind a braking leader drawn 10
+#: times as often too (--braking-leader-repeats 10; "follow"), IntTrajSim with seeds 0-2, the
+#: earlier model with seed 0.
+_REST = ("recovery, forced stops dropped, 30x braking + 30x stop-line + 30x yield + 30x leader "
+         "penalty, foes, permissive foes x10")
+VARIANTS[f"inttrajsim {_REST}, 4 epochs, everywhere, seed 1 + 0.5 s plans"] = (
+    "inttrajsim", "results/paper/checkpoints_leader_seed1/inttrajsim/best.pt", (), 5)
 for _model, _seed in (("inttrajsim", 0), ("inttrajsim", 1), ("inttrajsim", 2), ("earlier", 0)):
-    VARIANTS[f"{_model} recovery, forced stops dropped, 30x braking + 30x stop-line + 30x "
-             f"yield + 30x leader penalty, foes, permissive foes x10, 4 epochs, everywhere"
+    VARIANTS[f"{_model} {_REST}, braking leaders x10, 4 epochs, everywhere"
              f"{f', seed {_seed}' if _seed else ''} + 0.5 s plans"] = (
-        _model, f"results/paper/checkpoints_leader{f'_seed{_seed}' if _seed else ''}/"
+        _model, f"results/paper/checkpoints_follow{f'_seed{_seed}' if _seed else ''}/"
                 f"{_model}/best.pt", (), 5)
 #: The same recipe with the creep perturbation down to 1 mm/s (--creep-min-speed 0.001),
 #: stopped after 4 of 8 epochs for the session's time: an ablation trained shorter.
