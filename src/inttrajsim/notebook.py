@@ -118,7 +118,11 @@ SWEEPS: dict[str, dict[str, dict]] = {
                               "inttrajsim-rest-plans=inttrajsim:results/paper/"
                               "checkpoints_rest/inttrajsim/best.pt@5",
                               "earlier-rest-plans=earlier:results/paper/"
-                              "checkpoints_rest/earlier/best.pt@5"],
+                              "checkpoints_rest/earlier/best.pt@5",
+                              # the rest recipe run again with seed 1 (validation: every loop
+                              # goal met, exam 38/39: the braking leader hit)
+                              "inttrajsim-rest-seed1-plans=inttrajsim:results/paper/"
+                              "checkpoints_rest_seed1/inttrajsim/best.pt@5"],
                   "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
     },
     "ci": {
