@@ -156,7 +156,7 @@ VARIANTS["inttrajsim recovery, forced stops dropped, 30x braking + 30x stop-line
 #: seed 0; then with the exemplars at a permissive green that show a foe drawn 10 times as often
 #: (--permissive-foe-repeats 10; best epoch 1 of 2), that run resumed to 4 epochs, and a
 #: 4-epoch run with the yield term wherever the logged future rests (--yield-everywhere), that
-#: one for the earlier model too and for IntTrajSim again with seed 1.
+#: one for the earlier model too and for IntTrajSim again with seeds 1 and 2.
 for _model, _label, _folder in (
         ("inttrajsim", "", "checkpoints_yield_foes"),
         ("inttrajsim", ", permissive foes x10", "checkpoints_yield_x10"),
@@ -164,24 +164,25 @@ for _model, _label, _folder in (
         *((_m, ", permissive foes x10, 4 epochs, everywhere", "checkpoints_rest")
           for _m in ("inttrajsim", "earlier")),
         ("inttrajsim", ", permissive foes x10, 4 epochs, everywhere, seed 1",
-         "checkpoints_rest_seed1")):
+         "checkpoints_rest_seed1"),
+        ("inttrajsim", ", permissive foes x10, 4 epochs, everywhere, seed 2",
+         "checkpoints_rest_seed2")):
     VARIANTS[f"{_model} recovery, forced stops dropped, 30x braking + 30x stop-line + 30x "
              f"yield penalty, foes{_label} + 0.5 s plans"] = (
         _model, f"results/paper/{_folder}/{_model}/best.pt", (), 5)
 #: The rest recipe (yield term everywhere) with the leader term as heavy (--leader-weight 30:
 #: the trained mode must end able to stop SUMO's 2.5 m behind where the vehicle ahead could
 #: stop), IntTrajSim seed 1 ("leader"); then with the exemplars behind a braking leader drawn 10
-#: times as often too (--braking-leader-repeats 10; "follow"), IntTrajSim with seeds 0-2, the
-#: earlier model with seed 0.
+#: times as often too (--braking-leader-repeats 10; "follow"), IntTrajSim with seeds 0 and 1.
 _REST = ("recovery, forced stops dropped, 30x braking + 30x stop-line + 30x yield + 30x leader "
          "penalty, foes, permissive foes x10")
 VARIANTS[f"inttrajsim {_REST}, 4 epochs, everywhere, seed 1 + 0.5 s plans"] = (
     "inttrajsim", "results/paper/checkpoints_leader_seed1/inttrajsim/best.pt", (), 5)
-for _model, _seed in (("inttrajsim", 0), ("inttrajsim", 1), ("inttrajsim", 2), ("earlier", 0)):
-    VARIANTS[f"{_model} {_REST}, braking leaders x10, 4 epochs, everywhere"
+for _seed in (0, 1):
+    VARIANTS[f"inttrajsim {_REST}, braking leaders x10, 4 epochs, everywhere"
              f"{f', seed {_seed}' if _seed else ''} + 0.5 s plans"] = (
-        _model, f"results/paper/checkpoints_follow{f'_seed{_seed}' if _seed else ''}/"
-                f"{_model}/best.pt", (), 5)
+        "inttrajsim", f"results/paper/checkpoints_follow{f'_seed{_seed}' if _seed else ''}/"
+                      f"inttrajsim/best.pt", (), 5)
 #: The same recipe with the creep perturbation down to 1 mm/s (--creep-min-speed 0.001),
 #: stopped after 4 of 8 epochs for the session's time: an ablation trained shorter.
 _CREEP = "inttrajsim recovery, forced stops dropped, creep from 1 mm/s (4 epochs) + 0.5 s plans"
@@ -230,6 +231,11 @@ def main() -> None:
     unknown = sorted(set(args.variants) - set(VARIANTS))
     if unknown:
         parser.error(f"unknown variants {unknown}: use {list(VARIANTS)}")
+    missing = sorted({VARIANTS[label][1] for label in args.variants
+                      if not Path(VARIANTS[label][1]).exists()})
+    if missing:
+        parser.error(f"checkpoints not found: {missing}: train them (docs/recipes.md) or pass "
+                     f"--variants without them")
     root, imap = Path(args.rollouts), IntersectionMap()
     jobs = [("sumo", None, (), 1, "SUMO", seed) for seed in args.seeds]
     jobs += [(*VARIANTS[label], label, seed) for label in args.variants for seed in args.seeds]

@@ -504,8 +504,10 @@ def test_sigma_floor_bounds_every_step_and_old_configs_keep_the_papers(batch):
         assert float(log_sigma.min()) >= math.log(floor) - 1e-6
     old = default_config("inttrajsim", "ci").to_dict()
     del old["model"]["sigma_floor_m"], old["drop_forced_stops"]
+    del old["leader_weight"], old["braking_leader_repeats"]
     config = TrainConfig.from_dict(old)
     assert config.model.sigma_floor_m == 0.01 and not config.drop_forced_stops
+    assert config.penalty_weights[4] == 0.0 and config.braking_leader_repeats == 1
     for bad in (0.0, -1.0, 25.0):
         with pytest.raises(ValueError, match="sigma floor"):
             ModelConfig(sigma_floor_m=bad)
@@ -617,36 +619,40 @@ def test_the_leader_term_holds_a_plan_behind_where_the_leader_ahead_could_stop()
     """Known answers: a leader 30 m ahead at 9 m/s (the actor at 10 m/s, so -1 m/s relative)
     could stop 9^2 / 9 = 9 m further, and the plan must stop a car length and SUMO's 2.5 m
     behind that: 31.5 m; a logged future stopping beyond moves the limit to it; a slot behind
-    the actor, an absent or a masked one holds nothing, and the nearer of two leaders counts.
+    the actor, an absent or a masked one holds nothing, and of two leaders the smaller limit
+    counts (a car standing 35 m ahead, behind a moving one 30 m ahead: 27.5 m).
     A mean driving 10 m/s for 2 s could stop only 20 + 100 / 9 m ahead: 0 beyond 31.5 m,
     11.1 m beyond 20 m, in the fifth column alone."""
     from inttrajsim.constants import SUMO_DECEL as FEASIBLE_DECEL
     from inttrajsim.models import held_leader_point, kinematic_penalty
 
-    def row(leaders: list[tuple[float, float]], stops_at: float
-            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        history = torch.zeros(20, 6)
-        history[:, 2] = 10.0
-        neighbours = torch.zeros(2, 20, 6)
+    def row(leaders: list[tuple[float, float]], stops_at: float, slot_present: bool = True
+            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        # Only the last step (now) counts: the earlier ones hold values that would change
+        # every answer, and only the last step of the step mask is set.
+        history = torch.full((20, 6), 1e3)
+        history[-1] = torch.tensor([0.0, 0.0, 10.0, 0.0, 0.0, 0.0])
+        neighbours = torch.full((2, 20, 6), -1e3)
         mask = torch.zeros(2, dtype=torch.bool)
+        step_mask = torch.zeros(2, 20, dtype=torch.bool)
         for k, (x, speed) in enumerate(leaders):
-            neighbours[k, :, 0], neighbours[k, :, 2], mask[k] = x, speed - 10.0, True
+            neighbours[k, -1] = torch.tensor([x, 0.0, speed - 10.0, 0.0, 0.0, 0.0])
+            mask[k], step_mask[k, -1] = slot_present, True
         future = torch.zeros(20, 2)
         future[:, 0] = torch.clamp(torch.linspace(1.0, 2.0 * stops_at, 20), max=stops_at)
-        return history, neighbours, mask, future
+        return history, neighbours, mask, step_mask, future
 
     rows = [row([(30.0, 9.0)], 5.0), row([(30.0, 9.0)], 40.0), row([(-8.0, 9.0)], 5.0),
-            row([], 5.0), row([(40.0, 9.0), (30.0, 9.0)], 5.0), row([(30.0, 0.0)], 5.0)]
-    framed = {"history": torch.stack([r[0] for r in rows]),
-              "neighbours": torch.stack([r[1] for r in rows]),
-              "neighbour_mask": torch.stack([r[2] for r in rows]),
-              "neighbour_step_mask": torch.stack([r[2] for r in rows])[:, :, None].expand(-1, -1, 20),
-              "future": torch.stack([r[3] for r in rows])}
+            row([], 5.0), row([(40.0, 9.0), (30.0, 9.0)], 5.0), row([(30.0, 0.0)], 5.0),
+            row([(30.0, 9.0)], 5.0, slot_present=False), row([(30.0, 9.0), (35.0, 0.0)], 5.0)]
+    framed = {key: torch.stack([r[k] for r in rows]) for k, key in enumerate(
+        ("history", "neighbours", "neighbour_mask", "neighbour_step_mask", "future"))}
     behind = 30.0 + 81.0 / (2 * FEASIBLE_DECEL) - 5.0 - 2.5
     limits = held_leader_point(framed)
     assert limits.tolist() == [pytest.approx(behind), pytest.approx(40.0), math.inf, math.inf,
-                               pytest.approx(behind), pytest.approx(22.5)]
-    masked = dict(framed, neighbour_step_mask=torch.zeros(6, 2, 20, dtype=torch.bool))
+                               pytest.approx(behind), pytest.approx(22.5), math.inf,
+                               pytest.approx(27.5)]
+    masked = dict(framed, neighbour_step_mask=torch.zeros(8, 2, 20, dtype=torch.bool))
     assert torch.isinf(held_leader_point(masked)).all()
     steady = torch.arange(1, 21.0).view(1, 20, 1).expand(2, -1, -1) * torch.tensor([1.0, 0.0])
     overrun = kinematic_penalty(steady, torch.tensor([[10.0, 0.0]] * 2),
@@ -665,21 +671,27 @@ def test_the_exemplars_repeated_for_following_show_a_near_leader_that_brakes():
     def row(x: float, relative_accel: float, speed: float = 10.0, present: bool = True,
             along_y: bool = False) -> tuple[np.ndarray, np.ndarray, bool]:
         axis = 1 if along_y else 0
-        history = np.zeros((20, 6), np.float32)
-        history[:, 2 + axis], history[:, 4 + axis] = speed, -1.0
-        neighbours = np.zeros((2, 20, 6), np.float32)
-        neighbours[0, :, axis], neighbours[0, :, 4 + axis] = x, relative_accel
+        # Only the last step (now) counts: the earlier ones would change every answer.
+        history = np.full((20, 6), 50.0, np.float32)
+        history[-1] = 0.0
+        history[-1, 2 + axis], history[-1, 4 + axis] = speed, -1.0
+        neighbours = np.full((2, 20, 6), -50.0, np.float32)
+        neighbours[0, -1] = 0.0
+        neighbours[0, -1, axis], neighbours[0, -1, 4 + axis] = x, relative_accel
         return history, neighbours, present
 
     rows = [row(25.0, -2.0), row(25.0, 0.0), row(45.0, -2.0), row(-10.0, -2.0),
             row(25.0, -2.0, present=False), row(25.0, -2.0, speed=2.0),
             row(25.0, -2.0, along_y=True)]
     present = np.array([[r[2], False] for r in rows])
+    step_mask = np.zeros((len(rows), 2, 20), dtype=bool)
+    step_mask[:, 0, -1] = True
     arrays = {"history": np.stack([r[0] for r in rows]),
               "neighbours": np.stack([r[1] for r in rows]),
-              "neighbour_mask": present,
-              "neighbour_step_mask": np.repeat(present[:, :, None], 20, axis=2)}
+              "neighbour_mask": present, "neighbour_step_mask": step_mask}
     assert braking_leaders(arrays).tolist() == [True, False, False, False, False, False, True]
+    arrays["neighbour_step_mask"] = np.zeros_like(step_mask)
+    assert not braking_leaders(arrays).any()
 
 
 def test_the_exemplars_repeated_for_yielding_are_permissive_greens_that_show_a_foe():
@@ -742,7 +754,11 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
                           ([*common, "--stop-line-weight", "1"], "need the route frame"),
                           ([*common, "--yield-weight", "1"], "need the route frame"),
                           ([*common, "--yield-weight", "101"], "from 0 (none"),
+                          ([*common, "--leader-weight", "1"], "need the route frame"),
+                          ([*common, "--leader-weight", "101"], "from 0 (none"),
                           ([*common, "--permissive-foe-repeats", "0"], "from 1 (each"),
+                          ([*common, "--braking-leader-repeats", "0"], "from 1 (each"),
+                          ([*common, "--braking-leader-repeats", "101"], "from 1 (each"),
                           ([*common, "--permissive-foe-repeats", "3"], "pass --foes too"),
                           ([*common, "--yield-everywhere"], "pass --yield-weight too"),
                           ([*common, "--braking-limit", "9"], "at most SUMO's 4.5"),

@@ -84,9 +84,10 @@ class TrainConfig:
     permissive_foe_repeats: int = 1
     # The same for an exemplar whose actor drives behind a leader that brakes (:func:`.train.
     # braking_leaders`: 0.96 % of the exemplars); 1 in the paper's recipe and before the option.
+    # An exemplar of both kinds enters the pool once plus (K - 1) for each.
     braking_leader_repeats: int = 1
-    # Weight of its leader term (:func:`.models.held_leader_point`); 0 in the paper's recipe
-    # and in checkpoints from before the option.
+    # Weight of the kinematic penalty's leader term (:func:`.models.held_leader_point`); 0 in
+    # the paper's recipe and in checkpoints from before the option.
     leader_weight: float = 0.0
     # sha256 of the checkpoint whose weights a fine-tuning run started from (:func:`
     # fine_tune_config`); None for a run from freshly initialised weights.

@@ -27,8 +27,8 @@ import pandas as pd
 
 from .driver_base import Driver, LiveScene
 from .intersection_map import IntersectionMap
-from .constants import STEP_LENGTH
-from .metrics import VEHICLE_LENGTH, VEHICLE_WIDTH, boxes_overlap
+from .constants import STEP_LENGTH, VEHICLE_LENGTH, VEHICLE_WIDTH
+from .metrics import boxes_overlap
 
 #: Distances (m) before the stop line from which a standing vehicle must move off at green.
 START_DISTANCES_M = (1.0, 6.0, 15.0)

@@ -46,8 +46,9 @@ A fifth (``leader_weight``) holds the mean behind the vehicle ahead in its lane:
 mean's 2 s end, braking at the limit must still stop it :data:`.constants.SUMO_MIN_GAP` behind
 where that leader would stop braking as hard from its current speed (or no later than the
 logged future's own stopping point), the safe distance of SUMO's Krauss drivers
-(:func:`held_leader_point`); a run of the yield recipe with another seed followed the exam's
-braking leader into it (docs/recipes.md).
+(:func:`held_leader_point`). Added for a run of the yield recipe with another seed that
+followed the exam's braking leader into it; alone, or with those exemplars drawn more often,
+it did not make the exam pass robustly (docs/recipes.md).
 
 Foes (:attr:`ModelConfig.foes`, issue 11): the neighbours are the vehicles ahead in the actor's
 lane, so neither model sees the oncoming traffic a permissive left turn yields to. With
@@ -391,8 +392,15 @@ def held_leader_point(framed: Batch, braking_limit: float = SUMO_DECEL) -> torch
     """Per row of a route-frame batch with its ``future``: how far (m along x) a plan may
     leave the actor able to stop, where a vehicle ahead in its lane holds it -- that leader's
     own stopping point (braking at ``braking_limit`` from its forward speed now) less a car
-    length and :data:`.constants.SUMO_MIN_GAP`, the nearer of the two neighbour slots -- or the
-    logged future's own :func:`stopping_point` where that lies beyond; +inf without a leader."""
+    length and :data:`.constants.SUMO_MIN_GAP`, the smaller of the two neighbour slots' limits
+    -- or the logged future's own :func:`stopping_point` where that lies beyond; +inf without
+    a leader.
+
+    The plan's stopping point is taken at its end, 2 s on, the leader's now: a safe distance
+    with a 2 s reaction time, which SUMO's drivers (about 1 s and 2.5 m) do not keep, so at
+    ordinary headways behind a moving leader the logged future's stopping point is the limit
+    and the term holds the plan no further than SUMO's own future would stop (docs/recipes.md).
+    """
     neighbours = framed["neighbours"][:, :, _NOW]
     present = framed["neighbour_mask"] & framed["neighbour_step_mask"][:, :, _NOW]
     forward_speed = F.relu(neighbours[..., 2] + framed["history"][:, None, _NOW, 2])
@@ -400,8 +408,7 @@ def held_leader_point(framed: Batch, braking_limit: float = SUMO_DECEL) -> torch
               - VEHICLE_LENGTH - SUMO_MIN_GAP)
     nearest = torch.where(present & (neighbours[..., 0] > 0), behind,
                           torch.full_like(behind, math.inf)).amin(-1)
-    limit = torch.maximum(nearest, stopping_point(framed["future"], braking_limit))
-    return torch.where(torch.isfinite(nearest), limit, nearest)
+    return torch.maximum(nearest, stopping_point(framed["future"], braking_limit))
 
 
 def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor,
@@ -552,6 +559,9 @@ class LatentDecoder(nn.Module):
         kl = (log_q.exp() * (log_q - log_p)).sum(-1)
         loss = (-log_lik + beta * kl).mean()
         stats = {"nll_q": float(-log_lik.detach().mean()), "kl": float(kl.detach().mean())}
+        if len(penalty_weights) != PENALTY_TERMS:
+            raise ValueError(f"{len(penalty_weights)} penalty weights: pass {PENALTY_TERMS} "
+                             f"(backward, braking, stop line, yield, leader)")
         if any(w > 0 for w in penalty_weights):
             penalty = kinematic_penalty(mean, last_velocity, braking_limit, *held).mean(0)
             loss = loss + (penalty * torch.tensor(penalty_weights, device=penalty.device)).sum()

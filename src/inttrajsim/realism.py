@@ -25,7 +25,8 @@ import numpy as np
 import pandas as pd
 
 from .intersection_map import IntersectionMap
-from .metrics import VEHICLE_WIDTH, Rows
+from .constants import VEHICLE_WIDTH
+from .metrics import Rows
 
 #: Per-step quantities and their bin edges (values beyond the ends fall in the end bins).
 QUANTITIES: dict[str, np.ndarray] = {
