@@ -83,7 +83,8 @@ class TrainConfig:
     # foe input to be learned; 1 in the paper's recipe and in checkpoints from before it.
     permissive_foe_repeats: int = 1
     # The same for an exemplar whose actor drives behind a leader that brakes (:func:`.train.
-    # braking_leaders`: 0.96 % of the exemplars); 1 in the paper's recipe and before the option.
+    # braking_leaders`: 0.96 % of the paper recording's exemplars); 1 in the paper's recipe
+    # and before the option.
     # An exemplar of both kinds enters the pool once plus (K - 1) for each.
     braking_leader_repeats: int = 1
     # Weight of the kinematic penalty's leader term (:func:`.models.held_leader_point`); 0 in

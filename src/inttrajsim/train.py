@@ -173,7 +173,7 @@ def permissive_with_foes(arrays: dict[str, np.ndarray]) -> np.ndarray:
 
 #: A braking leader (:func:`braking_leaders`): the vehicle ahead in the lane, at most this far
 #: (m, bumper to bumper), braking harder than this (m/s^2) while the actor drives faster than
-#: this (m/s). 0.96 % of the paper recordings' exemplars.
+#: this (m/s). 0.96 % of the paper recording's exemplars.
 BRAKING_LEADER_GAP_M = 25.0
 BRAKING_LEADER_DECEL = 1.5
 BRAKING_LEADER_FOLLOWER_SPEED = 3.0
