@@ -174,12 +174,12 @@ for _model, _label, _folder in (
 #: the trained mode must end able to stop SUMO's 2.5 m behind where the vehicle ahead could
 #: stop), IntTrajSim seed 1 ("leader"); then with the exemplars behind a braking leader drawn 10
 #: times as often too (--braking-leader-repeats 10; "follow"), IntTrajSim with seeds 0 and 1.
-_REST = ("recovery, forced stops dropped, 30x braking + 30x stop-line + 30x yield + 30x leader "
-         "penalty, foes, permissive foes x10")
-VARIANTS[f"inttrajsim {_REST}, 4 epochs, everywhere, seed 1 + 0.5 s plans"] = (
+_LEADER_RECIPE = ("recovery, forced stops dropped, 30x braking + 30x stop-line + 30x yield + "
+                  "30x leader penalty, foes, permissive foes x10")
+VARIANTS[f"inttrajsim {_LEADER_RECIPE}, 4 epochs, everywhere, seed 1 + 0.5 s plans"] = (
     "inttrajsim", "results/paper/checkpoints_leader_seed1/inttrajsim/best.pt", (), 5)
 for _seed in (0, 1):
-    VARIANTS[f"inttrajsim {_REST}, braking leaders x10, 4 epochs, everywhere"
+    VARIANTS[f"inttrajsim {_LEADER_RECIPE}, braking leaders x10, 4 epochs, everywhere"
              f"{f', seed {_seed}' if _seed else ''} + 0.5 s plans"] = (
         "inttrajsim", f"results/paper/checkpoints_follow{f'_seed{_seed}' if _seed else ''}/"
                       f"inttrajsim/best.pt", (), 5)

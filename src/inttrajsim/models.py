@@ -45,8 +45,8 @@ past such a rest, with or without the foe input (benchmarks/yielding.py).
 A fifth (``leader_weight``) holds the mean behind the vehicle ahead in its lane: where the
 mean's 2 s end, braking at the limit must still stop it :data:`.constants.SUMO_MIN_GAP` behind
 where that leader would stop braking as hard from its current speed (or no later than the
-logged future's own stopping point), the safe distance of SUMO's Krauss drivers
-(:func:`held_leader_point`). Added for a run of the yield recipe with another seed that
+logged future's own stopping point): a safe distance with a 2 s reaction time, longer than
+SUMO's Krauss drivers keep (:func:`held_leader_point`). Added for a run of the yield recipe with another seed that
 followed the exam's braking leader into it; alone, or with those exemplars drawn more often,
 it did not make the exam pass robustly (docs/recipes.md).
 
