@@ -37,12 +37,63 @@ def test_shipped_plan_names():
     (TWO_PHASE.format(d2="abc", s2="rrrrGGGrrrr"), "positive, finite number"),
     (TWO_PHASE.format(d2="20", s2="rrrrGGG"), "7 characters but the network has 11"),
     (TWO_PHASE.format(d2="20", s2="rrrrGGGrrrX"), "invalid characters ['X']"),
+    (TWO_PHASE.format(d2="1e300", s2="rrrrGGGrrrr"), "outside 0.1 s (one simulation step) to 3600 s"),
+    (TWO_PHASE.format(d2="inf", s2="rrrrGGGrrrr"), "positive, finite number"),
+    (TWO_PHASE.format(d2="0.01", s2="rrrrGGGrrrr"), "outside 0.1 s"),
+    (TWO_PHASE.replace('type="static"', 'type="bogus"').format(d2="20", s2="rrrrGGGrrrr"),
+     "is not one of SUMO's types static, actuated, delay_based, NEMA"),
+    (TWO_PHASE.replace('duration="30"', 'duration="30" minDur="nan"').format(
+        d2="20", s2="rrrrGGGrrrr"), "minDur 'nan'"),
+    (TWO_PHASE.replace("</additional>", '<tlLogic id="C" programID="b"><phase duration="5" '
+                       'state="GGGGGGGGGGG"/></tlLogic></additional>').format(
+        d2="20", s2="rrrrGGGrrrr"), "2 <tlLogic id=\"C\">"),
+    (TWO_PHASE.replace("</additional>", '<tlLogic id="D" programID="b"><phase duration="5" '
+                       'state="GGGGGGGGGGG"/></tlLogic></additional>').format(
+        d2="20", s2="rrrrGGGrrrr"), "<tlLogic> for D"),
+    (TWO_PHASE.replace('<phase duration="{d2}" state="{s2}"/>',
+                       '<param key="x" value="1"><phase duration="{d2}" state="{s2}"/></param>')
+     .format(d2="20", s2="rrrrGGGrrrr"), "<phase> nested in another element"),
+    ("<additional><group>" + TWO_PHASE.removeprefix("<additional>").replace(
+        "</additional>", "</group></additional>").format(d2="20", s2="rrrrGGGrrrr"),
+     "<tlLogic> is nested in another element"),
 ])
 def test_malformed_plan_files_name_the_problem(tmp_path, text, message):
     path = write(tmp_path, text)
     with pytest.raises(InputError) as info:
         load_plan(path, n_links=11)
     assert message in str(info.value) and str(path) in str(info.value)
+
+
+def test_a_comma_in_the_plan_path_is_refused(tmp_path):
+    """SUMO splits --additional-files on commas: such a path would name two files."""
+    path = write(tmp_path, TWO_PHASE.format(d2="20", s2="rrrrGGGrrrr"), name="a,b.add.xml")
+    with pytest.raises(InputError, match="has a comma, and SUMO splits its file lists"):
+        load_plan(path, n_links=11)
+
+
+def test_a_link_that_never_gets_green_is_warned_about_on_one_line(tmp_path, capsys):
+    """A plan whose link 10 (the EB left) is never green runs (a what-if may close a
+    movement), with one warning line naming the link."""
+    path = write(tmp_path, TWO_PHASE.format(d2="20", s2="rrrrGGGrrrr").replace(
+        'state="GGGgrrrGGGg"', 'state="GGGgrrrGGGr"'))
+    plan = load_plan(path, n_links=11)
+    load_plan(path, n_links=11)  # warned once per process
+    err = capsys.readouterr().err
+    assert len(plan.phases) == 2 and len(err.strip().splitlines()) == 1
+    assert "link 10 never gets a green" in err and str(path) in err
+    load_plan("paper", n_links=11)
+    assert capsys.readouterr().err == ""
+
+
+def test_bad_plans_end_in_one_line_and_exit_2_before_sumo_starts(tmp_path, capsys):
+    from inttrajsim.cli import main
+
+    path = write(tmp_path, TWO_PHASE.format(d2="1e300", s2="rrrrGGGrrrr"))
+    out = tmp_path / "out"
+    assert main(["generate", "--scale", "ci", "--duration", "30", "--plan", str(path),
+                 "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "phase 1 has duration '1e300'" in err
 
 
 def test_unknown_plan_name_lists_the_known_ones():

@@ -11,3 +11,10 @@ SUMO_MIN_GAP = 2.5
 #: Its box (m), for TTC and gaps: SUMO's default passenger car is 5 m long and 1.8 m wide.
 VEHICLE_LENGTH = 5.0
 VEHICLE_WIDTH = 1.8
+#: Longest signal phase (s) a plan may have (``scenario.load_plan``): an hour. A phase beyond it
+#: is a typo (``1e300``), and SUMO fails on such durations with a bare "Process Error".
+MAX_PHASE_DURATION_S = 3600.0
+#: Longest demand (s) one run may simulate (``generate`` / ``simulate`` / ``sweep --duration``):
+#: a day. The paper's longest recording is 6 h (21 600 s); a run of a day takes about a day
+#: of one core.
+MAX_DURATION_S = 86400.0

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import sumo
 
-from .constants import STEP_LENGTH
+from .constants import MAX_PHASE_DURATION_S, STEP_LENGTH
 from .errors import InputError
 from .fileio import build_cached, digest
 
@@ -50,6 +50,9 @@ SUMO_OPTIONS = (
 )
 #: Signal-state characters SUMO accepts in a ``<phase state="...">``.
 SIGNAL_CHARS = frozenset("rRyYgGsuoO")
+
+#: The ``type`` values of a ``<tlLogic>`` that SUMO's simulation accepts.
+TLS_TYPES = ("static", "actuated", "delay_based", "NEMA")
 
 #: prctl option of Linux: a signal sent to this process when its parent dies.
 _PR_SET_PDEATHSIG = 1
@@ -180,25 +183,52 @@ def load_plan(name_or_path: str | os.PathLike = "paper", n_links: int | None = N
             f"unknown signal plan {text!r}: use one of {', '.join(plan_names())} "
             f"or the path of a SUMO additional file with a <tlLogic id=\"{TLS_ID}\">")
     fix = f"fix {path} (a SUMO additional file with <tlLogic id=\"{TLS_ID}\"> and <phase> elements)"
+    if "," in str(path):
+        raise InputError(f"signal plan path {str(path)!r} has a comma, and SUMO splits its file "
+                         f"lists on commas: copy or rename the file to a path without one")
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as exc:
         raise InputError(f"signal plan {path} is not well-formed XML ({exc}): {fix}") from None
-    logics = [e for e in root.iter("tlLogic") if e.get("id") == TLS_ID]
+    logics = list(root.iter("tlLogic"))
+    others = sorted({str(e.get("id")) for e in logics} - {TLS_ID})
+    if others:
+        raise InputError(f"signal plan {path} has a <tlLogic> for {', '.join(others)}, but the "
+                         f"network's only traffic light is {TLS_ID!r}: {fix}")
     if len(logics) != 1:
         raise InputError(f"signal plan {path} has {len(logics)} <tlLogic id=\"{TLS_ID}\"> "
                          f"elements, expected exactly one: {fix}")
     logic = logics[0]
+    if logic not in list(root):
+        raise InputError(f"signal plan {path}: its <tlLogic> is nested in another element; "
+                         f"SUMO reads it only directly under <{root.tag}>: {fix}")
+    kind = logic.get("type", "static")
+    if kind not in TLS_TYPES:
+        raise InputError(f"signal plan {path}: <tlLogic type={kind!r}> is not one of SUMO's "
+                         f"types {', '.join(TLS_TYPES)}: {fix}")
+    direct = logic.findall("phase")
+    if len(list(root.iter("phase"))) != len(direct):
+        raise InputError(f"signal plan {path} has a <phase> nested in another element; SUMO "
+                         f"reads phases only directly under <tlLogic>: {fix}")
     phases = []
-    for i, el in enumerate(logic.iter("phase")):
+    for i, el in enumerate(direct):
         state = el.get("state", "")
-        try:
-            duration = float(el.get("duration", ""))
-        except ValueError:
-            duration = float("nan")
-        if not (math.isfinite(duration) and duration > 0):
-            raise InputError(f"signal plan {path}: phase {i} has duration {el.get('duration')!r}, "
-                             f"it must be a positive, finite number of seconds: {fix}")
+        for attr in ("duration", "minDur", "maxDur"):
+            if attr != "duration" and el.get(attr) is None:
+                continue
+            try:
+                value = float(el.get(attr, ""))
+            except ValueError:
+                value = float("nan")
+            if not (math.isfinite(value) and value > 0):
+                raise InputError(f"signal plan {path}: phase {i} has {attr} {el.get(attr)!r}, "
+                                 f"it must be a positive, finite number of seconds: {fix}")
+            if not STEP_LENGTH <= value <= MAX_PHASE_DURATION_S:
+                raise InputError(f"signal plan {path}: phase {i} has {attr} {el.get(attr)!r} "
+                                 f"s, outside {STEP_LENGTH:g} s (one simulation step) to "
+                                 f"{MAX_PHASE_DURATION_S:g} s: {fix}")
+            if attr == "duration":
+                duration = value
         bad = sorted(set(state) - SIGNAL_CHARS)
         if not state or bad:
             raise InputError(f"signal plan {path}: phase {i} state {state!r} has invalid "
@@ -209,6 +239,12 @@ def load_plan(name_or_path: str | os.PathLike = "paper", n_links: int | None = N
         phases.append(Phase(duration, state, el.get("name", "")))
     if not phases:
         raise InputError(f"signal plan {path} has no <phase> elements: {fix}")
+    never = [i for i in range(len(phases[0].state))
+             if all(p.state[i] not in "Gg" for p in phases)]
+    if never:
+        _warn_once(f"signal plan {path}: link {', '.join(map(str, never))} never gets a green "
+                   f"(G or g) in any phase, so its vehicles wait for ever; give each movement "
+                   f"a green unless that is the what-if")
     try:
         offset = float(logic.get("offset", "0"))
         if not math.isfinite(offset):
@@ -217,7 +253,17 @@ def load_plan(name_or_path: str | os.PathLike = "paper", n_links: int | None = N
         raise InputError(f"signal plan {path}: offset {logic.get('offset')!r} is not a number: "
                          f"{fix}") from None
     return SignalPlan(name=name, path=path, program_id=logic.get("programID", ""),
-                      type=logic.get("type", "static"), offset=offset, phases=tuple(phases))
+                      type=kind, offset=offset, phases=tuple(phases))
+
+
+_warned: set[str] = set()
+
+
+def _warn_once(message: str) -> None:
+    """One line on stderr, once per process and message: what SUMO runs but is likely wrong."""
+    if message not in _warned:
+        _warned.add(message)
+        print(f"inttrajsim: warning: {message}", file=sys.stderr)
 
 
 # --------------------------------------------------------------------------- demand
