@@ -12,6 +12,7 @@ weights or another feature version.
 from __future__ import annotations
 
 import hashlib
+import json
 import pickle
 import zipfile
 from dataclasses import asdict, dataclass, replace
@@ -168,10 +169,25 @@ def resolve_device(device: str | torch.device) -> torch.device:
     return torch.device(device)
 
 
+def content_checksum(payload: dict) -> str:
+    """sha256 of what a checkpoint means: its model, config, recipe record and weights (each
+    tensor's name, dtype, shape and bytes), so that a bit flipped in a weight is caught on load
+    even where the weights stay finite."""
+    digest = hashlib.sha256(json.dumps([payload.get("model"), payload.get("config"),
+                                        payload.get("recipe")], sort_keys=True).encode())
+    for name in sorted(payload["state_dict"]):
+        w = payload["state_dict"][name].detach().cpu().contiguous()
+        digest.update(f"{name}|{w.dtype}|{tuple(w.shape)}|".encode())
+        digest.update(w.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
+
+
 def save_checkpoint(path: Path, model: TrajectoryModel, config: TrainConfig, data_sha256: str,
-                    epoch: int, metrics: list[dict], optimizer: torch.optim.Optimizer | None
-                    ) -> None:
-    """Write a checkpoint atomically; ``optimizer`` only into the one that resumes."""
+                    epoch: int, metrics: list[dict], optimizer: torch.optim.Optimizer | None,
+                    recipe: dict | None = None) -> None:
+    """Write a checkpoint atomically; ``optimizer`` only into the one that resumes;
+    ``recipe``: :func:`.recipe.Recipe.record` of the stage this run is (how it was made and how
+    it is driven)."""
     payload = {
         "format": CHECKPOINT_FORMAT, "model": config.model.model,
         "config": config.to_dict(), "feature_version": FEATURE_VERSION,
@@ -179,10 +195,21 @@ def save_checkpoint(path: Path, model: TrajectoryModel, config: TrainConfig, dat
         "code_version": code_version(), "torch_version": str(torch.__version__),
         "threads": torch.get_num_threads(),
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "recipe": recipe,
     }
+    payload["checksum"] = content_checksum(payload)
     if optimizer is not None:
         payload["optimizer"] = optimizer.state_dict()
     atomic_write(path, lambda tmp: torch.save(payload, tmp))
+
+
+def stamp_recipe(path: str | Path, recipe: dict) -> None:
+    """Record ``recipe`` (as :func:`save_checkpoint` takes it) in an existing checkpoint and
+    checksum it: for checkpoints trained before recipes were recorded; weights unchanged."""
+    payload = torch.load(Path(path), map_location="cpu", weights_only=True)
+    payload["recipe"] = recipe
+    payload["checksum"] = content_checksum(payload)
+    atomic_write(Path(path), lambda tmp: torch.save(payload, tmp))
 
 
 def read_checkpoint(path: str | Path, expected_model: str | None = None) -> dict:
@@ -205,8 +232,8 @@ def read_checkpoint(path: str | Path, expected_model: str | None = None) -> dict
     if expected_model is not None and ckpt["model"] != expected_model:
         raise InputError(f"checkpoint {path} is of model {ckpt['model']!r}, not "
                          f"{expected_model!r}: pass a checkpoint of {expected_model!r}")
-    missing = [key for key in ("config", "state_dict", "data_sha256", "epoch", "metrics")
-               if key not in ckpt]
+    missing = [key for key in ("config", "state_dict", "data_sha256", "epoch", "metrics",
+                               "checksum") if key not in ckpt]
     if missing:
         raise InputError(f"checkpoint {path} is corrupted (no {', '.join(missing)}): use "
                          f"another checkpoint or train again")
@@ -220,6 +247,9 @@ def read_checkpoint(path: str | Path, expected_model: str | None = None) -> dict
                                                 for w in weights.values()):
         raise InputError(f"checkpoint {path} has corrupted weights: use another checkpoint "
                          f"or train again")
+    if content_checksum(ckpt) != ckpt["checksum"]:
+        raise InputError(f"checkpoint {path} fails its checksum (its weights, config or recipe "
+                         f"were changed after training): use another checkpoint or train again")
     bad = [name for name, w in weights.items()
            if w.is_floating_point() and not bool(torch.isfinite(w).all())]
     if bad:

@@ -26,104 +26,28 @@ DRIVERS = tuple(ALL_DRIVERS)
 #: finished rollouts. The evaluation seeds are not the validation seed (7) that chose the
 #: recipe. "recovery": the recipe of issue 11 (route frame, history perturbation, stop-and-go
 #: data; README "Realism").
+_SEEDS = [42, 43, 44, 45, 46]
+_AS_SPECIFIED = ["inttrajsim:results/paper/checkpoints/as_specified/inttrajsim/best.pt",
+                 "earlier:results/paper/checkpoints/as_specified/earlier/best.pt"]
+# The recommended recipe's pair, driving 0.5 s plans as its checkpoints record.
+_REST = ["inttrajsim-rest=inttrajsim:results/paper/checkpoints/rest/inttrajsim/best.pt@5",
+         "earlier-rest=earlier:results/paper/checkpoints/rest/earlier/best.pt@5"]
 SWEEPS: dict[str, dict[str, dict]] = {
     "paper": {
-        "paper": {"drivers": ["sumo",
-                              "inttrajsim:results/paper/checkpoints/inttrajsim/best.pt",
-                              "earlier:results/paper/checkpoints/earlier/best.pt",
-                              "inttrajsim-recovery=inttrajsim:results/paper/"
-                              "checkpoints_recovery/inttrajsim/best.pt",
-                              "earlier-recovery=earlier:results/paper/checkpoints_recovery/"
-                              "earlier/best.pt"],
-                  "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
-        "what_if": {"drivers": ["sumo",
-                                "inttrajsim-recovery=inttrajsim:results/paper/"
-                                "checkpoints_recovery/inttrajsim/best.pt",
-                                "earlier-recovery=earlier:results/paper/checkpoints_recovery/"
-                                "earlier/best.pt"],
+        # Tables I-III over seeds: the paper's recipe as specified and the recommended pair.
+        "paper": {"drivers": ["sumo", *_AS_SPECIFIED, *_REST], "plans": ["paper"],
+                  "seeds": _SEEDS},
+        # The signal plans, recommended pair (trained on the paper plan only).
+        "what_if": {"drivers": ["sumo", *_REST],
                     "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
-                    "seeds": [42, 43, 44, 45, 46]},
-        # The same plans with the recipes of the realism work (braking penalty 10x and x30, 0.5
-        # s plans), notebook 06 run with sweep="what_if_recipe".
-        "what_if_recipe": {"drivers": ["sumo",
-                                       "inttrajsim-braking-penalty-plans=inttrajsim:results/"
-                                       "paper/checkpoints_braking_penalty/inttrajsim/best.pt@5",
-                                       "inttrajsim-braking-penalty-x30-plans=inttrajsim:results/"
-                                       "paper/checkpoints_braking_penalty_x30/inttrajsim/"
-                                       "best.pt@5"],
-                           "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
-                           "seeds": [42, 43, 44, 45, 46]},
-        # The recovery checkpoints driving 0.5 s plans (@5: docs/DESIGN.md section 7; N
-        # chosen on the validation seed 7, benchmarks/recipes.py), and both models trained
-        # without the forced-stop exemplars (train --drop-forced-stops; the recipe chosen there
-        # for IntTrajSim, the earlier model trained the same way for a fair comparison).
-        "plans": {"drivers": ["sumo",
-                              "inttrajsim-recovery-plans=inttrajsim:results/paper/"
-                              "checkpoints_recovery/inttrajsim/best.pt@5",
-                              "earlier-recovery-plans=earlier:results/paper/"
-                              "checkpoints_recovery/earlier/best.pt@5",
-                              "inttrajsim-stops-dropped-plans=inttrajsim:results/paper/"
-                              "checkpoints_stops_dropped/inttrajsim/best.pt@5",
-                              "earlier-stops-dropped-plans=earlier:results/paper/"
-                              "checkpoints_stops_dropped/earlier/best.pt@5",
-                              # the named rule no_reverse on top (a rule, reported beside the
-                              # model without it; validation seed: reversing 9.9 -> 0.0 %)
-                              "inttrajsim-stops-dropped-plans-no-reverse=inttrajsim:results/"
-                              "paper/checkpoints_stops_dropped/inttrajsim/best.pt@5+no_reverse",
-                              # both fine-tuned 2 epochs with the backward term of the kinematic
-                              # penalty (train --fine-tune --feasibility-weight 1
-                              # --braking-weight 0; chosen on the validation seed 7)
-                              "inttrajsim-backward-penalty-plans=inttrajsim:results/paper/"
-                              "checkpoints_backward_penalty/inttrajsim/best.pt@5",
-                              "earlier-backward-penalty-plans=earlier:results/paper/"
-                              "checkpoints_backward_penalty/earlier/best.pt@5",
-                              # the backward term and a braking term 10 times heavier
-                              # (--feasibility-weight 1 --braking-weight 10; validation seed:
-                              # unsafe deceleration 17.9 -> 3.1 %)
-                              "inttrajsim-braking-penalty-plans=inttrajsim:results/paper/"
-                              "checkpoints_braking_penalty/inttrajsim/best.pt@5",
-                              "earlier-braking-penalty-plans=earlier:results/paper/"
-                              "checkpoints_braking_penalty/earlier/best.pt@5",
-                              # the braking term 30 times heavier (--braking-weight 30;
-                              # validation seed: unsafe deceleration 3.1 -> 1.6 %)
-                              "inttrajsim-braking-penalty-x30-plans=inttrajsim:results/paper/"
-                              "checkpoints_braking_penalty_x30/inttrajsim/best.pt@5",
-                              "earlier-braking-penalty-x30-plans=earlier:results/paper/"
-                              "checkpoints_braking_penalty_x30/earlier/best.pt@5",
-                              # the same x30 fine-tuning run again at 2 torch threads (the
-                              # committed x30 run had 1): its red lights show the result is
-                              # that run's, not the recipe's (docs/recipes.md)
-                              "inttrajsim-braking-penalty-x30-rerun-plans=inttrajsim:results/"
-                              "paper/checkpoints_x30_threads2/inttrajsim/best.pt@5",
-                              # x30 plus the stop-line term as heavy (--stop-line-weight 30:
-                              # end each 2 s able to stop by a line that red or yellow holds;
-                              # validation seeds 7/8: red light 2.9 -> 0.1 %), both models, and
-                              # IntTrajSim's run again with seeds 1 and 2
-                              "inttrajsim-stop-line-plans=inttrajsim:results/paper/"
-                              "checkpoints_stopline_x30/inttrajsim/best.pt@5",
-                              "earlier-stop-line-plans=earlier:results/paper/"
-                              "checkpoints_stopline_x30/earlier/best.pt@5",
-                              "inttrajsim-stop-line-seed1-plans=inttrajsim:results/paper/"
-                              "checkpoints_stopline_x30_seed1/inttrajsim/best.pt@5",
-                              "inttrajsim-stop-line-seed2-plans=inttrajsim:results/paper/"
-                              "checkpoints_stopline_x30_seed2/inttrajsim/best.pt@5",
-                              # the stop-line recipe with foes, the yield term (--yield-weight
-                              # 30) and the permissive exemplars that show a foe drawn 10
-                              # times as often, 4 epochs (validation: exam's yielding left
-                              # passes; docs/recipes.md)
-                              "inttrajsim-yield-plans=inttrajsim:results/paper/"
-                              "checkpoints_yield_x10_4epochs/inttrajsim/best.pt@5",
-                              # ... with the yield term wherever the logged future rests
-                              # (--yield-everywhere; validation: exam 39/39), both models
-                              "inttrajsim-rest-plans=inttrajsim:results/paper/"
-                              "checkpoints_rest/inttrajsim/best.pt@5",
-                              "earlier-rest-plans=earlier:results/paper/"
-                              "checkpoints_rest/earlier/best.pt@5",
-                              # the rest recipe run again with seed 1 (validation: every loop
-                              # goal met, exam 38/39: the braking leader hit)
-                              "inttrajsim-rest-seed1-plans=inttrajsim:results/paper/"
-                              "checkpoints_rest_seed1/inttrajsim/best.pt@5"],
-                  "plans": ["paper"], "seeds": [42, 43, 44, 45, 46]},
+                    "seeds": _SEEDS},
+        # The recommended recipe's three training runs (seeds 0, 1, 2 of its last stage).
+        "replicates": {"drivers": ["sumo", _REST[0],
+                                   "inttrajsim-rest-seed1=inttrajsim:results/paper/checkpoints/"
+                                   "rest_seed1/inttrajsim/best.pt@5",
+                                   "inttrajsim-rest-seed2=inttrajsim:results/paper/checkpoints/"
+                                   "rest_seed2/inttrajsim/best.pt@5"],
+                       "plans": ["paper"], "seeds": _SEEDS},
     },
     "ci": {
         "paper": {"drivers": ["sumo", "inttrajsim:results/ci/checkpoints/inttrajsim/best.pt",
