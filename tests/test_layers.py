@@ -46,7 +46,8 @@ LAYERS = (
     ("sumo_run", "groundtruth", "dataset"),
     ("models", "checkpoint", "perturbation", "open_loop", "train"),
     ("driver_base", "model_driver", "drivers", "closed_loop"),
-    ("metrics", "outcomes", "macro", "ssm", "realism", "tables", "evaluation", "exam"),
+    ("metrics", "footprints", "outcomes", "macro", "ssm", "realism", "tables", "evaluation",
+     "exam"),
     ("intervals", "what_if", "figures"),
     ("pipeline", "sweep", "notebook", "cli"),
 )
