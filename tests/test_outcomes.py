@@ -33,6 +33,24 @@ def test_exit_lane_back_across_entry_and_removals(imap):
     summary = outcome_summary(out.reset_index())
     assert [summary[k] for k in EXIT_KINDS[:4]] == [1, 1, 0, 1]
     assert summary["backward > 5 m"] == 1
+    # all three start on one spot of one lane: their footprints overlap
+    assert out["footprint_contact"].all() and summary["footprint contact"] == 3
+
+
+def test_footprint_contact_per_vehicle(imap):
+    """A follower 4 m behind its leader (front to front) overlaps it by 1 m; a third vehicle
+    20 m behind touches nobody."""
+    ebt = link_of(imap, "EB", "T", "EBT")
+    s = constant_speed(stop_line_s(imap, ebt) - 40, 10.0, 30)
+    out = outcomes_of(imap, [vehicle(imap, "lead", ebt, s), vehicle(imap, "close", ebt, s - 4.0),
+                             vehicle(imap, "far", ebt, s - 24.0)])
+    assert out["footprint_contact"].to_dict() == {"close": True, "far": False, "lead": True}
+    summary = outcome_summary(out.reset_index())
+    assert summary["footprint contact"] == 2
+    assert summary["footprint contact %"] == pytest.approx(66.67)
+    # a per-vehicle table without the column (an evaluation's) keeps the old row
+    assert "footprint contact" not in outcome_summary(
+        out.drop(columns="footprint_contact").reset_index())
 
 
 def test_queue_start_up_time(imap):
@@ -60,6 +78,7 @@ def test_sumo_vehicles_all_leave_on_exit_lanes_and_start_promptly(short_recordin
     leaving = out[~out["vehicle_id"].isin(short_recording.vehicles["still_in_network_at_end"])]
     assert (leaving["exit"] == "exit_lane").all()
     assert out["max_backward_m"].max() < 0.05
+    assert not out["footprint_contact"].any()
     startup = queue_startup(rows, imap)
     assert startup["green onsets with a queue"].sum() > 0 and startup["never started"].sum() == 0
     assert startup["median start-up (s)"].max() < 3.0

@@ -12,7 +12,10 @@ Per vehicle (:func:`vehicle_outcomes`):
   ``off_map``, ``lifetime_cap`` and ``invalid_prediction``, and ``in_area_at_end`` (still inside
   when the run ended);
 * ``max_backward_m``: its largest backward travel along its route, the largest drop of its
-  :func:`progress` below the farthest it had reached.
+  :func:`progress` below the farthest it had reached;
+* ``footprint_contact``: its 5 m x 1.8 m rectangle overlapped another vehicle's at some step
+  (:mod:`.footprints`: standing cars aligned with their lane), a collision whatever the
+  centres' distance.
 
 Per approach (:func:`queue_startup`): at each onset of protected green ``G`` of the approach's
 through links, the queue's first vehicle is the stopped one (below :data:`.metrics.STOP_SPEED`)
@@ -27,6 +30,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from .footprints import contact_events, vehicle_contact
 from .intersection_map import STUDY_HALF_WIDTH, IntersectionMap
 from .metrics import Rows
 from .constants import STEP_LENGTH
@@ -63,7 +67,8 @@ def progress(rows: Rows) -> np.ndarray:
 
 
 def vehicle_outcomes(rows: Rows, imap: IntersectionMap) -> pd.DataFrame:
-    """One row per vehicle (in the order of ``rows``): ``exit`` and ``max_backward_m``."""
+    """One row per vehicle (in the order of ``rows``): ``exit``, ``max_backward_m`` and
+    ``footprint_contact``."""
     f, start, code = rows.frame, rows.group_start, rows.vehicle_code
     ids = f["vehicle_id"].to_numpy()[start]
     last = np.r_[np.flatnonzero(start)[1:] - 1, len(f) - 1] if len(f) else np.zeros(0, int)
@@ -88,19 +93,29 @@ def vehicle_outcomes(rows: Rows, imap: IntersectionMap) -> pd.DataFrame:
     farthest = pd.Series(s).groupby(code).cummax().to_numpy()
     backward = np.bincount(code, minlength=len(ids)) * 0.0
     np.maximum.at(backward, code, farthest - s)
-    return pd.DataFrame({"vehicle_id": ids, "exit": exit_kind, "max_backward_m": backward})
+    contact = vehicle_contact(ids, contact_events(f, imap))
+    return pd.DataFrame({"vehicle_id": ids, "exit": exit_kind, "max_backward_m": backward,
+                         "footprint_contact": contact})
 
 
 def outcome_summary(vehicles: pd.DataFrame) -> dict:
     """Counts of every exit kind, and of vehicles that went more than
-    :data:`BACKWARD_REPORT_M` backwards, for a table row."""
+    :data:`BACKWARD_REPORT_M` backwards, for a table row; where ``vehicles`` has the column
+    ``footprint_contact``, also how many vehicles had a footprint contact and their share."""
     counts = vehicles["exit"].value_counts()
+    contact = {}
+    if "footprint_contact" in vehicles:
+        n = int(vehicles["footprint_contact"].sum())
+        contact = {"footprint contact": n,
+                   "footprint contact %": round(100.0 * n / len(vehicles), 2)
+                   if len(vehicles) else 0.0}
     return {"vehicles": len(vehicles),
             **{kind: int(counts.get(kind, 0)) for kind in EXIT_KINDS},
             f"backward > {BACKWARD_REPORT_M:g} m": int(
                 (vehicles["max_backward_m"] > BACKWARD_REPORT_M).sum()),
             "max backward (m)": round(float(vehicles["max_backward_m"].max()), 1)
-            if len(vehicles) else 0.0}
+            if len(vehicles) else 0.0,
+            **contact}
 
 
 def _green_onsets(timeline: list[list], link: int) -> list[int]:
