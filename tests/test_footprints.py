@@ -263,3 +263,36 @@ def test_no_contact_in_sumo_ground_truth(short_recording, imap):
     assert events.empty, events.to_string()
     summary = contact_summary(events, frame["vehicle_id"].nunique())
     assert summary["footprint contact share"] == 0.0
+
+
+# --------------------------------------------------------------------------- the replay
+
+
+def test_replay_writes_a_gif_and_an_mp4_of_the_same_frames(imap, tmp_path):
+    """1.5 s of a synthetic recording at 10 frames/s: a follower 4 m behind its leader (their
+    footprints overlap: red outlines) and a SUMO-driven car far behind."""
+    import imageio_ffmpeg
+    from PIL import Image
+
+    from inttrajsim.figures import animate_replay
+
+    ebt = link_of(imap, "EB", "T", "EBT")
+    s = stop_line_s(imap, ebt) - 40 + 10.0 * 0.1 * np.arange(30)
+    sumo = vehicle(imap, "sumo-car", ebt, s - 25.0).assign(controller="sumo")
+    rec = recording(imap, [vehicle(imap, "lead", ebt, s), vehicle(imap, "follow", ebt, s - 4.0),
+                           sumo])
+    gif = animate_replay(imap, {"synthetic": rec}, tmp_path / "replay.gif", start_s=0.5,
+                         duration_s=1.5)
+    mp4 = tmp_path / "replay.mp4"
+    assert gif == tmp_path / "replay.gif" and mp4.is_file()
+    assert not [p for p in tmp_path.iterdir() if p.suffix == ".tmp"]
+    with Image.open(gif) as image:
+        assert image.n_frames == 15
+        pixels = np.asarray(image.convert("RGB"))
+    red = (pixels[..., 0] > 230) & (pixels[..., 1] < 40) & (pixels[..., 2] < 40)
+    grey = (np.abs(pixels.astype(int) - [0x63, 0x63, 0x63]).max(axis=-1) < 8)
+    assert red.sum() > 20 and grey.sum() > 20
+    data = mp4.read_bytes()
+    assert len(data) > 1000 and data[4:8] == b"ftyp"
+    frames, _ = imageio_ffmpeg.count_frames_and_secs(str(mp4))
+    assert frames == 15

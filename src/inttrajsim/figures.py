@@ -19,6 +19,7 @@ from matplotlib.patches import FancyArrowPatch, FancyBboxPatch, Polygon  # noqa:
 
 from .constants import STEP_LENGTH  # noqa: E402
 from .fileio import atomic_write  # noqa: E402
+from .footprints import corners, footprint_headings, step_contacts  # noqa: E402
 from .intersection_map import STUDY_HALF_WIDTH, IntersectionMap  # noqa: E402
 from .metrics import METRIC_COLUMNS, rows_of  # noqa: E402
 from .recording import Recording, states_at  # noqa: E402
@@ -360,16 +361,60 @@ def plot_plan_measures(cells: pd.DataFrame, measures: list[str]) -> plt.Figure:
     return fig
 
 
+#: Replay: the outline of a vehicle whose footprint overlaps another's at that step.
+CONTACT_COLOUR = "#ff0000"
+#: Replay: vehicles driven by SUMO at that step (``controller`` "sumo"); the others take the
+#: learned driver's colour.
+SUMO_VEHICLE_COLOUR = "#636363"
+
+
+def _replay_boxes(frame: pd.DataFrame, imap: IntersectionMap, steps: np.ndarray
+                  ) -> tuple[dict[int, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    """The replay's vehicles at ``steps``: row indices per step, each row's footprint corners
+    (n, 4, 2; :mod:`.footprints`, standing cars aligned with their lane), whether it overlaps
+    another vehicle at that step, and whether SUMO drives it."""
+    sub = frame[frame["step"].isin(steps)].reset_index(drop=True)
+    heading = footprint_headings(sub, imap)
+    boxes = corners(sub["x"].to_numpy(), sub["y"].to_numpy(), heading)
+    contacts = step_contacts(sub, imap)
+    hit = np.zeros(len(sub), dtype=bool)
+    hit[contacts["row_a"].to_numpy()] = True
+    hit[contacts["row_b"].to_numpy()] = True
+    by_step = {int(k): np.asarray(v) for k, v in sub.groupby("step").indices.items()}
+    return by_step, boxes, hit, sub["controller"].to_numpy() == "sumo"
+
+
+def _write_mp4(frames, size: tuple[int, int], fps: int, tmp: Path) -> None:
+    """Encode RGB frames (bytes of ``size``, both even) as H.264 MP4 with the ffmpeg binary
+    of the ``imageio-ffmpeg`` wheel."""
+    import imageio_ffmpeg
+
+    writer = imageio_ffmpeg.write_frames(
+        str(tmp), size, fps=fps, codec="libx264", pix_fmt_out="yuv420p", macro_block_size=1,
+        quality=8, output_params=["-f", "mp4", "-movflags", "+faststart"])
+    writer.send(None)
+    for frame in frames:
+        writer.send(frame)
+    writer.close()
+
+
 def animate_replay(imap: IntersectionMap, recordings: dict[str, Recording],
                    path: str | Path, start_s: float, duration_s: float = 60.0,
-                   fps: int = 10) -> Path:
-    """An animated GIF of rollouts of one demand side by side (e.g. SUMO's ground truth and a
-    learned driver): ``recordings`` maps a panel title to a Recording. Vehicles are dots
-    coloured by who drives them at that step (SUMO grey, the driver blue); each signal link's
-    head is a dot at its stop line in its state's colour. One frame per 1/fps s of simulated
-    time (every 10 steps at fps 10: real time)."""
+                   fps: int = 10, mp4_path: str | Path | None = None) -> Path:
+    """An animated GIF, and the same frames as an MP4, of rollouts of one demand side by side
+    (e.g. SUMO's ground truth and a learned driver): ``recordings`` maps a panel title to a
+    Recording. Each vehicle is its footprint, a 5 m x 1.8 m rectangle behind its front bumper
+    along its heading (aligned with its lane while it stands outside the junction:
+    :mod:`.footprints`), filled by who drives it at that step (SUMO grey, the driver blue) and
+    outlined red while it overlaps another vehicle's; each signal link's head is a square at
+    its stop line in its state's colour. One frame per 1/fps s of simulated time (every 10
+    steps at fps 10: real time). The MP4 goes to ``mp4_path``, by default beside the GIF with
+    the suffix ``.mp4``; both are written atomically. Returns the GIF's path."""
+    from matplotlib.collections import PolyCollection
     from PIL import Image
 
+    path = Path(path)
+    mp4 = Path(mp4_path) if mp4_path is not None else path.with_suffix(".mp4")
     first = int(round(start_s / STEP_LENGTH))
     stride = max(1, int(round(1.0 / (fps * STEP_LENGTH))))
     steps = np.arange(first, first + int(round(duration_s / STEP_LENGTH)), stride)
@@ -383,39 +428,55 @@ def animate_replay(imap: IntersectionMap, recordings: dict[str, Recording],
         share = (siblings.index(link.index) + 1) / (len(siblings) + 1)
         heads.append(ends[0] + share * (ends[1] - ends[0]))
     heads = np.array(heads)
+    driver_colour = DRIVER_COLOURS["inttrajsim"]
     panels = []
     for ax, (title, recording) in zip(axes[0], recordings.items()):
-        frame = recording.frame
         plot_map(imap, extent=62.0, ax=ax, labels=False)
         ax.set_xlabel("")
         ax.set_ylabel("")
-        by_step = {s: g for s, g in frame[frame["step"].isin(steps)].groupby("step")}
         states = states_at(recording.timeline, steps)
-        dots = ax.scatter([], [], s=14, zorder=5)
+        vehicles = PolyCollection([], zorder=5)
+        ax.add_collection(vehicles)
         lights = ax.scatter(heads[:, 0], heads[:, 1], s=30, marker="s", zorder=6,
                             edgecolors="black", linewidths=0.4)
         label = ax.set_title(title, fontsize=9)
-        panels.append((by_step, states, dots, lights, label, title))
+        panels.append((_replay_boxes(recording.frame, imap, steps), states, vehicles, lights,
+                       label, title))
 
     def draw(k: int) -> Image.Image:
-        for by_step, states, dots, lights, label, title in panels:
-            g = by_step.get(steps[k])
-            if g is None:
-                dots.set_offsets(np.empty((0, 2)))
-            else:
-                dots.set_offsets(g[["x", "y"]].to_numpy())
-                dots.set_color(np.where(g["controller"].to_numpy() == "sumo", "#636363",
-                                        DRIVER_COLOURS["inttrajsim"]))
+        for (by_step, boxes, hit, sumo), states, vehicles, lights, label, title in panels:
+            rows = by_step.get(int(steps[k]), np.zeros(0, dtype=np.int64))
+            vehicles.set_verts(list(boxes[rows]))
+            vehicles.set_facecolor(np.where(sumo[rows], SUMO_VEHICLE_COLOUR, driver_colour))
+            vehicles.set_edgecolor(np.where(hit[rows], CONTACT_COLOUR, "black"))
+            vehicles.set_linewidth(np.where(hit[rows], 1.6, 0.3))
             lights.set_color([SIGNAL_COLOURS.get(c, "#000000") for c in states[k]])
             label.set_text(f"{title}  t = {steps[k] * STEP_LENGTH:.1f} s")
         fig.canvas.draw()
         return Image.frombuffer("RGBA", fig.canvas.get_width_height(),
-                                fig.canvas.buffer_rgba()).convert("RGB").quantize(64)
+                                fig.canvas.buffer_rgba()).convert("RGB")
 
-    fig.text(0.5, 0.02, "dots: vehicles driven by SUMO (grey) or by the driver (blue); "
-             "squares: signal heads", ha="center", fontsize=8)
-    images = [draw(k) for k in range(len(steps))]
-    plt.close(fig)
+    fig.subplots_adjust(bottom=0.16)
+    fig.text(0.5, 0.01, "boxes: vehicles, 5 m x 1.8 m (lane-aligned when standing),\n"
+             "driven by SUMO (grey) or by the driver (blue);\n"
+             "red outline: footprints overlap; squares: signal heads", ha="center", fontsize=7)
+    width, height = fig.canvas.get_width_height()
+    size = (width + width % 2, height + height % 2)  # H.264's 4:2:0 needs even sides
+    images: list[Image.Image] = []
+
+    def frames():
+        for k in range(len(steps)):
+            rgb = draw(k)
+            images.append(rgb.quantize(64))
+            padded = Image.new("RGB", size, "white")
+            padded.paste(rgb)
+            yield padded.tobytes()
+
+    try:
+        # The MP4 streams the frames as they are drawn; the GIF gets the same frames after.
+        atomic_write(mp4, lambda tmp: _write_mp4(frames(), size, fps, tmp))
+    finally:
+        plt.close(fig)
     # Pillow writes the GIF (matplotlib's PillowWriter picks the format from the file name,
     # which the atomic writer's temporary name does not have).
     return atomic_write(path, lambda tmp: images[0].save(
