@@ -8,9 +8,9 @@ along its heading, and two vehicles present at the same step are in contact when
 rectangles overlap (separating-axis test on the four edge normals; the overlap along the best
 separating axis is the penetration depth, the distance one box must move to clear the other).
 
-Heading: SUMO's recorded heading of a car that comes to a stop at the end of a lane change
-stays tilted by 20-35 degrees off its lane, and such a tilted standing box pokes into the
-neighbouring lane or into the car ahead. A standing vehicle (speed below
+Heading: SUMO's recorded heading of a car that changes lanes while standing (sideways, at its
+stop line) stays tilted off its lane until the car drives on, and such a tilted standing box
+pokes into the neighbouring lane or into the car ahead. A standing vehicle (speed below
 :data:`STANDING_SPEED`) on an approach or exit lane outside the junction polygon is therefore
 aligned with the direction of its map-matched lane at its front point (the lane's direction or
 its reverse, whichever is nearer the recorded heading); inside the junction, off-lane, or
