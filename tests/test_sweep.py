@@ -88,6 +88,15 @@ def test_a_failing_rollout_is_reported_and_the_others_finish(tmp_path):
     (["--driver", "sumo@5", "--seeds", "1"], "makes no plan"),
     (["--driver", "inttrajsim:x.pt@five", "--seeds", "1"], "after @"),
     (["--driver", "sumo+no_reverse", "--seeds", "1"], "takes no --rule"),
+    (["--driver", "inttrajsim:C@\u00b2", "--seeds", "1"], "after @"),
+    (["--driver", "inttrajsim:runs/lr=1e-3/best.pt", "--seeds", "1"],
+     "cannot be named in --driver: link or copy it"),
+    (["--driver", "inttrajsim:a+b/best.pt", "--seeds", "1"], "'+b/best.pt' is no rule name"),
+    (["--driver", "inttrajsim:x.pt+no_reverse+no_reverse", "--seeds", "1"], "repeats a +RULE"),
+    (["--driver", "sumo", "--plan", "paper", "--plan", "paper", "--seeds", "1"],
+     "names a plan twice"),
+    (["--driver", "sumo", "--seeds", "1", "--repetitions", "5"], "without --sample"),
+    (["--driver", "sumo", "--seeds", "1", "--scheduler", "bogus://x"], "unknown scheme 'bogus'"),
 ])
 def test_bad_sweeps_are_refused_before_anything_runs(argv, message, tmp_path, capsys):
     out = tmp_path / "out"
@@ -228,3 +237,178 @@ def test_driver_specs_parse_label_checkpoint_plan_steps_and_rules():
     assert parse_driver("sumo") == ("sumo", "sumo", None, 1, ())
     assert parse_driver("fix=inttrajsim:a/best.pt@5+no_reverse+hold_at_red") == (
         "fix", "inttrajsim", "a/best.pt", 5, ("no_reverse", "hold_at_red"))
+
+
+def test_a_plan_named_by_another_spelling_is_a_repeat_and_an_empty_out_is_refused(tmp_path,
+                                                                                   capsys):
+    path = str(plans_dir() / "paper.add.xml")
+    with pytest.raises(InputError, match="names a plan twice"):
+        plan_sweep(["sumo"], ["paper", path], [1])
+    assert main(["sweep", "--driver", "sumo", "--seeds", "1", "--out", ""]) == 2
+    err = capsys.readouterr().err
+    assert "--out is empty" in err and len(err.strip().splitlines()) == 1
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_closed_scheduler_port_is_one_line_at_once(tmp_path, capsys):
+    import time
+
+    port = _free_port()
+    start = time.perf_counter()
+    assert main(["sweep", "--driver", "sumo", "--seeds", "1", "--scheduler",
+                 f"tcp://127.0.0.1:{port}", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert time.perf_counter() - start < 5
+    assert f"127.0.0.1:{port}' : nothing answers there".replace("' :", "':") in err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "out").exists()
+
+
+def test_a_scheduler_address_that_is_an_http_server_is_one_line_within_the_timeout(
+        tmp_path, capsys, monkeypatch):
+    import http.server
+    import threading
+    import time
+
+    import inttrajsim.sweep as sweep
+
+    monkeypatch.setattr(sweep, "SCHEDULER_TIMEOUT_S", 2.0)
+    class Quiet(http.server.BaseHTTPRequestHandler):
+        def log_message(self, *args):  # the server's own log is not the command's output
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Quiet)
+    server.daemon_threads = True
+    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.1},
+                              daemon=True)
+    thread.start()
+    try:
+        start = time.perf_counter()
+        code = main(["sweep", "--driver", "sumo", "--seeds", "1", "--scheduler",
+                     f"tcp://127.0.0.1:{server.server_address[1]}", "--out",
+                     str(tmp_path / "out")])
+        elapsed = time.perf_counter() - start
+    finally:
+        server.shutdown()
+        server.server_close()
+    err = capsys.readouterr().err
+    assert code == 2 and elapsed < 8, (code, elapsed, err)
+    assert "not a Dask scheduler" in err or "no Dask scheduler answered within 2 s" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_a_local_sweep_dashboard_listens_on_loopback_only(tmp_path, monkeypatch):
+    import distributed
+
+    seen = {}
+
+    class Refused(Exception):
+        pass
+
+    def fake_cluster(**kwargs):
+        seen.update(kwargs)
+        raise Refused
+
+    monkeypatch.setattr(distributed, "LocalCluster", fake_cluster)
+    specs = plan_sweep(["sumo"], ["paper"], [1])
+    with pytest.raises(Refused):
+        run_sweep(specs, tmp_path, scale="ci", duration=DURATION, workers=1, progress=False)
+    assert seen["dashboard_address"].startswith("127.0.0.1:") and seen["host"] == "127.0.0.1"
+
+
+def _lines(lines: pd.DataFrame) -> dict:
+    return {r: (s, n) for r, s, n in zip(lines["rollout"], lines["status"], lines["note"])}
+
+
+def test_a_damaged_rollout_is_reported_and_run_again_and_never_blocks_the_table(one_by_one,
+                                                                               tmp_path):
+    """A truncated rows file and a truncated recording sidecar: each is found, named on one
+    line and that rollout alone runs again; the table is the undamaged sweep's."""
+    from inttrajsim.sweep import gather_table
+
+    specs, out, serial, _ = one_by_one
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    rows = copy / ROLLOUTS_DIR / specs[0].name / ROWS_NAME
+    rows.write_bytes(rows.read_bytes()[:100])
+    partial = gather_table(copy, specs)  # the damaged rows are left out, the others read
+    assert set(partial["seed"].astype(str) + partial["label"]) == {
+        f"{s.seed}{s.label}" for s in specs[1:]}
+    sidecar = copy / ROLLOUTS_DIR / specs[1].name / "recording.json"
+    sidecar.write_text(sidecar.read_text()[:50])
+    table, lines = run_sweep(specs, copy, scale="ci", duration=DURATION, workers=0,
+                             progress=False)
+    status = _lines(lines)
+    for spec in specs[:2]:
+        state, note = status.pop(spec.name)
+        assert state == "finished" and note.startswith("damaged: ") and "\n" not in note
+    assert {s for s, _ in status.values()} == {"kept"}
+    pd.testing.assert_frame_equal(_values(table), _values(serial))
+
+
+def test_a_changed_plan_file_is_run_again_and_its_folder_stays_inside_out(tmp_path,
+                                                                         monkeypatch):
+    """A plan named by a path that climbs out of the working folder: its rollout folder is a
+    sanitised name under --out; an edit of the file under the same path is a new rollout."""
+    plan = tmp_path / "plans" / "other" / "paper.add.xml"
+    plan.parent.mkdir(parents=True)
+    shutil.copy(plans_dir() / "paper.add.xml", plan)
+    nested = tmp_path / "a" / "b" / "c"
+    nested.mkdir(parents=True)
+    monkeypatch.chdir(nested)
+    specs = plan_sweep(["sumo"], ["../../../plans/other/paper.add.xml"], [5])
+    _, lines = run_sweep(specs, "sw", scale="ci", duration=20.0, workers=0, progress=False)
+    assert list(lines["status"]) == ["finished"]
+    folder, = {p.parent for p in tmp_path.rglob("recording.json")}
+    assert folder.parent.parent.parent == nested / "sw" / ROLLOUTS_DIR
+    assert folder.parent.name.startswith("paper-") and folder.name == "seed5-rep0"
+    _, lines = run_sweep(specs, "sw", scale="ci", duration=20.0, workers=0, progress=False)
+    assert list(lines["status"]) == ["kept"]
+    plan.write_text(plan.read_text() + "<!-- edited -->\n")
+    table, lines = run_sweep(specs, "sw", scale="ci", duration=20.0, workers=0,
+                             progress=False)
+    assert _lines(lines)[specs[0].name] == ("finished", "made from other inputs; run again")
+    assert len(table) and set(table["plan"]) == {"../../../plans/other/paper.add.xml"}
+
+
+def test_rollout_keys_hold_contents_not_paths(tmp_path):
+    from inttrajsim.sweep import RolloutSpec, rollout_key
+
+    checkpoint = tmp_path / "best.pt"
+    checkpoint.write_bytes(b"weights 1")
+    spec = RolloutSpec("m", "inttrajsim", str(checkpoint), "paper", 3)
+    first = rollout_key(spec, "ci", None)
+    assert first["duration_s"] == 300.0 and first["plan_sha256"] and "checkpoint" not in first
+    checkpoint.write_bytes(b"weights 2")
+    second = rollout_key(spec, "ci", None)
+    assert second["checkpoint_sha256"] != first["checkpoint_sha256"]
+    moved = tmp_path / "elsewhere.pt"
+    checkpoint.rename(moved)
+    assert rollout_key(spec._replace(checkpoint=str(moved)) if hasattr(spec, "_replace")
+                       else RolloutSpec("m", "inttrajsim", str(moved), "paper", 3),
+                       "ci", None) == second
+    assert rollout_key(RolloutSpec("m", "inttrajsim", str(moved), "paper", 3,
+                                   rules=("no_reverse",)), "ci", None) != second
+    assert rollout_key(RolloutSpec("m", "inttrajsim", str(moved), "paper", 3), "ci",
+                       20.0) != second
+
+
+from test_closed_loop import tiny_checkpoint  # noqa: E402,F401  (the fixture, shared)
+
+
+def test_the_same_label_with_another_rule_replaces_its_rollout(tiny_checkpoint, tmp_path):
+    """``m=...+no_reverse``, then ``m=...`` without the rule: the rerun runs the rollout again
+    (no "already holds a recording of another run ... pass --force") and its table holds it."""
+    out = tmp_path / "sw"
+    for driver in (f"m=inttrajsim:{tiny_checkpoint}+no_reverse", f"m=inttrajsim:{tiny_checkpoint}"):
+        table, lines = run_sweep(plan_sweep([driver], ["paper"], [5]), out, scale="ci",
+                                 duration=20.0, workers=0, progress=False)
+        assert list(lines["status"]) == ["finished"], lines["error"].tolist()
+    assert list(lines["note"]) == ["made from other inputs; run again"]
+    assert set(table["label"]) == {"m"} and len(table)

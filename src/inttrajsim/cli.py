@@ -35,10 +35,10 @@ def _simulate(args: argparse.Namespace) -> int:
 
 def _evaluate(args: argparse.Namespace) -> int:
     from .evaluation import evaluate_dir
-    from .fileio import check_output_folder
+    from .fileio import locked_folder
 
-    check_output_folder(args.out)
-    result, written = evaluate_dir(args.recording, args.out)
+    with locked_folder(args.out):
+        result, written = evaluate_dir(args.recording, args.out)
     total = result.table[result.table["Trajectory Cluster"] == "Total"].iloc[0]
     print(f"{args.out}: {len(result.vehicles)} vehicles, "
           + ", ".join(f"{c} {int(total[c])}" for c in result.table.columns[2:9]))
@@ -48,17 +48,17 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _ssm_check(args: argparse.Namespace) -> int:
-    from .fileio import atomic_write, check_output_folder
+    from .fileio import atomic_write, locked_folder
     from .intersection_map import IntersectionMap
-    from .recording import read_recording
-    from .ssm import ttc_cross_check
+    from .recording import read_metadata, read_recording
+    from .ssm import check_rerunnable, ttc_cross_check
 
-    check_output_folder(args.out)
-    pairs, summary = ttc_cross_check(read_recording(args.recording), IntersectionMap(),
-                                     progress=not args.quiet)
-    out = Path(args.out)
-    atomic_write(out / "ttc_cross_check_pairs.csv", lambda p: pairs.to_csv(p, index=False))
-    atomic_write(out / "ttc_cross_check.csv", lambda p: summary.to_csv(p, index=False))
+    check_rerunnable(read_metadata(args.recording), args.recording)  # before any work
+    with locked_folder(args.out) as out:
+        pairs, summary = ttc_cross_check(read_recording(args.recording), IntersectionMap(),
+                                         progress=not args.quiet, where=args.recording)
+        atomic_write(out / "ttc_cross_check_pairs.csv", lambda p: pairs.to_csv(p, index=False))
+        atomic_write(out / "ttc_cross_check.csv", lambda p: summary.to_csv(p, index=False))
     print(summary.to_string(index=False))
     return 0
 
@@ -176,9 +176,11 @@ def _train(args: argparse.Namespace) -> int:
 
 def _sweep(args: argparse.Namespace) -> int:
     from .fileio import check_output_folder
-    from .sweep import plan_sweep, run_sweep
+    from .sweep import check_scheduler, plan_sweep, run_sweep
 
     get_scale(args.scale)
+    if args.scheduler is not None:
+        check_scheduler(args.scheduler)
     specs = plan_sweep(args.driver, args.plan or ["paper"], args.seeds, args.repetitions,
                        args.sample)
     check_output_folder(args.out)
@@ -193,15 +195,14 @@ def _sweep(args: argparse.Namespace) -> int:
 
 def _evaluate_open_loop(args: argparse.Namespace) -> int:
     from .pipeline import evaluate_open_loop
-    from .fileio import check_output_folder
-
-    check_output_folder(args.out)
+    from .fileio import locked_folder
 
     if not (Path(args.data) / "recording.json").exists():
         raise InputError(f"no recording in {args.data}: pass a folder written by `inttrajsim "
                          f"generate` (e.g. data/paper/eval)")
-    path = evaluate_open_loop(args.checkpoint, args.data, args.out, device=args.device,
-                              progress=not args.quiet)
+    with locked_folder(args.out):
+        path = evaluate_open_loop(args.checkpoint, args.data, args.out, device=args.device,
+                                  progress=not args.quiet)
     print(path.read_text(), end="")
     return 0
 
@@ -376,26 +377,30 @@ def build_parser() -> argparse.ArgumentParser:
                     "single-threaded worker process per core), evaluate it, and write "
                     "OUT/NAME.parquet|csv (one row per rollout x cluster x metric), "
                     "OUT/NAME_rollouts.csv (status, error, wall time per rollout) and the rollout "
-                    "folders OUT/rollouts/LABEL/PLAN/seedS-repR. Finished rollouts are kept: "
-                    "rerun the same command to resume a killed sweep.")
+                    "folders OUT/rollouts/LABEL/PLAN/seedS-repR. Finished rollouts are kept "
+                    "while their inputs (checkpoint and plan contents, driver settings, "
+                    "scenario) are the same: rerun the same command to resume a killed sweep; "
+                    "a changed input or a damaged rollout is run again.")
     sw.add_argument("--driver", action="append", required=True,
                     help="[LABEL=]DRIVER[:CHECKPOINT][@N][+RULE], repeatable: sumo, "
                     "constant-velocity, inttrajsim:PATH, earlier:PATH; LABEL tells checkpoints "
                     "of one model apart; @N: a learned driver drives N steps of each plan "
-                    "(simulate --replan-steps); +RULE: a named driver rule (simulate --rule)")
-    sw.add_argument("--plan", action="append", help="signal plan name or file, repeatable "
-                    "(default paper)")
+                    "(simulate --replan-steps); +RULE: a named driver rule (simulate --rule), "
+                    "each once; a CHECKPOINT path may hold none of '=', '+' and '@'")
+    sw.add_argument("--plan", action="append", help="signal plan name or file, repeatable, "
+                    "each once (default paper)")
     sw.add_argument("--seeds", type=int, nargs="+", required=True,
                     help="demand seeds (each evaluation demand is seed + 1000)")
     sw.add_argument("--repetitions", type=int, default=1, help="rollouts per demand of each "
-                    "sampled learned driver (with --sample; default 1)")
+                    "sampled learned driver (needs --sample; default 1)")
     sw.add_argument("--sample", action="store_true", help="learned drivers sample their steps")
     sw.add_argument("--scale", default="paper", help=f"one of {', '.join(SCALES)}")
     sw.add_argument("--duration", type=float, help="seconds of demand instead of the scale's")
     sw.add_argument("--workers", type=int, help="local worker processes (default: one per "
                     "core; 0: one rollout after another in this process)")
     sw.add_argument("--scheduler", help="address of a running Dask scheduler (e.g. "
-                    "tcp://host:8786) instead of a local cluster")
+                    "tcp://host:8786) instead of a local cluster (whose dashboard listens on "
+                    "127.0.0.1 only); it must answer within 10 s")
     sw.add_argument("--out", required=True, help="output folder")
     sw.add_argument("--name", default="sweep", help="name of the table files (default sweep); "
                     "sweeps of other names into the same --out share its finished rollouts")

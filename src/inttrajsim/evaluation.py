@@ -18,6 +18,12 @@ from .recording import Recording, read_recording
 from .registry import DRIVERS
 from .tables import PAPER_TABLES, paper_table, side_by_side, side_by_side_markdown, to_latex, to_markdown
 
+#: Written last by :func:`write_evaluation`: which recording the folder's tables are of.
+EVALUATION_INFO = "evaluation.json"
+#: Written only for a driver the paper reports (:data:`.tables.PAPER_TABLES`).
+PAPER_COMPARISON = ("table_vs_paper.csv", "table_vs_paper.md")
+
+
 @dataclass(frozen=True)
 class Evaluation:
     """All results of one recording."""
@@ -50,8 +56,14 @@ def evaluate(recording: Recording, imap: IntersectionMap) -> Evaluation:
 def write_evaluation(result: Evaluation, meta: dict, rec_dir: str | Path, out_dir: str | Path
                      ) -> list[Path]:
     """table.csv/.md/.tex, vehicles.parquet, events.csv, macro.csv, distributions.csv,
-    evaluation.json and, where the paper has a table for the driver, table_vs_paper.csv/.md."""
+    evaluation.json and, where the paper has a table for the driver, table_vs_paper.csv/.md.
+
+    An evaluation of another recording in ``out_dir`` is removed first (its evaluation.json,
+    written last, and the paper comparison this one may not write), so that no file of it
+    stays beside the new ones."""
     out = Path(out_dir)
+    for name in (EVALUATION_INFO, *PAPER_COMPARISON):
+        (out / name).unlink(missing_ok=True)
     driver = meta.get("driver", "")
     name = DRIVERS[driver].display if driver in DRIVERS else driver
     scenario = meta["scenario"]
@@ -82,7 +94,7 @@ def write_evaluation(result: Evaluation, meta: dict, rec_dir: str | Path, out_di
             "scenario": {k: scenario[k] for k in ("seed", "duration_s")},
             "plan": scenario["plan"]["name"], "vehicles": len(result.vehicles),
             "code_version": code_version()}
-    written.append(atomic_write_text(out / "evaluation.json", json.dumps(info, indent=1)))
+    written.append(atomic_write_text(out / EVALUATION_INFO, json.dumps(info, indent=1)))
     return written
 
 

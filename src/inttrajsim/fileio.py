@@ -70,6 +70,8 @@ def atomic_write_csv(path: str | Path, table: pd.DataFrame, index: bool = False)
 def check_output_folder(folder: str | Path, option: str = "--out") -> Path:
     """Create ``folder`` (and its parents) and check that files can be written into it, before
     any long work; :class:`InputError` naming the problem otherwise."""
+    if not str(folder).strip():
+        raise InputError(f"{option} is empty: pass the path of a folder (e.g. {option} results)")
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise InputError(f"{option} {folder} is a file, not a folder: choose a folder path")
@@ -155,13 +157,55 @@ def digest(*parts: bytes | str) -> str:
     return h.hexdigest()[:16]
 
 
+#: Cache roots whose half-built folders this process has already removed.
+_swept_caches: set[Path] = set()
+
+
+def remove_stale_builds(root: Path) -> list[Path]:
+    """Delete the temporary folders (``.KEY.XXXX``) that killed builds of any key left in the
+    cache ``root``, each only while no process is building that key (its lock is free)."""
+    removed = []
+    try:
+        entries = list(root.iterdir())
+    except OSError:
+        return removed
+    for entry in entries:
+        name = entry.name
+        if not (name.startswith(".") and "." in name[1:]) or name.endswith(".lock"):
+            continue
+        key = name[1:].rsplit(".", 1)[0]
+        lock = root / f".{key}.lock"
+        try:
+            if not entry.is_dir() or not lock.exists():
+                continue
+            fd = os.open(lock, os.O_RDWR)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:  # being built right now
+            os.close(fd)
+            continue
+        try:
+            shutil.rmtree(entry, ignore_errors=True)
+            removed.append(entry)
+        finally:
+            os.close(fd)
+    return removed
+
+
 def build_cached(key: str, build) -> Path:
     """The cache folder ``key``, built by ``build(tmpdir)`` into a temporary folder if missing.
 
     One process builds a key at a time (:func:`locked_build`); a build killed half-way
-    leaves only a temporary folder, which the next build of that key deletes.
+    leaves only a temporary folder, which the next run that uses the cache deletes (whatever
+    key it builds: :func:`remove_stale_builds`, once per process).
     """
-    final = cache_dir() / key
+    root = cache_dir()
+    if root not in _swept_caches:
+        _swept_caches.add(root)
+        remove_stale_builds(root)
+    final = root / key
     if final.exists():
         return final
     with locked_build(final) as tmp:

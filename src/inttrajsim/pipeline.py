@@ -28,10 +28,21 @@ def check_seed(seed: int, option: str = "--seed") -> None:
                          f"{EVAL_SEED_OFFSET})")
 
 
-def check_run_arguments(seed: int, duration: float | None = None) -> None:
+def check_duration(duration: float | None) -> None:
+    """A ``--duration`` a run can take: positive, finite and at most
+    :data:`.constants.MAX_DURATION_S` (checked before any work)."""
+    from .constants import MAX_DURATION_S
+
     if duration is not None and not (math.isfinite(duration) and duration > 0):
         raise InputError(f"--duration {duration} is not a positive, finite number: pass a "
                          f"number of simulated seconds > 0")
+    if duration is not None and duration > MAX_DURATION_S:
+        raise InputError(f"--duration {duration:g} s is longer than a run may be "
+                         f"({MAX_DURATION_S:g} s, a day of traffic): pass a shorter one")
+
+
+def check_run_arguments(seed: int, duration: float | None = None) -> None:
+    check_duration(duration)
     check_seed(seed)
 
 
@@ -75,6 +86,8 @@ def generate_recordings(out: str | Path, scale: str = "paper", seed: int = DEFAU
     from .recording import write_recording
     from .scenario import Scenario, load_plan
 
+    if not str(out).strip():
+        raise InputError("--out is empty: pass the path of a folder (e.g. --out data/ci)")
     sizes = get_scale(scale)
     check_run_arguments(seed, duration)
     if random_stops is not None and not 0.0 < random_stops <= 1.0:

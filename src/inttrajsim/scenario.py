@@ -23,7 +23,7 @@ from pathlib import Path
 
 import sumo
 
-from .constants import MAX_PHASE_DURATION_S, STEP_LENGTH
+from .constants import MAX_DURATION_S, MAX_PHASE_DURATION_S, STEP_LENGTH
 from .errors import InputError
 from .fileio import build_cached, digest
 
@@ -303,9 +303,10 @@ class Scenario:
     duration: float
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.duration) and self.duration > 0):
-            raise InputError(f"duration {self.duration!r} s is not a positive, finite number: "
-                             f"pass --duration > 0")
+        if not (math.isfinite(self.duration) and 0 < self.duration <= MAX_DURATION_S):
+            raise InputError(f"duration {self.duration!r} s is not a positive, finite number "
+                             f"up to {MAX_DURATION_S:g} s: pass --duration > 0, at most "
+                             f"{MAX_DURATION_S:g}")
 
     def sumo_command(self) -> list[str]:
         """The full command line of the SUMO run (binary first), building artefacts as needed."""

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from .errors import InputError
 from .groundtruth import record_ground_truth
 from .intersection_map import IntersectionMap
 from .metrics import TTC_THRESHOLD_S, rows_of, ttc_events
@@ -54,12 +55,29 @@ def parse_ssm(path: Path) -> pd.DataFrame:
             .sort_values(["time_s", "vehicle_a"]).reset_index(drop=True))
 
 
-def ttc_cross_check(recording: Recording, imap: IntersectionMap, progress: bool = False) -> tuple[pd.DataFrame, pd.DataFrame]:
+def check_rerunnable(meta: dict, where: str = "the recording") -> None:
+    """:class:`InputError` unless SUMO's rerun of the recording's scenario drives what it
+    holds: a ground truth that SUMO drove, without ``--random-stops`` (whose stops are the
+    run's own, not the scenario's)."""
+    driver = meta.get("driver")
+    if meta.get("kind") != "ground_truth" or driver != "sumo":
+        raise InputError(f"{where} was driven by {driver} ({meta.get('kind')}), and ssm-check "
+                         f"reruns its scenario with SUMO driving: pass a ground truth written by "
+                         f"`inttrajsim generate`")
+    if meta.get("random_stops"):
+        raise InputError(f"{where} is a --random-stops recording, whose stops a rerun of its "
+                         f"scenario does not make: pass one generated without --random-stops")
+
+
+def ttc_cross_check(recording: Recording, imap: IntersectionMap, progress: bool = False,
+                    where: str = "the recording") -> tuple[pd.DataFrame, pd.DataFrame]:
     """(pairs, per movement pair) of SSM's conflicts beside our TTC events.
 
     ``pairs``: every pair that SSM or we flag, with SSM's minimum TTC and ours (searched up to
-    :data:`CROSS_CHECK_HORIZON_S`). ``summary``: counts per movement pair.
+    :data:`CROSS_CHECK_HORIZON_S`). ``summary``: counts per movement pair. Only for a SUMO
+    ground truth (:func:`check_rerunnable`), checked before SUMO starts.
     """
+    check_rerunnable(recording.meta, where)
     frame = recording.frame
     scenario = scenario_from_metadata(recording.meta)
     with tempfile.TemporaryDirectory() as tmp:

@@ -23,11 +23,13 @@ table; ``outcomes``: how the vehicles left; ``macro``: movement and queue statis
 
 from __future__ import annotations
 
+import hashlib
 import json
-import math
 import os
+import re
+import socket
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import NamedTuple
 from pathlib import Path
 
@@ -35,6 +37,7 @@ import numpy as np
 import pandas as pd
 
 from .errors import InputError
+from .scales import get_scale
 
 #: The rollout folders of a sweep, under its output folder.
 ROLLOUTS_DIR = "rollouts"
@@ -47,8 +50,25 @@ EVENTS_NAME = "realism_events.parquet"
 DISTRIBUTIONS_PATH = Path("evaluation") / "distributions.csv"
 #: The quantities whose distributions :func:`divergence_table` compares with the reference's.
 DIVERGED_QUANTITIES = ("speed_mps", "accel_mps2")
-#: ... beside the rollout's spec, so that a rerun with other settings runs it again.
+#: ... beside the rollout's key (:func:`rollout_key`), written when the rollout starts: what
+#: the folder is being made for. The rows file carries the key it was made for in its parquet
+#: metadata (:data:`ROWS_KEY`), so rows and key are written in one atomic step.
 SPEC_NAME = "sweep_spec.json"
+ROWS_KEY = b"inttrajsim_rollout_key"
+#: Version of :func:`rollout_key`'s contents: bumped when they change (every rollout reruns).
+KEY_VERSION = 2
+#: A label, a plan's folder name: letters, digits, '_', '-' and '.', not starting with '.'.
+FOLDER_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*")
+#: A +RULE of a --driver: a rule's name (model_driver.RULES).
+RULE_NAME = re.compile(r"[a-z][a-z0-9_]*")
+#: Seconds that ``--scheduler`` is given to answer, for the connection and for saying that it
+#: is a Dask scheduler.
+SCHEDULER_TIMEOUT_S = 10.0
+#: The dashboard of a local sweep's cluster: on loopback only, on a free port.
+LOCAL_DASHBOARD = "127.0.0.1:0"
+#: Characters that :func:`parse_driver` reads as structure: a checkpoint path with one of them
+#: cannot be named in a --driver (link or copy it to a path without them).
+DRIVER_SPEC_CHARS = "=+@"
 #: The sweep's outputs by default: OUT/NAME.parquet|csv (the tidy table) and
 #: OUT/NAME_rollouts.csv (one line per rollout: status, error, wall time). Sweeps of other
 #: names may share OUT and so its finished rollouts.
@@ -77,8 +97,9 @@ class RolloutSpec:
 
     @property
     def name(self) -> str:
-        """The rollout's folder name under ``rollouts/``."""
-        return f"{self.label}/{self.plan}/seed{self.seed}-rep{self.repetition}"
+        """The rollout's folder name under ``rollouts/``: the label, the plan's name (a shipped
+        plan's, else its file's, made a folder name: never the path given) and the seed."""
+        return f"{self.label}/{plan_folder(self.plan)}/seed{self.seed}-rep{self.repetition}"
 
     @property
     def driver_seed(self) -> int:
@@ -95,16 +116,46 @@ class DriverSpec(NamedTuple):
     rules: tuple[str, ...]  # +RULE, each one of model_driver.RULES
 
 
+def plan_folder(plan: str) -> str:
+    """The folder name of a plan given as a shipped name or a file path: the name, or the file's
+    name without ``.add.xml`` (every character but letters, digits, '_', '-' and '.' made '_')
+    and 8 hex digits of the hash of its absolute path, so that two files never share a folder
+    and none is a shipped plan's. Its contents are in the rollout's key, not here."""
+    from .scenario import plan_names
+
+    if plan in plan_names():
+        return plan
+    name = Path(plan).name.removesuffix(".xml").removesuffix(".add")
+    name = re.sub(r"[^A-Za-z0-9_.-]", "_", name).lstrip(".") or "plan"
+    where = hashlib.sha256(str(Path(plan).resolve()).encode()).hexdigest()[:8]
+    return f"{name}-{where}"
+
+
 def parse_driver(text: str) -> DriverSpec:
-    """The parts of a sweep's ``--driver`` text (:class:`DriverSpec`)."""
-    label, _, rest = text.rpartition("=") if "=" in text else ("", "", text)
+    """The parts of a sweep's ``--driver`` text (:class:`DriverSpec`); :class:`InputError` for
+    a malformed one. ``=``, ``+`` and ``@`` are its structure, so a checkpoint path holding one
+    of them cannot be named here (the error says to link or copy it)."""
+    escape = (f"(a checkpoint path with {', '.join(repr(c) for c in DRIVER_SPEC_CHARS)} cannot "
+              f"be named in --driver: link or copy it to a path without them)")
+    label, eq, rest = text.partition("=")
+    if not eq:
+        label, rest = "", text
+    elif not FOLDER_NAME.fullmatch(label):
+        raise InputError(f"--driver {text!r}: label {label!r} before '=' is no folder name; use "
+                         f"letters, digits, '-' and '_' {escape}")
     rest, *rules = rest.split("+")
+    for rule in rules:
+        if not RULE_NAME.fullmatch(rule):
+            raise InputError(f"--driver {text!r}: '+{rule}' is no rule name, e.g. +no_reverse "
+                             f"{escape}")
+    if len(set(rules)) != len(rules):
+        raise InputError(f"--driver {text!r} repeats a +RULE: name each rule once")
     replan = 1
     head, at, tail = rest.rpartition("@")
     if at:
-        if not tail.isdigit():
+        if not (tail.isascii() and tail.isdigit()):
             raise InputError(f"--driver {text!r}: after @ comes the number of steps the driver "
-                             f"drives of each plan, e.g. inttrajsim:PATH@5")
+                             f"drives of each plan, e.g. inttrajsim:PATH@5 {escape}")
         rest, replan = head, int(tail)
     driver, _, checkpoint = rest.partition(":")
     if not driver:
@@ -127,20 +178,29 @@ def plan_sweep(drivers: list[str], plans: list[str], seeds: list[int], repetitio
         raise InputError("a sweep needs at least one --driver, one --plan and one --seeds value")
     if repetitions < 1:
         raise InputError(f"--repetitions {repetitions} is not positive: pass at least 1")
+    if repetitions > 1 and not sample:
+        raise InputError(f"--repetitions {repetitions} without --sample: a driver that does not "
+                         f"sample drives a demand the same way every time, so its repetitions "
+                         f"are identical; pass --sample or drop --repetitions")
     if len(set(seeds)) != len(seeds):
         raise InputError(f"--seeds {' '.join(map(str, seeds))} repeats a seed: list each once")
     for seed in seeds:
         check_seed(seed, "--seeds value")
     imap = IntersectionMap()
-    for plan in plans:
-        load_plan(plan, n_links=imap.n_links)
+    loaded = [load_plan(plan, n_links=imap.n_links).path for plan in plans]
+    if len(set(loaded)) != len(loaded):
+        raise InputError(f"--plan {' --plan '.join(plans)} names a plan twice: list each once")
+    folders = [plan_folder(plan) for plan in plans]
+    if len(set(folders)) != len(folders):
+        raise InputError(f"plans {', '.join(plans)} would share a rollout folder (their names "
+                         f"{', '.join(folders)}): give the plan files different names")
     parsed = [parse_driver(d) for d in drivers]
     labels = [label for label, *_ in parsed]
     if len(set(labels)) != len(labels):
         raise InputError(f"driver labels {', '.join(labels)} repeat: name each checkpoint "
                          f"apart with LABEL=, e.g. route=inttrajsim:PATH")
     for label, driver, checkpoint, replan, rules in parsed:
-        if "/" in label or label in (".", ".."):
+        if not FOLDER_NAME.fullmatch(label):
             raise InputError(f"driver label {label!r} is no folder name: use letters, digits, "
                              f"'-' and '_'")
         make_driver(driver, checkpoint, sample=sample, imap=imap, replan_steps=replan,
@@ -167,14 +227,84 @@ def tidy_rows(evaluation, meta: dict, spec: RolloutSpec) -> pd.DataFrame:
                        checkpoint_sha256=meta.get("checkpoint_sha256") or "")
 
 
-#: RolloutSpec fields added after sweeps were first run, with their defaults: a rollout's key
-#: leaves them out at the default, so the rollouts from before them are kept.
-_LATER_FIELDS = {"replan_steps": 1, "rules": ()}
+def _file_sha256(path: str | Path, what: str) -> str:
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    except OSError as exc:
+        raise InputError(f"{what} {path} cannot be read ({exc.strerror or exc})") from None
+    return h.hexdigest()
+
+
+def rollout_key(spec: RolloutSpec, scale: str, duration: float | None) -> dict:
+    """What a rollout is made from, by content: the checkpoint's and the plan's sha256 (not
+    their paths), the driver and its settings (label, plan steps, rules, sampling and its
+    seed) and the scenario (scale, demand seed, duration). A rollout folder whose key differs
+    is run again."""
+    from .scenario import load_plan
+
+    plan = load_plan(spec.plan)
+    return {"key_version": KEY_VERSION, "label": spec.label, "driver": spec.driver,
+            "checkpoint_sha256": (_file_sha256(spec.checkpoint, "checkpoint")
+                                  if spec.checkpoint else None),
+            "plan": plan.name, "plan_sha256": plan.sha256, "replan_steps": spec.replan_steps,
+            "rules": list(spec.rules), "sample": spec.sample, "driver_seed": spec.driver_seed,
+            "scale": scale, "seed": spec.seed, "repetition": spec.repetition,
+            "duration_s": duration if duration is not None else get_scale(scale).eval_duration}
+
+
+def _rows_key(path: Path) -> str | None:
+    """The key a rows file was written for (None for one without)."""
+    import pyarrow.parquet as pq
+
+    metadata = pq.read_schema(path).metadata or {}
+    key = metadata.get(ROWS_KEY)
+    return key.decode() if key is not None else None
+
+
+def _write_rows(path: Path, rows: pd.DataFrame, key: str) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from .fileio import atomic_write
+
+    table = pa.Table.from_pandas(rows, preserve_index=False)
+    table = table.replace_schema_metadata({**(table.schema.metadata or {}), ROWS_KEY: key.encode()})
+    atomic_write(path, lambda p: pq.write_table(table, p))
+
+
+def finished_damage(folder: Path, key: str) -> str | None:
+    """Why the rollout folder does not hold a finished rollout of ``key``: None if it does
+    (rows of this key, the recording verified against its checksum, the evaluation's files
+    readable), else a short reason ("missing", "made from other inputs", "damaged: ...")."""
+    import pyarrow.parquet as pq
+
+    from .recording import check_data, read_metadata
+
+    rows_path = folder / ROWS_NAME
+    if not rows_path.exists():
+        return "missing"
+    try:
+        if _rows_key(rows_path) != key:
+            return "made from other inputs"
+        pd.read_parquet(rows_path, columns=["wall_s"])
+        read_metadata(folder)
+        check_data(folder, read_metadata(folder))
+        for name in (QUANTITIES_NAME, EVENTS_NAME):
+            pq.read_metadata(folder / name)
+        pd.read_csv(folder / DISTRIBUTIONS_PATH, nrows=1)
+    except Exception as exc:  # any unreadable part: the rollout is run again
+        return f"damaged: {_error_text(exc)}"
+    return None
 
 
 def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> dict:
-    """One sweep task: rollout, evaluation, rows (kept if already finished). Returns the
-    rollout's line of ``rollouts.csv``; raises what the rollout raised."""
+    """One sweep task: rollout, evaluation, rows (kept if already finished with the same
+    :func:`rollout_key`). Returns the rollout's line of ``rollouts.csv``; raises what the
+    rollout raised. A folder made from other inputs, or damaged, is run again; its old rows
+    stay until the new ones replace them (atomically), and never count for the new key."""
     import torch
 
     from .evaluation import evaluate, write_evaluation
@@ -182,24 +312,47 @@ def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> 
     from .intersection_map import IntersectionMap
     from .pipeline import run_rollout
     from .realism import step_quantities
-    from .recording import read_recording
+    from .recording import read_metadata, read_recording
 
     torch.set_num_threads(1)  # one core per worker; the rollout's child takes its own
     folder = Path(out) / ROLLOUTS_DIR / spec.name
     rows_path = folder / ROWS_NAME
-    settings = {k: v for k, v in asdict(spec).items() if _LATER_FIELDS.get(k, ...) != v}
-    key = json.dumps({**settings, "scale": scale, "duration": duration}, sort_keys=True)
-    spec_path = folder / SPEC_NAME
-    if rows_path.exists() and spec_path.exists() and spec_path.read_text() == key:
+    key_dict = rollout_key(spec, scale, duration)
+    key = json.dumps(key_dict, sort_keys=True)
+    damage = finished_damage(folder, key)
+    if damage is None:
         wall = float(pd.read_parquet(rows_path, columns=["wall_s"])["wall_s"].iloc[0])
-        return {**_line(spec), "status": "kept", "wall_s": wall, "error": ""}
-    rows_path.unlink(missing_ok=True)  # no longer vouched for: the rollout runs again
+        return {**_line(spec), "status": "kept", "wall_s": wall, "error": "", "note": ""}
+    note = "" if damage == "missing" else f"{damage}; run again"
+    spec_path = folder / SPEC_NAME
+    # The recording in the folder may be kept (run_rollout verifies it) only if the folder was
+    # being made for this key and its sidecar is readable; else it is overwritten.
+    force = not (spec_path.exists() and spec_path.read_text() == key)
+    if not force:
+        try:
+            read_metadata(folder)
+        except InputError as exc:
+            force = (folder / "recording.json").exists()
+            note = note or f"damaged: {exc}; run again"
+    atomic_write_text(spec_path, key)
     start = time.perf_counter()
-    run_rollout(folder, spec.driver, spec.checkpoint, scale=scale, seed=spec.seed,
-                duration=duration, plan=spec.plan, sample=spec.sample, progress=False,
-                driver_seed=spec.driver_seed, replan_steps=spec.replan_steps,
-                rules=spec.rules)
+    for overwrite in ((False, True) if not force else (True,)):
+        try:
+            run_rollout(folder, spec.driver, spec.checkpoint, scale=scale, seed=spec.seed,
+                        duration=duration, plan=spec.plan, sample=spec.sample, progress=False,
+                        driver_seed=spec.driver_seed, replan_steps=spec.replan_steps,
+                        rules=spec.rules, force=overwrite)
+            break
+        except InputError:  # e.g. a recording of this key made from a plan path since moved
+            if overwrite:
+                raise
     recording = read_recording(folder)
+    made = {"checkpoint_sha256": recording.meta.get("checkpoint_sha256"),
+            "plan_sha256": recording.scenario["plan"]["sha256"]}
+    for name, value in made.items():
+        if value != key_dict[name]:
+            raise InputError(f"{name.split('_')[0]} of rollout {spec.name} changed while it "
+                             f"ran: run the sweep again")
     imap = IntersectionMap()
     result = evaluate(recording, imap)
     write_evaluation(result, recording.meta, folder, folder / "evaluation")
@@ -208,9 +361,8 @@ def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> 
     atomic_write(folder / EVENTS_NAME, lambda p: flags.to_parquet(p))
     wall = time.perf_counter() - start
     rows = tidy_rows(result, recording.meta, spec).assign(wall_s=wall)
-    atomic_write_text(spec_path, key)
-    atomic_write(rows_path, lambda p: rows.to_parquet(p, index=False))
-    return {**_line(spec), "status": "finished", "wall_s": wall, "error": ""}
+    _write_rows(rows_path, rows, key)
+    return {**_line(spec), "status": "finished", "wall_s": wall, "error": "", "note": note}
 
 
 def _line(spec: RolloutSpec) -> dict:
@@ -238,13 +390,16 @@ def run_sweep(specs: list[RolloutSpec], out: str | Path, scale: str = "paper",
 
     from .fileio import atomic_write, check_output_folder, locked_folder
 
-    if duration is not None and not (math.isfinite(duration) and duration > 0):
-        raise InputError(f"--duration {duration} is not a positive, finite number")
+    from .pipeline import check_duration
+
+    check_duration(duration)
     if not name or "/" in name or name.startswith("."):
         raise InputError(f"--name {name!r} is no file name: use letters, digits, '-' and '_'")
     if workers is not None and workers < 0:
         raise InputError(f"--workers {workers} is negative: pass 0 (one by one here) or more")
     root = check_output_folder(out)
+    if scheduler is not None:
+        check_scheduler(scheduler)
     lines: list[dict] = []
     bar = tqdm(total=len(specs), desc="sweep", unit="rollout", disable=not progress)
 
@@ -256,6 +411,8 @@ def run_sweep(specs: list[RolloutSpec], out: str | Path, scale: str = "paper",
                         running=min(len(specs) - len(lines), slots), refresh=True)
         if line["status"] == "failed":
             tqdm.write(f"{line['rollout']}: failed: {line['error']}")
+        elif line.get("note"):
+            tqdm.write(f"{line['rollout']}: {line['note']}")
 
     with locked_folder(root):
         if scheduler is None and workers == 0:
@@ -265,17 +422,18 @@ def run_sweep(specs: list[RolloutSpec], out: str | Path, scale: str = "paper",
                     record(run_one(spec, str(root), scale, duration))
                 except Exception as exc:  # reported; the other rollouts go on
                     record({**_line(spec), "status": "failed", "wall_s": float("nan"),
-                            "error": _error_text(exc)})
+                            "error": _error_text(exc), "note": ""})
         else:
             from distributed import Client, LocalCluster, as_completed
 
             if scheduler is not None:
-                cluster, client = None, Client(scheduler)
+                cluster, client = None, Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
             else:
                 n = workers or default_workers()
-                # ":0": a free port for its HTTP server, so that sweeps side by side do not clash
+                # loopback only; port 0: a free one, so that sweeps side by side do not clash
                 cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                       dashboard_address=":0", silence_logs=40)
+                                       host="127.0.0.1", dashboard_address=LOCAL_DASHBOARD,
+                                       silence_logs=40)
                 client = Client(cluster)
             try:
                 slots = max(1, sum(client.nthreads().values()))
@@ -288,12 +446,14 @@ def run_sweep(specs: list[RolloutSpec], out: str | Path, scale: str = "paper",
                         record(future.result())
                     else:
                         record({**_line(spec), "status": "failed", "wall_s": float("nan"),
-                                "error": _error_text(future.exception())})
+                                "error": _error_text(future.exception()), "note": ""})
             finally:
                 client.close()
                 if cluster is not None:
                     cluster.close()
         bar.close()
+        done = {line["rollout"] for line in lines if line["status"] != "failed"}
+        specs = [spec for spec in specs if spec.name in done]  # a failed one's rows are stale
         table = gather_table(root, specs)
         summary = pd.DataFrame.from_records(lines).sort_values(list(KEY_COLUMNS),
                                                                ignore_index=True)
@@ -310,14 +470,77 @@ def run_sweep(specs: list[RolloutSpec], out: str | Path, scale: str = "paper",
     return table, summary
 
 
+def check_scheduler(address: str, timeout: float | None = None) -> None:
+    """:class:`InputError`, within ``timeout`` seconds (default :data:`SCHEDULER_TIMEOUT_S`),
+    unless a Dask scheduler answers at ``address``: a known scheme, something listening, and
+    a reply to Dask's ``identity`` call that names a scheduler."""
+    import asyncio
+
+    from distributed.comm import connect, parse_address
+    from distributed.comm.addressing import parse_host_port
+    from distributed.comm.registry import backends
+
+    timeout = SCHEDULER_TIMEOUT_S if timeout is None else timeout
+    fix = "start one (`dask scheduler`) and pass the address it prints, e.g. tcp://HOST:8786"
+    try:
+        scheme, location = parse_address(address)
+    except (ValueError, TypeError) as exc:
+        raise InputError(f"--scheduler {address!r} is no address ({exc}): {fix}") from None
+    if scheme not in backends:
+        raise InputError(f"--scheduler {address!r}: unknown scheme {scheme!r}, use one of "
+                         f"{', '.join(sorted(backends))}: {fix}")
+    if scheme in ("tcp", "tls"):
+        try:
+            host, port = parse_host_port(location, 8786)
+            socket.create_connection((host, port), timeout=timeout).close()
+        except (ValueError, TypeError) as exc:
+            raise InputError(f"--scheduler {address!r} is no address ({exc}): {fix}") from None
+        except OSError as exc:
+            reason = exc.strerror or type(exc).__name__
+            raise InputError(f"--scheduler {address!r}: nothing answers there ({reason}): "
+                             f"{fix}") from None
+
+    async def identity() -> dict:
+        comm = await connect(address, timeout=timeout)
+        try:
+            await comm.write({"op": "identity"})
+            return await comm.read()
+        finally:
+            comm.abort()
+
+    async def bounded() -> dict:
+        return await asyncio.wait_for(identity(), timeout)
+
+    try:
+        reply = asyncio.run(bounded())
+    except (asyncio.TimeoutError, TimeoutError):
+        raise InputError(f"--scheduler {address!r}: no Dask scheduler answered within "
+                         f"{timeout:g} s (is it another service?): {fix}") from None
+    except Exception as exc:  # closed by the peer, a protocol error, ...: not a scheduler
+        raise InputError(f"--scheduler {address!r} is not a Dask scheduler "
+                         f"({_error_text(exc)}): {fix}") from None
+    if not isinstance(reply, dict) or reply.get("type") != "Scheduler":
+        kind = reply.get("type") if isinstance(reply, dict) else type(reply).__name__
+        raise InputError(f"--scheduler {address!r} is a Dask {kind}, not a scheduler: {fix}")
+
+
 def _error_text(exc: BaseException | None) -> str:
-    return f"{type(exc).__name__}: {exc}" if exc is not None else "unknown error"
+    """One line: the exception's type and message."""
+    if exc is None:
+        return "unknown error"
+    return " ".join(f"{type(exc).__name__}: {exc}".split())
 
 
 def gather_table(root: Path, specs: list[RolloutSpec]) -> pd.DataFrame:
     """The tidy table of every finished rollout of ``specs``, in a fixed order."""
-    parts = [pd.read_parquet(path) for spec in specs
-             if (path := root / ROLLOUTS_DIR / spec.name / ROWS_NAME).exists()]
+    parts = []
+    for spec in specs:
+        path = root / ROLLOUTS_DIR / spec.name / ROWS_NAME
+        if path.exists():
+            try:
+                parts.append(pd.read_parquet(path))
+            except Exception as exc:  # one damaged rollout never blocks the others' table
+                print(f"{path}: damaged ({_error_text(exc)}), left out: rerun the sweep")
     if not parts:
         return pd.DataFrame(columns=list(TIDY_COLUMNS))
     table = pd.concat(parts, ignore_index=True)[list(TIDY_COLUMNS)]
