@@ -41,15 +41,16 @@ def test_no_import_cycle():
 #: docs/DESIGN.md section 11, bottom first: a module may import from its own layer and below.
 LAYERS = (
     ("__init__", "errors", "constants", "provenance", "scales", "registry", "fileio", "geometry"),
-    ("scenario", "intersection_map", "links"),
+    ("scenario", "intersection_map", "links", "routes"),
     ("features", "recording"),
     ("sumo_run", "groundtruth", "dataset"),
-    ("models", "checkpoint", "perturbation", "open_loop", "train"),
+    ("models", "options", "checkpoint", "penalties", "perturbation", "open_loop", "recipe",
+     "train"),
     ("driver_base", "model_driver", "drivers", "closed_loop"),
     ("metrics", "footprints", "outcomes", "macro", "ssm", "realism", "tables", "evaluation",
      "exam"),
     ("intervals", "what_if", "figures"),
-    ("pipeline", "sweep", "notebook", "cli"),
+    ("pipeline", "sweep", "notebook", "api", "cli"),
 )
 
 

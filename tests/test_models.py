@@ -469,48 +469,50 @@ def test_history_perturbation_moves_every_relative_input_consistently(batch):
     assert along.abs().max() < 1e-5
 
 
-def test_log_uniform_creep_reaches_millimetres_and_keeps_the_bounds(batch):
-    """With a slowest creep speed, the standing actors creep at speeds from it to 0.4 m/s,
-    either way along their route; the rest of the perturbation is the uniform one's."""
-    from inttrajsim.perturbation import CREEP_SPEED, perturb
-
-    gen = lambda: torch.Generator().manual_seed(5)  # noqa: E731
-    plain, slow = perturb(batch, 1.0, gen()), perturb(batch, 1.0, gen(), creep_min_speed=0.001)
-    speed = torch.linalg.vector_norm(batch["history"][:, 10:, 2:4], dim=-1).amax(-1)
-    standing = (speed < 0.1) & batch["history_mask"].all(-1)
-    creep = slow["history"][standing, -1, 2:4] - batch["history"][standing, -1, 2:4]
-    size = torch.linalg.vector_norm(creep, dim=-1)
-    assert (size >= 0.001 - 1e-6).all() and (size <= CREEP_SPEED + 1e-6).all()
-    torch.testing.assert_close(slow["position"], plain["position"])
-    torch.testing.assert_close(slow["future"], plain["future"])
-    torch.testing.assert_close(slow["history"][~standing], plain["history"][~standing])
-    old = default_config("inttrajsim", "ci").to_dict()
-    del old["creep_min_speed"]
-    from inttrajsim.checkpoint import TrainConfig
-    assert TrainConfig.from_dict(old).creep_min_speed is None
-
-
-def test_sigma_floor_bounds_every_step_and_old_configs_keep_the_papers(batch):
-    """``sigma_floor_m`` floors each step's standard deviation; configs without the key (older
-    checkpoints) are the paper's 1 cm; a floor outside (0, 20 m) is refused."""
+def test_the_sigma_floor_bounds_every_step(batch):
+    """Each step's standard deviation is at least the 1 cm floor."""
     import math
 
-    from inttrajsim.checkpoint import TrainConfig
+    from inttrajsim.models import SIGMA_FLOOR_M
 
-    for floor in (0.01, 0.001):
-        model = make("inttrajsim", sigma_floor_m=floor)
-        with torch.no_grad():
-            log_sigma = model.mixture(batch).log_sigma
-        assert float(log_sigma.min()) >= math.log(floor) - 1e-6
+    with torch.no_grad():
+        log_sigma = make("inttrajsim").mixture(batch).log_sigma
+    assert float(log_sigma.min()) >= math.log(SIGMA_FLOOR_M) - 1e-6
+
+
+def test_configs_of_older_checkpoints_load_and_removed_options_are_refused_unless_neutral():
+    """An older config (no drop_forced_stops key, the removed options at the values that made
+    them do nothing) loads with today's defaults; a removed option at another value, an
+    unknown key, or options that contradict each other are refused."""
+    from inttrajsim.checkpoint import REMOVED_MODEL_OPTIONS, REMOVED_OPTIONS, TrainConfig
+
     old = default_config("inttrajsim", "ci").to_dict()
-    del old["model"]["sigma_floor_m"], old["drop_forced_stops"]
-    del old["leader_weight"], old["braking_leader_repeats"]
+    del old["drop_forced_stops"]
+    old.update(REMOVED_OPTIONS)
+    old["model"].update(REMOVED_MODEL_OPTIONS)
     config = TrainConfig.from_dict(old)
-    assert config.model.sigma_floor_m == 0.01 and not config.drop_forced_stops
-    assert config.penalty_weights[4] == 0.0 and config.braking_leader_repeats == 1
-    for bad in (0.0, -1.0, 25.0):
-        with pytest.raises(ValueError, match="sigma floor"):
-            ModelConfig(sigma_floor_m=bad)
+    assert not config.drop_forced_stops and config.penalty_weights == (0.0, 0.0, 0.0, 0.0)
+    for key, value in (("leader_weight", 30.0), ("braking_limit", 4.0),
+                       ("creep_min_speed", 0.001), ("braking_leader_repeats", 10)):
+        with pytest.raises(ValueError, match=f"removed option {key}"):
+            TrainConfig.from_dict({**old, key: value})
+    with pytest.raises(ValueError, match="removed option sigma_floor_m"):
+        TrainConfig.from_dict({**old, "model": {**old["model"], "sigma_floor_m": 0.001}})
+    with pytest.raises(TypeError):
+        TrainConfig.from_dict({**old, "bogus": 1})
+    with pytest.raises(ValueError, match="route frame"):
+        TrainConfig.from_dict({**old, "braking_weight": 30.0})
+    with pytest.raises(ValueError, match="--permissive-foe-repeats 0"):
+        TrainConfig.from_dict({**old, "permissive_foe_repeats": 0})
+
+
+@pytest.mark.parametrize("bad, message", [
+    (dict(model="bogus"), "model 'bogus'"), (dict(heads=0), "heads 0"),
+    (dict(hidden=130), "not divisible"), (dict(encoder_precision="fp8"), "encoder_precision"),
+    (dict(horizon=40), "horizon 40"), (dict(frame="polar"), "frame 'polar'")])
+def test_an_architecture_is_checked_as_a_whole_before_any_model_is_built(bad, message):
+    with pytest.raises(ValueError, match=message):
+        ModelConfig(**bad)
 
 
 def test_the_kinematic_penalty_counts_backward_millimetres_and_braking_beyond_sumos(batch):
@@ -518,19 +520,21 @@ def test_the_kinematic_penalty_counts_backward_millimetres_and_braking_beyond_su
     step brakes at 100 m/s^2, 95.5 beyond the limit; steady driving costs nothing. The loss
     takes it only in the route frame, and SUMO's own futures cost almost nothing."""
     from inttrajsim.constants import SUMO_DECEL as FEASIBLE_DECEL
-    from inttrajsim.models import kinematic_penalty
+    from inttrajsim.penalties import RulePenalty, kinematic_penalty
 
     creep = -torch.arange(1, 21.0).view(1, 20, 1) * 1e-3 * torch.tensor([1.0, 0.0])
-    assert kinematic_penalty(creep, torch.zeros(1, 2)).tolist() == [[pytest.approx(20.0), 0, 0, 0, 0]]
+    assert kinematic_penalty(creep, torch.zeros(1, 2)).tolist() == [[pytest.approx(20.0), 0, 0, 0]]
     stop = kinematic_penalty(torch.zeros(1, 20, 2), torch.tensor([[10.0, 0.0]]))
-    assert stop.tolist() == [[0.0, pytest.approx(100.0 - FEASIBLE_DECEL, rel=1e-4), 0.0, 0.0, 0.0]]
-    # Braking at SUMO's 4.5 m/s^2 from 10 m/s for 2 s: nothing beyond SUMO's limit, and
-    # 0.5 m/s^2 beyond a 4.0 limit in each of the 20 steps.
+    assert stop.tolist() == [[0.0, pytest.approx(100.0 - FEASIBLE_DECEL, rel=1e-4), 0.0, 0.0]]
+    # Braking at SUMO's 4.5 m/s^2 from 10 m/s for 2 s: nothing beyond SUMO's limit; at 5.5
+    # for 1 s, then steady at 4.5 m/s: 1 m/s^2 beyond it in each of the 10 braking steps.
     speeds = 10.0 - FEASIBLE_DECEL * 0.1 * torch.arange(1, 21.0)
     braking = (torch.cumsum(speeds * 0.1, 0).view(1, 20, 1) * torch.tensor([1.0, 0.0]))
     assert float(kinematic_penalty(braking, torch.tensor([[10.0, 0.0]]))[0, 1]) < 1e-3
-    assert float(kinematic_penalty(braking, torch.tensor([[10.0, 0.0]]), 4.0)[0, 1]) == (
-        pytest.approx(20 * 0.5, rel=1e-3))
+    harder = torch.cat([10.0 - 0.55 * torch.arange(1, 11.0), torch.full((10,), 4.5)])
+    harder = torch.cumsum(harder * 0.1, 0).view(1, 20, 1) * torch.tensor([1.0, 0.0])
+    assert float(kinematic_penalty(harder, torch.tensor([[10.0, 0.0]]))[0, 1]) == (
+        pytest.approx(10 * 1.0, rel=1e-3))
     steady = torch.arange(1, 21.0).view(1, 20, 1) * torch.tensor([1.0, 0.0])
     assert kinematic_penalty(steady, torch.tensor([[10.0, 0.0]])).abs().max() < 1e-3
 
@@ -541,13 +545,15 @@ def test_the_kinematic_penalty_counts_backward_millimetres_and_braking_beyond_su
     with torch.no_grad():
         plain, _ = route.loss(batch, 1.0, torch.Generator().manual_seed(0))
         weighted, stats = route.loss(batch, 1.0, torch.Generator().manual_seed(0),
-                                     (1.0, 1.0, 0.0, 0.0, 0.0))
+                                     RulePenalty((1.0, 1.0, 0.0, 0.0)))
         backward_only, _ = route.loss(batch, 1.0, torch.Generator().manual_seed(0),
-                                      (1.0, 0.0, 0.0, 0.0, 0.0))
+                                      RulePenalty((1.0, 0.0, 0.0, 0.0)))
     assert float(weighted) == pytest.approx(float(plain) + stats["feasibility"], rel=1e-4)
     assert float(plain) <= float(backward_only) <= float(weighted)
     with pytest.raises(ValueError, match="route frame"):
-        make("inttrajsim").loss(batch, 1.0, None, (1.0, 1.0, 0.0, 0.0, 0.0))
+        make("inttrajsim").loss(batch, 1.0, None, RulePenalty((1.0, 1.0, 0.0, 0.0)))
+    with pytest.raises(ValueError, match="5 penalty weights"):
+        RulePenalty((1.0,) * 5)
 
 
 def test_the_stop_line_term_counts_metres_a_plan_could_not_stop_by_a_holding_line():
@@ -556,7 +562,7 @@ def test_the_stop_line_term_counts_metres_a_plan_could_not_stop_by_a_holding_lin
     logged future that could not stop by it moves the limit to where it could; a mean driving
     10 m/s for 2 s, 25 m from a held line, could stop only 20 + 100 / 9 m ahead."""
     from inttrajsim.constants import SUMO_DECEL as FEASIBLE_DECEL
-    from inttrajsim.models import held_stop_line, kinematic_penalty
+    from inttrajsim.penalties import held_stop_line, kinematic_penalty
 
     def row(line_x: float, state: str, stops_at: float) -> tuple[torch.Tensor, torch.Tensor]:
         signal = torch.zeros(8)
@@ -591,7 +597,7 @@ def test_the_yield_term_holds_a_plan_to_where_the_logged_future_rests_at_a_permi
     holds everywhere; a mean driving 10 m/s for 2 s could stop only 20 + 100 / 9 m ahead,
     25.1 m beyond the rest, in the fourth column alone."""
     from inttrajsim.constants import SUMO_DECEL as FEASIBLE_DECEL
-    from inttrajsim.models import held_yield_point, kinematic_penalty
+    from inttrajsim.penalties import held_yield_point, kinematic_penalty
 
     def row(state: str, rests_at: float | None) -> tuple[torch.Tensor, torch.Tensor]:
         signal = torch.zeros(8)
@@ -615,85 +621,6 @@ def test_the_yield_term_holds_a_plan_to_where_the_logged_future_rests_at_a_permi
                                                  rel=1e-4)
 
 
-def test_the_leader_term_holds_a_plan_behind_where_the_leader_ahead_could_stop():
-    """Known answers: a leader 30 m ahead at 9 m/s (the actor at 10 m/s, so -1 m/s relative)
-    could stop 9^2 / 9 = 9 m further, and the plan must stop a car length and SUMO's 2.5 m
-    behind that: 31.5 m; a logged future stopping beyond moves the limit to it; a slot behind
-    the actor, an absent or a masked one holds nothing, and of two leaders the smaller limit
-    counts (a car standing 35 m ahead, behind a moving one 30 m ahead: 27.5 m).
-    A mean driving 10 m/s for 2 s could stop only 20 + 100 / 9 m ahead: 0 beyond 31.5 m,
-    11.1 m beyond 20 m, in the fifth column alone."""
-    from inttrajsim.constants import SUMO_DECEL as FEASIBLE_DECEL
-    from inttrajsim.models import held_leader_point, kinematic_penalty
-
-    def row(leaders: list[tuple[float, float]], stops_at: float, slot_present: bool = True
-            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        # Only the last step (now) counts: the earlier ones hold values that would change
-        # every answer, and only the last step of the step mask is set.
-        history = torch.full((20, 6), 1e3)
-        history[-1] = torch.tensor([0.0, 0.0, 10.0, 0.0, 0.0, 0.0])
-        neighbours = torch.full((2, 20, 6), -1e3)
-        mask = torch.zeros(2, dtype=torch.bool)
-        step_mask = torch.zeros(2, 20, dtype=torch.bool)
-        for k, (x, speed) in enumerate(leaders):
-            neighbours[k, -1] = torch.tensor([x, 0.0, speed - 10.0, 0.0, 0.0, 0.0])
-            mask[k], step_mask[k, -1] = slot_present, True
-        future = torch.zeros(20, 2)
-        future[:, 0] = torch.clamp(torch.linspace(1.0, 2.0 * stops_at, 20), max=stops_at)
-        return history, neighbours, mask, step_mask, future
-
-    rows = [row([(30.0, 9.0)], 5.0), row([(30.0, 9.0)], 40.0), row([(-8.0, 9.0)], 5.0),
-            row([], 5.0), row([(40.0, 9.0), (30.0, 9.0)], 5.0), row([(30.0, 0.0)], 5.0),
-            row([(30.0, 9.0)], 5.0, slot_present=False), row([(30.0, 9.0), (35.0, 0.0)], 5.0)]
-    framed = {key: torch.stack([r[k] for r in rows]) for k, key in enumerate(
-        ("history", "neighbours", "neighbour_mask", "neighbour_step_mask", "future"))}
-    behind = 30.0 + 81.0 / (2 * FEASIBLE_DECEL) - 5.0 - 2.5
-    limits = held_leader_point(framed)
-    assert limits.tolist() == [pytest.approx(behind), pytest.approx(40.0), math.inf, math.inf,
-                               pytest.approx(behind), pytest.approx(22.5), math.inf,
-                               pytest.approx(27.5)]
-    masked = dict(framed, neighbour_step_mask=torch.zeros(8, 2, 20, dtype=torch.bool))
-    assert torch.isinf(held_leader_point(masked)).all()
-    steady = torch.arange(1, 21.0).view(1, 20, 1).expand(2, -1, -1) * torch.tensor([1.0, 0.0])
-    overrun = kinematic_penalty(steady, torch.tensor([[10.0, 0.0]] * 2),
-                                leader_point=torch.tensor([31.5, 20.0]))
-    assert overrun[:, :4].abs().max() < 1e-3
-    assert overrun[:, 4].tolist() == [pytest.approx(0.0, abs=1e-4),
-                                      pytest.approx(100.0 / (2 * FEASIBLE_DECEL), rel=1e-4)]
-
-
-def test_the_exemplars_repeated_for_following_show_a_near_leader_that_brakes():
-    """Known answers, the actor driving 10 m/s along x (its own acceleration -1 m/s^2): a leader
-    20 m ahead braking at 3 m/s^2 (-2 relative) counts; one braking at 1 m/s^2, one 40 m ahead,
-    one behind, an absent one, and a follower at 2 m/s do not; along y the same holds."""
-    from inttrajsim.train import braking_leaders
-
-    def row(x: float, relative_accel: float, speed: float = 10.0, present: bool = True,
-            along_y: bool = False) -> tuple[np.ndarray, np.ndarray, bool]:
-        axis = 1 if along_y else 0
-        # Only the last step (now) counts: the earlier ones would change every answer.
-        history = np.full((20, 6), 50.0, np.float32)
-        history[-1] = 0.0
-        history[-1, 2 + axis], history[-1, 4 + axis] = speed, -1.0
-        neighbours = np.full((2, 20, 6), -50.0, np.float32)
-        neighbours[0, -1] = 0.0
-        neighbours[0, -1, axis], neighbours[0, -1, 4 + axis] = x, relative_accel
-        return history, neighbours, present
-
-    rows = [row(25.0, -2.0), row(25.0, 0.0), row(45.0, -2.0), row(-10.0, -2.0),
-            row(25.0, -2.0, present=False), row(25.0, -2.0, speed=2.0),
-            row(25.0, -2.0, along_y=True)]
-    present = np.array([[r[2], False] for r in rows])
-    step_mask = np.zeros((len(rows), 2, 20), dtype=bool)
-    step_mask[:, 0, -1] = True
-    arrays = {"history": np.stack([r[0] for r in rows]),
-              "neighbours": np.stack([r[1] for r in rows]),
-              "neighbour_mask": present, "neighbour_step_mask": step_mask}
-    assert braking_leaders(arrays).tolist() == [True, False, False, False, False, False, True]
-    arrays["neighbour_step_mask"] = np.zeros_like(step_mask)
-    assert not braking_leaders(arrays).any()
-
-
 def test_the_exemplars_repeated_for_yielding_are_permissive_greens_that_show_a_foe():
     """Known answer: of a permissive green with a foe, one without, and a protected green and
     a red with foes, only the first is a left turn that may have to yield."""
@@ -714,29 +641,32 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
     start checkpoint's sha256 in the config; another start checkpoint is refused."""
     import json
 
-    from inttrajsim.checkpoint import fine_tune_config
+    from inttrajsim.recipe import fine_tune_config
 
     monkeypatch.setenv("INTTRAJSIM_CACHE", str(tmp_path / "cache"))
     common = ["--model", "inttrajsim", "--scale", "ci", "--data", str(recordings / "train"),
               "--epochs", "1", "--exemplars-per-epoch", "128", "--threads", "1", "--quiet"]
-    assert main(["train", *common, "--frame", "route", "--out", str(tmp_path / "base")]) == 0
+    assert main(["train", *common, "--frame", "route", "--perturb", "0.3", "--out",
+                 str(tmp_path / "base")]) == 0
     base = tmp_path / "base" / "best.pt"
     assert main(["train", *common, "--fine-tune", str(base), "--feasibility-weight", "1",
-                 "--braking-limit", "4", "--stop-line-weight", "30", "--yield-weight", "30",
+                 "--stop-line-weight", "30", "--yield-weight", "30",
                  "--out", str(tmp_path / "tuned")]) == 0
     config = json.loads((tmp_path / "tuned" / "config.json").read_text())["train_config"]
     trained = read_checkpoint(base)["config"]
     assert config["learning_rate"] == pytest.approx(
         trained["learning_rate"] * trained["lr_decay"]**trained["epochs"])
     assert config["anneal_epochs"] == 0.0 and config["feasibility_weight"] == 1.0
-    assert config["braking_weight"] is None and config["braking_limit"] == 4.0
+    assert config["braking_weight"] is None
     assert config["stop_line_weight"] == 30.0 and config["yield_weight"] == 30.0
+    # What the stage does not set it inherits: the frame and the perturbation.
+    assert config["model"]["frame"] == "route" and config["perturb_share"] == 0.3
     assert len(config["init_sha256"]) == 64
     metrics = read_checkpoint(tmp_path / "tuned" / "best.pt")["metrics"]
     assert metrics[0]["beta"] == trained["beta_max"] and "train_feasibility" in metrics[0]
     capsys.readouterr()
 
-    tuned = fine_tune_config(base, "inttrajsim", 1, 0, 1.0)
+    tuned = fine_tune_config(base, "inttrajsim", {"epochs": 1, "feasibility_weight": 1.0})
     with pytest.raises(InputError, match="not the checkpoint this fine-tuning"):
         train(tuned, recordings / "train", tmp_path / "other", "cpu", progress=False,
               init=tmp_path / "tuned" / "best.pt")
@@ -749,25 +679,36 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
         k in tuned_foes for k in read_checkpoint(base)["state_dict"])
     capsys.readouterr()
     no_epochs = [*common[:6], *common[8:]]
+    last = str(tmp_path / "base" / "last.pt")
     for argv, message in (([*no_epochs, "--fine-tune", str(base)], "needs --epochs"),
                           ([*common, "--feasibility-weight", "1"], "need the route frame"),
+                          ([*common, "--braking-weight", "30"], "need the route frame"),
                           ([*common, "--stop-line-weight", "1"], "need the route frame"),
                           ([*common, "--yield-weight", "1"], "need the route frame"),
-                          ([*common, "--yield-weight", "101"], "from 0 (none"),
-                          ([*common, "--leader-weight", "1"], "need the route frame"),
-                          ([*common, "--leader-weight", "101"], "from 0 (none"),
-                          ([*common, "--permissive-foe-repeats", "0"], "from 1 (each"),
-                          ([*common, "--braking-leader-repeats", "0"], "from 1 (each"),
-                          ([*common, "--braking-leader-repeats", "101"], "from 1 (each"),
+                          ([*common, "--yield-weight", "101"], "from 0 to 100"),
+                          ([*common, "--permissive-foe-repeats", "0"], "from 1 to 100"),
                           ([*common, "--permissive-foe-repeats", "3"], "pass --foes too"),
                           ([*common, "--yield-everywhere"], "pass --yield-weight too"),
-                          ([*common, "--braking-limit", "9"], "at most SUMO's 4.5"),
-                          ([*common, "--resume", str(base), "--foes"], "keeps its architecture"),
+                          ([*common, "--perturb", "2"], "from 0 to 1"),
+                          ([*common, "--resume", last, "--foes"], "keeps its own"),
+                          ([*common, "--resume", last, "--perturb", "0.5"], "keeps its own"),
+                          ([*common, "--fine-tune", str(base), "--frame", "world"],
+                           "cannot change"),
+                          ([*common[:2], "--scale", "paper", *common[4:], "--fine-tune",
+                            str(base)], "keeps"),
+                          ([*common, "--data", str(recordings / "train")], "repeats"),
+                          ([*common, "--recipe", "rest"], "pass no"),
+                          (["--recipe", "bogus", "--scale", "ci"], "no recipe 'bogus'"),
                           ([*common, "--fine-tune", str(tmp_path / "foes" / "best.pt"),
-                            "--foes"], "reads the foes already")):
-        assert main(["train", *argv, "--out", str(tmp_path / "bad")]) == 2
+                            "--foes", "--braking-limit", "4"], "unrecognized")):
+        code = None
+        try:
+            code = main(["train", *argv, "--out", str(tmp_path / "bad")])
+        except SystemExit as exit_:  # argparse: a removed flag is no flag
+            code = exit_.code
+        assert code == 2
         err = capsys.readouterr().err
-        assert len(err.strip().splitlines()) == 1 and message in err
+        assert message in err and (message == "unrecognized" or len(err.strip().splitlines()) == 1)
 
 
 @pytest.mark.parametrize("name", sorted(MODELS))

@@ -6,3 +6,15 @@ simulation-in-the-loop -> Recording -> metrics -> tables and figures.
 """
 
 __version__ = "0.1.0"
+
+#: The Python API (:mod:`.api`), imported on first use: ``inttrajsim.simulate`` and
+#: ``inttrajsim.evaluate``. Lazy, so that importing a low layer imports no pipeline.
+_API = ("simulate", "evaluate")
+
+
+def __getattr__(name: str):
+    if name in _API:
+        import importlib
+
+        return getattr(importlib.import_module("inttrajsim.api"), name)
+    raise AttributeError(f"module 'inttrajsim' has no attribute {name!r}")

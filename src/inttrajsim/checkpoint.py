@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from . import options
 from .constants import SUMO_DECEL
 from .errors import InputError
 from .features import FEATURE_VERSION, READABLE_VERSIONS
@@ -32,6 +33,13 @@ from .scales import get_scale
 CHECKPOINT_FORMAT = 1
 BEST_NAME, LAST_NAME = "best.pt", "last.pt"
 METRICS_NAME, CONFIG_NAME = "metrics.csv", "config.json"
+
+
+#: Options removed after their ablations were rejected, at the value that made them do nothing
+#: (how older checkpoints record them; docs/recipes.md keeps their rows).
+REMOVED_OPTIONS = {"creep_min_speed": None, "braking_limit": SUMO_DECEL, "leader_weight": 0.0,
+                   "braking_leader_repeats": 1}
+REMOVED_MODEL_OPTIONS = {"sigma_floor_m": 0.01}
 
 
 @dataclass(frozen=True)
@@ -51,64 +59,47 @@ class TrainConfig:
     val_fraction: float
     val_exemplars: int
     seed: int
-    # Share of every batch whose history is perturbed (:mod:`.perturbation`); 0 in the paper's
-    # recipe and in checkpoints from before the option.
+    # The recipe options (:mod:`.options` documents each); their defaults are the paper's.
     perturb_share: float = 0.0
-    # Leave out the exemplars whose future is a forced stop of a stop-and-go recording
-    # (:func:`.dataset.forced_stop_exemplars`); False in checkpoints from before the option.
     drop_forced_stops: bool = False
-    # Slowest creep speed (m/s) of the creep perturbation: speeds log-uniform from it to
-    # :data:`.perturbation.CREEP_SPEED`; None: uniform in +-CREEP_SPEED (checkpoints from
-    # before the option).
-    creep_min_speed: float | None = None
-    # Weight of the kinematic penalty on the trained mode's mean (:func:`.models.
-    # kinematic_penalty`); 0 in the paper's recipe and in checkpoints from before the option.
     feasibility_weight: float = 0.0
-    # Weight of its braking term alone; None: ``feasibility_weight`` (runs before the option).
-    braking_weight: float | None = None
-    # Deceleration (m/s^2) beyond which the braking term counts; below SUMO's own limit it leaves
-    # a margin under the unsafe-deceleration threshold for the model's imitation error.
-    braking_limit: float = SUMO_DECEL
-    # Weight of its stop-line term (:func:`.models.held_stop_line`); 0 in the paper's recipe
-    # and in checkpoints from before the option.
+    braking_weight: float | None = None  # None: ``feasibility_weight``
     stop_line_weight: float = 0.0
-    # Weight of its yield term (:func:`.models.held_yield_point`); 0 in the paper's recipe and
-    # in checkpoints from before the option.
     yield_weight: float = 0.0
-    # The yield term holds wherever the logged future comes to rest, at any signal (behind a
-    # standing leader too), not only at a permissive green; False in checkpoints before it.
     yield_everywhere: bool = False
-    # How many times as often as the others a training exemplar at a permissive green that
-    # shows a foe is drawn (:func:`.train.permissive_with_foes`: it enters the pool an epoch
-    # draws from this many times): 1.1 % of the paper recording's exemplars, too few for the
-    # foe input to be learned; 1 in the paper's recipe and in checkpoints from before it.
     permissive_foe_repeats: int = 1
-    # The same for an exemplar whose actor drives behind a leader that brakes (:func:`.train.
-    # braking_leaders`: 0.96 % of the paper recording's exemplars); 1 in the paper's recipe
-    # and before the option.
-    # An exemplar of both kinds enters the pool once plus (K - 1) for each.
-    braking_leader_repeats: int = 1
-    # Weight of the kinematic penalty's leader term (:func:`.models.held_leader_point`); 0 in
-    # the paper's recipe and in checkpoints from before the option.
-    leader_weight: float = 0.0
-    # sha256 of the checkpoint whose weights a fine-tuning run started from (:func:`
-    # fine_tune_config`); None for a run from freshly initialised weights.
+    # sha256 of the checkpoint whose weights a fine-tuning run started from; None for a run
+    # from freshly initialised weights.
     init_sha256: str | None = None
 
+    def __post_init__(self) -> None:
+        """The whole configuration checked (:func:`.options.problems`): ValueError."""
+        found = options.problems(self)
+        if found:
+            raise ValueError("; ".join(found))
+
     @property
-    def penalty_weights(self) -> tuple[float, float, float, float, float]:
-        """The kinematic penalty's weights: backward travel, braking, stop-line overrun, yield
-        overrun, leader overrun."""
+    def penalty_weights(self) -> tuple[float, float, float, float]:
+        """The kinematic penalty's weights (:data:`.penalties.PENALTY_TERMS`)."""
         braking = self.feasibility_weight if self.braking_weight is None else self.braking_weight
-        return (self.feasibility_weight, braking, self.stop_line_weight, self.yield_weight,
-                self.leader_weight)
+        return (self.feasibility_weight, braking, self.stop_line_weight, self.yield_weight)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
-        return cls(**{**d, "model": ModelConfig(**d["model"])})
+        """The config of a checkpoint or config.json. Options removed since (their ablations
+        were rejected) are accepted at the value that made them do nothing; another value is a
+        ValueError, as is any unknown key."""
+        d, model = dict(d), dict(d["model"])
+        for removed, neutral in (*REMOVED_OPTIONS.items(),
+                                 *((f"model.{k}", v) for k, v in REMOVED_MODEL_OPTIONS.items())):
+            holder, key = (model, removed[6:]) if removed.startswith("model.") else (d, removed)
+            if key in holder and holder.pop(key) != neutral:
+                raise ValueError(f"trained with the removed option {key} (docs/recipes.md); "
+                                 f"this code cannot reproduce it")
+        return cls(**{**d, "model": ModelConfig(**model)})
 
 
 def default_config(model: str, scale: str, seed: int = 0, epochs: int | None = None,
@@ -128,32 +119,6 @@ def resume_config(checkpoint: str | Path, model: str, epochs: int | None = None
     """The configuration of the run in ``checkpoint``, with ``epochs`` raised if given."""
     config = TrainConfig.from_dict(read_checkpoint(checkpoint, model)["config"])
     return config if epochs is None else replace(config, epochs=epochs)
-
-
-def fine_tune_config(checkpoint: str | Path, model: str, epochs: int, seed: int,
-                     feasibility_weight: float, braking_weight: float | None = None,
-                     braking_limit: float = SUMO_DECEL, add_foes: bool = False,
-                     stop_line_weight: float = 0.0, yield_weight: float = 0.0,
-                     permissive_foe_repeats: int = 1, yield_everywhere: bool = False,
-                     leader_weight: float = 0.0, braking_leader_repeats: int = 1
-                     ) -> TrainConfig:
-    """A run that goes on from the weights of ``checkpoint`` (not its optimizer) for ``epochs``
-    more with its recipe and ``feasibility_weight``: the learning rate goes on from where its
-    decay left it and beta stays at its maximum (the annealing is over). ``add_foes``: the
-    model gains the foe branch (:attr:`.models.ModelConfig.foes`), initialised to change
-    nothing."""
-    trained = TrainConfig.from_dict(read_checkpoint(checkpoint, model)["config"])
-    if add_foes and trained.model.foes:
-        raise InputError(f"{checkpoint} reads the foes already: fine-tune it without --foes")
-    model_config = replace(trained.model, foes=True) if add_foes else trained.model
-    return replace(trained, model=model_config, epochs=epochs, seed=seed,
-                   feasibility_weight=feasibility_weight, braking_weight=braking_weight,
-                   braking_limit=braking_limit, stop_line_weight=stop_line_weight,
-                   yield_weight=yield_weight, permissive_foe_repeats=permissive_foe_repeats,
-                   yield_everywhere=yield_everywhere, leader_weight=leader_weight,
-                   braking_leader_repeats=braking_leader_repeats, anneal_epochs=0.0,
-                   learning_rate=trained.learning_rate * trained.lr_decay**trained.epochs,
-                   init_sha256=hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest())
 
 
 def resolve_device(device: str | torch.device) -> torch.device:

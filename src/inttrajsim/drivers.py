@@ -5,6 +5,8 @@ build a driver with. It sits above the Driver protocol and the drivers without p
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from .driver_base import ConstantVelocityDriver, Driver, SumoDriver
 from .errors import InputError
 from .intersection_map import IntersectionMap
@@ -14,11 +16,15 @@ from .registry import LEARNED_DRIVERS
 
 def make_driver(name: str, checkpoint: str | None = None, sample: bool = False,
                 seed: int = 0, imap: IntersectionMap | None = None,
-                rules: tuple[str, ...] = (), replan_steps: int = 1) -> Driver:
-    """The driver called ``name``, its checkpoint loaded and checked before SUMO starts;
-    ``replan_steps``: steps a learned driver drives of each plan (:class:`.ModelDriver`);
+                rules: tuple[str, ...] | None = None, replan_steps: int | None = None) -> Driver:
+    """The driver called ``name``, its checkpoint loaded and checked before SUMO starts.
+
+    A learned driver without ``checkpoint`` drives the recommended recipe's
+    (:func:`recommended_checkpoint`); ``replan_steps`` (steps it drives of each plan) and
+    ``rules`` default to what its checkpoint records (:class:`.ModelDriver`).
     :class:`InputError` for an unknown name, a missing or mismatched checkpoint, a checkpoint,
-    rules (:data:`.model_driver.RULES`) or replanning given to a driver that takes none."""
+    rules (:data:`.model_driver.RULES`), sampling or replanning given to a driver that takes
+    none."""
     simple = {"sumo": SumoDriver, "constant-velocity": ConstantVelocityDriver}
     if name in simple:
         if checkpoint:
@@ -27,15 +33,31 @@ def make_driver(name: str, checkpoint: str | None = None, sample: bool = False,
         if rules:
             raise InputError(f"driver {name} takes no --rule: rules apply to the learned "
                              f"drivers inttrajsim and earlier")
-        if replan_steps != 1:
+        if sample:
+            raise InputError(f"driver {name} does not sample: --sample is for the learned "
+                             f"drivers inttrajsim and earlier")
+        if replan_steps not in (None, 1):
             raise InputError(f"driver {name} makes no plan: --replan-steps is for the learned "
                              f"drivers inttrajsim and earlier")
         return simple[name]()
     if name in LEARNED_DRIVERS:
-        if not checkpoint:
-            raise InputError(f"driver {name} needs --checkpoint: the best.pt written by "
-                             f"`inttrajsim train --model {name}`")
+        checkpoint = checkpoint or str(recommended_checkpoint(name))
         return ModelDriver(checkpoint, imap or IntersectionMap(), name, sample=sample, seed=seed,
-                           rules=tuple(rules), replan_steps=replan_steps)
+                           rules=None if rules is None else tuple(rules),
+                           replan_steps=replan_steps)
     raise InputError(f"unknown driver {name!r}: use one of "
                      f"{', '.join([*simple, *LEARNED_DRIVERS])}")
+
+
+def recommended_checkpoint(model: str) -> Path:
+    """The recommended recipe's committed checkpoint of ``model`` (``results/paper/
+    checkpoints/RECIPE/MODEL/best.pt`` in the checkout); :class:`InputError` if absent."""
+    from .recipe import RECOMMENDED
+
+    path = (Path(__file__).resolve().parents[2] / "results" / "paper" / "checkpoints"
+            / RECOMMENDED / model / "best.pt")
+    if not path.is_file():
+        raise InputError(f"no recommended checkpoint at {path}: pass --checkpoint, or train it "
+                         f"with `inttrajsim train --recipe {RECOMMENDED} --model {model} --out "
+                         f"{path.parent.parent}`")
+    return path

@@ -137,16 +137,27 @@ class ModelDriver:
     moves_vehicles = True
 
     def __init__(self, checkpoint: str | Path, imap: IntersectionMap, name: str,
-                 sample: bool = False, seed: int = 0, rules: tuple[str, ...] = (),
-                 replan_steps: int = 1) -> None:
+                 sample: bool = False, seed: int = 0, rules: tuple[str, ...] | None = None,
+                 replan_steps: int | None = None) -> None:
+        """``rules`` and ``replan_steps``: None drives the checkpoint as its recipe records
+        (:meth:`.recipe.Recipe.record`; a checkpoint without a record plans every step)."""
+        self.model, ckpt = load_checkpoint(checkpoint, expected_model=name)
+        #: How the checkpoint's recipe drives it, as recorded at training.
+        self.recipe = ckpt.get("recipe") or {}
+        if replan_steps is None:
+            replan_steps = self.recipe.get("replan_steps", 1)
+        if rules is None:
+            rules = tuple(self.recipe.get("rules", ()))
         unknown = sorted(set(rules) - set(RULES))
         if unknown:
             raise InputError(f"unknown driver rule {', '.join(unknown)}: use "
                              f"{', '.join(RULES)} (or none)")
+        if len(set(rules)) != len(rules):
+            raise InputError(f"rules {' '.join(rules)} repeat one: name each once")
         check_replan_steps(replan_steps)
         self.replan_steps = replan_steps
         self.rules = tuple(sorted(set(rules)))
-        self.model, ckpt = load_checkpoint(checkpoint, expected_model=name)
+        self.checkpoint = str(checkpoint)
         self._threads = torch.get_num_threads()
         self.name = name
         self.checkpoint_sha256 = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()

@@ -28,29 +28,10 @@ one-hot forward, soft gradient into q), not the exact sum over all 25 modes: dec
 for every exemplar costs 25 times the decoder, far beyond 2 CPU cores. Inference decodes all
 modes (:meth:`mixture`) or just the one needed (:meth:`most_likely`, :meth:`sample`).
 
-Optionally (``feasibility_weight`` > 0, route frame only) the loss adds a kinematic
-penalty on the trained mode's mean (:func:`kinematic_penalty`): travel backwards along the route
-and braking harder than SUMO's cars can, neither of which SUMO's futures ever show, while the
-likelihood alone barely notices a millimetre of backward creep per step (issue 11).
-A third term (``stop_line_weight``) holds the mean to a stop line that the logged future stops
-before while the actor's link shows red or yellow: where the mean's 2 s end, braking at the
-limit from its last speed must still stop the vehicle by the line (or no later than the logged
-future's would). SUMO's drivers brake late, at exactly their 4.5 m/s^2; a mean that imitates
-them but brakes a little softer (the braking term forbids harder) overruns the line in the
-loop, and the constraint at the plan's end is what makes braking earlier pay (docs/recipes.md).
-A fourth (``yield_weight``) does the same at a permissive green, where SUMO's left turner yields
-to oncoming traffic: where the logged future comes to rest, the mean must end able to stop where
-it rests (:func:`held_yield_point`). Open loop the stop-line checkpoints end 2.9-3.1 m (median)
-past such a rest, with or without the foe input (benchmarks/yielding.py).
-A fifth (``leader_weight``) holds the mean behind the vehicle ahead in its lane: where the
-mean's 2 s end, braking at the limit must still stop it :data:`.constants.SUMO_MIN_GAP` behind
-where that leader would stop braking as hard from its current speed (or no later than the
-logged future's own stopping point): a safe distance with a 2 s reaction time, longer than
-SUMO's Krauss drivers keep (:func:`held_leader_point`). Added for a run of the yield recipe with another seed that
-followed the exam's braking leader into it; alone, or with those exemplars drawn more often,
-it did not make the exam pass robustly (docs/recipes.md).
+A training run may add a penalty on the trained mode's mean (:mod:`.penalties`: the traffic
+rules), passed to :meth:`TrajectoryModel.loss`.
 
-Foes (:attr:`ModelConfig.foes`, issue 11): the neighbours are the vehicles ahead in the actor's
+Foes (:attr:`ModelConfig.foes`): the neighbours are the vehicles ahead in the actor's
 lane, so neither model sees the oncoming traffic a permissive left turn yields to. With
 ``foes`` both models add the same branch to h_enc: a :class:`NeighbourEncoder` of their own over
 the two nearest vehicles on crossing or merging links (the ``foes`` features), summed and
@@ -73,6 +54,7 @@ in world axes, so datasets, drivers and metrics do not know the frame.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,9 +63,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from .features import (FUTURE_STEPS, HISTORY_STEPS, N_FOES, N_NEIGHBOURS, N_POLYLINES,
-                       PERMISSIVE_CLASS, POSITION_FEATURES, SIGNAL_CLASSES, STEP_FEATURES,
+                       POSITION_FEATURES, SIGNAL_CLASSES, STEP_FEATURES,
                        VECTOR_FEATURES, VECTOR_LENGTH, VECTORS_PER_POLYLINE, Features)
-from .constants import STEP_LENGTH, SUMO_DECEL, SUMO_MIN_GAP, VEHICLE_LENGTH
+from .constants import STEP_LENGTH
 from .intersection_map import STUDY_HALF_WIDTH
 
 #: Input scales: metres, m/s and m/s^2 divided by these are of order one for urban traffic.
@@ -92,9 +74,8 @@ VELOCITY_SCALE = 10.0
 ACCELERATION_SCALE = 5.0
 #: Absolute positions (earlier model) are scaled by the study area's half width.
 INTERSECTION_SCALE = STUDY_HALF_WIDTH
-#: Bounds of each step's standard deviation (m): by default 1 cm (:attr:`ModelConfig.
-#: sigma_floor_m`) to 20 m. The floor keeps the likelihood of SUMO's very regular motion
-#: finite; the ceiling exceeds any 2 s error.
+#: Bounds of each step's standard deviation (m): 1 cm to 20 m. The floor keeps the likelihood
+#: of SUMO's very regular motion finite; the ceiling exceeds any 2 s error.
 SIGMA_FLOOR_M = 0.01
 LOG_SIGMA_MAX = math.log(20.0)
 #: |correlation| of each step's Gaussian stays below this, keeping its covariance invertible.
@@ -106,23 +87,6 @@ ENCODER_PRECISIONS = ("bfloat16", "float32")
 #: Frames a model may work in (:attr:`ModelConfig.frame`, module docstring).
 FRAMES = ("world", "route")
 
-#: The kinematic penalty (:func:`kinematic_penalty`): braking beyond
-#: :data:`.constants.SUMO_DECEL` is penalised; 1 mm of backward travel in a step and 1 m/s^2 of
-#: braking beyond the limit in a step cost 1 each.
-BACKWARD_SCALE_M = 1e-3
-EXCESS_DECEL_SCALE = 1.0
-#: ... and each metre that a plan's stopping point lies beyond a held stop line costs 1
-#: (:func:`held_stop_line`).
-STOP_LINE_SCALE_M = 1.0
-#: A logged future whose last step's forward speed is below this (m/s) ends at rest
-#: (:func:`held_yield_point`).
-REST_SPEED = 0.3
-#: Columns of :func:`kinematic_penalty`: backward travel, braking, stop-line, yield and leader
-#: overruns.
-PENALTY_TERMS = 5
-#: Slot ``k`` of the ``neighbours`` features holds the k-th nearest vehicle ahead in the lane;
-#: the last step is now, and velocities are relative to the actor's (:mod:`.features`).
-_NOW = -1
 
 Batch = dict[str, torch.Tensor]
 #: Prefixes of the foe branch's weights (:attr:`ModelConfig.foes`): the weights a fine-tuning
@@ -152,18 +116,31 @@ class ModelConfig:
     # "world" (the paper's recipe) or "route" (the module docstring); checkpoints from before
     # the option have no such key and are "world".
     frame: str = "world"
-    # Floor (m) of each step's standard deviation. At the paper's 1 cm a standing vehicle's
-    # mean may drift by millimetres per step at almost no cost in likelihood, and the loop
-    # then counts it as reversing; checkpoints from before the option have 1 cm.
-    sigma_floor_m: float = SIGMA_FLOOR_M
     # Read the foe features (module docstring); checkpoints from before the option have none.
     foes: bool = False
 
     def __post_init__(self) -> None:
+        """The whole architecture checked before any model is built (ValueError)."""
+        problems = []
         if self.frame not in FRAMES:
-            raise ValueError(f"frame {self.frame!r}: one of {FRAMES}")
-        if not 0.0 < self.sigma_floor_m < math.exp(LOG_SIGMA_MAX):
-            raise ValueError(f"sigma floor {self.sigma_floor_m!r} m: above 0 and below 20 m")
+            problems.append(f"frame {self.frame!r} is not one of {', '.join(FRAMES)}")
+        if self.model not in ("inttrajsim", "earlier"):
+            problems.append(f"model {self.model!r} is not one of inttrajsim, earlier")
+        if self.encoder_precision not in ENCODER_PRECISIONS:
+            problems.append(f"encoder_precision {self.encoder_precision!r} is not one of "
+                            f"{', '.join(ENCODER_PRECISIONS)}")
+        for name in ("hidden", "heads", "modes", "future_hidden", "horizon"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or not 0 < value <= 4096:
+                problems.append(f"{name} {value!r} is not a positive integer")
+        if not problems and self.hidden % self.heads:
+            problems.append(f"hidden {self.hidden} is not divisible by heads {self.heads}")
+        if not problems and self.horizon > FUTURE_STEPS:
+            problems.append(f"horizon {self.horizon} exceeds the {FUTURE_STEPS} future steps")
+        if not isinstance(self.foes, bool):
+            problems.append(f"foes {self.foes!r} is not true or false")
+        if problems:
+            raise ValueError("; ".join(problems))
 
 
 def _encoder_autocast(precision: str, device: torch.device, training: bool) -> torch.autocast:
@@ -351,93 +328,6 @@ def gaussian_log_prob(y: torch.Tensor, mean: torch.Tensor, log_sigma: torch.Tens
     return -math.log(2 * math.pi) - log_sigma.sum(-1) - 0.5 * torch.log(one_minus) - 0.5 * quad
 
 
-def stopping_point(future: torch.Tensor, braking_limit: float = SUMO_DECEL) -> torch.Tensor:
-    """Per row: where (m along x) a future (B, T, 2, route frame) would come to rest if it
-    braked at ``braking_limit`` from its last step's forward speed."""
-    speed = F.relu(future[:, -1, 0] - future[:, -2, 0]) / STEP_LENGTH
-    return future[:, -1, 0] + speed**2 / (2.0 * braking_limit)
-
-
-def held_stop_line(framed: Batch, braking_limit: float = SUMO_DECEL) -> torch.Tensor:
-    """Per row of a route-frame batch with its ``future``: how far (m along x) a plan may
-    leave the actor able to stop, where its stop line holds it -- its link shows red or
-    yellow, the line is ahead and the logged future stops before it -- else +inf. The limit
-    is the line, or the logged future's own :func:`stopping_point` where that lies beyond."""
-    signal = framed["signal"]
-    line = (signal[:, 0] + signal[:, 2]) / 2
-    red_or_yellow = (signal[:, 4 + SIGNAL_CLASSES.index("r")]
-                     + signal[:, 4 + SIGNAL_CLASSES.index("y")])
-    future = framed["future"]
-    held = (red_or_yellow > 0) & (line > 0) & (future[..., 0].amax(-1) < line)
-    limit = torch.maximum(line, stopping_point(future, braking_limit))
-    return torch.where(held, limit, torch.full_like(line, math.inf))
-
-
-def held_yield_point(framed: Batch, braking_limit: float = SUMO_DECEL,
-                     everywhere: bool = False) -> torch.Tensor:
-    """Per row of a route-frame batch with its ``future``: where (m along x) a plan must leave
-    the actor able to stop, where its link shows a permissive green (``everywhere``: whatever
-    it shows) and the logged future ends at rest (forward speed below :data:`REST_SPEED`): that
-    future's own :func:`stopping_point`, where SUMO's driver waits for a gap in the oncoming
-    traffic, or behind a leader that stands; else +inf."""
-    future = framed["future"]
-    held = (future[:, -1, 0] - future[:, -2, 0]) / STEP_LENGTH < REST_SPEED
-    if not everywhere:
-        held = held & (framed["signal"][:, 4 + PERMISSIVE_CLASS] > 0)
-    limit = stopping_point(future, braking_limit)
-    return torch.where(held, limit, torch.full_like(limit, math.inf))
-
-
-def held_leader_point(framed: Batch, braking_limit: float = SUMO_DECEL) -> torch.Tensor:
-    """Per row of a route-frame batch with its ``future``: how far (m along x) a plan may
-    leave the actor able to stop, where a vehicle ahead in its lane holds it -- that leader's
-    own stopping point (braking at ``braking_limit`` from its forward speed now) less a car
-    length and :data:`.constants.SUMO_MIN_GAP`, the smaller of the two neighbour slots' limits
-    -- or the logged future's own :func:`stopping_point` where that lies beyond; +inf without
-    a leader.
-
-    The plan's stopping point is taken at its end, 2 s on, the leader's now: a safe distance
-    with a 2 s reaction time, which SUMO's drivers (about 1 s and 2.5 m) do not keep, so at
-    ordinary headways behind a moving leader the logged future's stopping point is the limit
-    and the term holds the plan no further than SUMO's own future would stop (docs/recipes.md).
-    """
-    neighbours = framed["neighbours"][:, :, _NOW]
-    present = framed["neighbour_mask"] & framed["neighbour_step_mask"][:, :, _NOW]
-    forward_speed = F.relu(neighbours[..., 2] + framed["history"][:, None, _NOW, 2])
-    behind = (neighbours[..., 0] + forward_speed**2 / (2.0 * braking_limit)
-              - VEHICLE_LENGTH - SUMO_MIN_GAP)
-    nearest = torch.where(present & (neighbours[..., 0] > 0), behind,
-                          torch.full_like(behind, math.inf)).amin(-1)
-    return torch.maximum(nearest, stopping_point(framed["future"], braking_limit))
-
-
-def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor,
-                      braking_limit: float = SUMO_DECEL,
-                      stop_line: torch.Tensor | None = None,
-                      yield_point: torch.Tensor | None = None,
-                      leader_point: torch.Tensor | None = None) -> torch.Tensor:
-    """Per row (B, 5): the backward travel along x of the future ``mean`` (B, T, 2, route
-    frame: x forward, relative to the current position) in units of :data:`BACKWARD_SCALE_M`,
-    its braking beyond ``braking_limit`` (m/s^2) in units of :data:`EXCESS_DECEL_SCALE`, each
-    summed over the steps (the first step brakes from the speed of ``last_velocity``, B, 2,
-    m/s), and how far its :func:`stopping_point` lies beyond ``stop_line``, ``yield_point`` and
-    ``leader_point`` (each B,, m along x, a :func:`held_stop_line`, :func:`held_yield_point` and
-    :func:`held_leader_point`; +inf: nothing holds the row; None: nothing does) in units of
-    :data:`STOP_LINE_SCALE_M`."""
-    steps = torch.diff(mean, dim=1, prepend=torch.zeros_like(mean[:, :1]))
-    backward = F.relu(-steps[..., 0]).sum(-1) / BACKWARD_SCALE_M
-    # A small epsilon keeps the speed's gradient finite for a standing vehicle.
-    speed = torch.sqrt((steps**2).sum(-1) + 1e-12) / STEP_LENGTH
-    before = torch.cat([torch.sqrt((last_velocity**2).sum(-1, keepdim=True) + 1e-12),
-                        speed[:, :-1]], dim=1)
-    excess = F.relu((before - speed) / STEP_LENGTH - braking_limit).sum(-1)
-    stop = stopping_point(mean, braking_limit)
-    overruns = [torch.zeros_like(backward) if held is None else
-                F.relu(stop - held) / STOP_LINE_SCALE_M
-                for held in (stop_line, yield_point, leader_point)]
-    return torch.stack([backward, excess / EXCESS_DECEL_SCALE, *overruns], dim=-1)
-
-
 @dataclass
 class Mixture:
     """The predicted distribution of B futures: a GMM over modes of per-step Gaussians.
@@ -480,7 +370,7 @@ class LatentDecoder(nn.Module):
         h, k = config.hidden, config.modes
         self.modes, self.hidden, self.horizon = k, h, config.horizon
         self.precision = config.encoder_precision
-        self.log_sigma_min = math.log(config.sigma_floor_m)
+        self.log_sigma_min = math.log(SIGMA_FLOOR_M)
         self.future_encoder = nn.LSTM(2, config.future_hidden, batch_first=True,
                                       bidirectional=True)
         self.prior = _mlp(enc_dim, h, k)
@@ -537,15 +427,10 @@ class LatentDecoder(nn.Module):
                        log_sigma.view(b, k, t, 2), rho.view(b, k, t))
 
     def loss(self, h_enc: torch.Tensor, future: torch.Tensor, beta: float,
-             generator: torch.Generator | None = None,
-             penalty_weights: tuple[float, ...] = (0.0,) * PENALTY_TERMS,
-             last_velocity: torch.Tensor | None = None, braking_limit: float = SUMO_DECEL,
-             held: tuple[torch.Tensor | None, ...] = ()
-             ) -> tuple[torch.Tensor, dict[str, float]]:
-        """-(log p(y|x,z) - beta KL) with z ~ q, plus the :func:`kinematic_penalty` of the
-        decoded mean weighted by ``penalty_weights`` (backward travel, braking beyond
-        ``braking_limit``, overrun of the ``held`` stop line, yield and leader points; route frame;
-        ``last_velocity``: each actor's current velocity in it)."""
+             generator: torch.Generator | None = None
+             ) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
+        """-(log p(y|x,z) - beta KL) with z ~ q, its parts, and the trained mode's decoded
+        mean (B, T, 2), on which a training run may add a penalty (:mod:`.penalties`)."""
         log_p = self.prior_log_probs(h_enc)
         log_q = F.log_softmax(self.posterior(torch.cat([h_enc, self.encode_future(future)], -1)),
                               dim=-1)
@@ -559,14 +444,7 @@ class LatentDecoder(nn.Module):
         kl = (log_q.exp() * (log_q - log_p)).sum(-1)
         loss = (-log_lik + beta * kl).mean()
         stats = {"nll_q": float(-log_lik.detach().mean()), "kl": float(kl.detach().mean())}
-        if len(penalty_weights) != PENALTY_TERMS:
-            raise ValueError(f"{len(penalty_weights)} penalty weights: pass {PENALTY_TERMS} "
-                             f"(backward, braking, stop line, yield, leader)")
-        if any(w > 0 for w in penalty_weights):
-            penalty = kinematic_penalty(mean, last_velocity, braking_limit, *held).mean(0)
-            loss = loss + (penalty * torch.tensor(penalty_weights, device=penalty.device)).sum()
-            stats["feasibility"] = float(penalty.detach().sum())
-        return loss, stats
+        return loss, stats, mean
 
     def sample(self, h_enc: torch.Tensor, generator: torch.Generator | None = None,
                steps: int | None = None) -> torch.Tensor:
@@ -642,24 +520,20 @@ class TrajectoryModel(nn.Module):
             return h.float()
 
     def loss(self, batch: Batch, beta: float, generator: torch.Generator | None = None,
-             penalty_weights: tuple[float, ...] = (0.0,) * PENALTY_TERMS,
-             braking_limit: float = SUMO_DECEL, yield_everywhere: bool = False
+             penalty: Callable[[Batch, torch.Tensor], tuple[torch.Tensor, float]] | None = None
              ) -> tuple[torch.Tensor, dict[str, float]]:
-        """Training loss -(E_q[log p(y|x,z)] - beta KL(q||p)), mean over the batch, plus the
-        :func:`kinematic_penalty` weighted by ``penalty_weights`` (backward travel, braking
-        beyond ``braking_limit``, overrun of a :func:`held_stop_line` and of a
-        :func:`held_yield_point`, at a permissive green or ``yield_everywhere``, and of a
-        :func:`held_leader_point`; route frame only)."""
-        if any(w > 0 for w in penalty_weights) and self.config.frame != "route":
+        """Training loss -(E_q[log p(y|x,z)] - beta KL(q||p)), mean over the batch, plus
+        ``penalty`` (a :class:`.penalties.RulePenalty`: route frame only) of the framed batch
+        and the trained mode's mean."""
+        if penalty is not None and self.config.frame != "route":
             raise ValueError("the kinematic penalty needs the route frame (forward = x)")
         framed, _ = self.in_frame(batch)
-        stop_line = held_stop_line(framed, braking_limit) if penalty_weights[2] > 0 else None
-        yield_point = (held_yield_point(framed, braking_limit, yield_everywhere)
-                       if penalty_weights[3] > 0 else None)
-        leader_point = held_leader_point(framed, braking_limit) if penalty_weights[4] > 0 else None
-        return self.latent.loss(self.h_enc(framed), framed["future"], beta, generator,
-                                penalty_weights, framed["history"][:, -1, 2:4], braking_limit,
-                                (stop_line, yield_point, leader_point))
+        loss, stats, mean = self.latent.loss(self.h_enc(framed), framed["future"], beta,
+                                             generator)
+        if penalty is not None:
+            weighted, stats["feasibility"] = penalty(framed, mean)
+            loss = loss + weighted
+        return loss, stats
 
     def mixture(self, batch: Batch) -> Mixture:
         """All modes: the full 25-component predicted distribution."""

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from .errors import InputError
+from .recipe import AS_SPECIFIED, RECOMMENDED
 from .registry import DRIVERS as ALL_DRIVERS, LEARNED_DRIVERS
 from .scales import Scale, get_scale
 
@@ -18,14 +19,12 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 NOTEBOOKS = ("01_data", "02_train", "03_closed_loop", "04_paper", "05_sweep", "06_what_if")
 MODELS = LEARNED_DRIVERS
 DRIVERS = tuple(ALL_DRIVERS)
-#: The sweeps of notebooks 05_sweep (``paper``: Tables I-III over seeds; ``plans``, where a
-#: scale has it: the recipes driving plans) and 06_what_if (``what_if`` and, where a scale has
-#: it, ``what_if_recipe``: the signal plans; one run of the notebook each), per scale:
-#: `inttrajsim sweep` driver specs (checkpoints relative to the repository), plans and seeds.
-#: All sweep into results/SCALE/sweep and share its
-#: finished rollouts. The evaluation seeds are not the validation seed (7) that chose the
-#: recipe. "recovery": the recipe of issue 11 (route frame, history perturbation, stop-and-go
-#: data; README "Realism").
+#: The sweeps of notebooks 05_sweep (``paper``: Tables I-III over seeds, the paper's recipe as
+#: specified and the recommended pair; ``replicates``, where a scale has it: the recommended
+#: recipe's training runs) and 06_what_if (``what_if``: the signal plans with the recommended
+#: pair), per scale: `inttrajsim sweep` driver specs (checkpoints relative to the repository),
+#: plans and seeds. All sweep into results/SCALE/sweep and share its finished rollouts. The
+#: evaluation seeds are not the validation seeds (7, 8) that chose the recipe.
 _SEEDS = [42, 43, 44, 45, 46]
 _AS_SPECIFIED = ["inttrajsim:results/paper/checkpoints/as_specified/inttrajsim/best.pt",
                  "earlier:results/paper/checkpoints/as_specified/earlier/best.pt"]
@@ -50,10 +49,10 @@ SWEEPS: dict[str, dict[str, dict]] = {
                        "plans": ["paper"], "seeds": _SEEDS},
     },
     "ci": {
-        "paper": {"drivers": ["sumo", "inttrajsim:results/ci/checkpoints/inttrajsim/best.pt",
-                              "earlier:results/ci/checkpoints/earlier/best.pt"],
+        "paper": {"drivers": ["sumo", *(d.replace("/paper/", "/ci/") for d in _AS_SPECIFIED),
+                              *(d.replace("/paper/", "/ci/") for d in _REST)],
                   "plans": ["paper"], "seeds": [42, 43]},
-        "what_if": {"drivers": ["sumo", "inttrajsim:results/ci/checkpoints/inttrajsim/best.pt"],
+        "what_if": {"drivers": ["sumo", _REST[0].replace("/paper/", "/ci/")],
                     "plans": ["paper", "long_cycle"], "seeds": [42, 43]},
     },
 }
@@ -151,9 +150,9 @@ def run_notebook(name: str, parameters: dict, root: Path, scale: str,
     return output
 
 
-def checkpoint_path(root: Path, scale: str, model: str) -> Path:
-    """Where the best checkpoint of ``model`` at ``scale`` lives."""
-    return root / "results" / scale / "checkpoints" / model / "best.pt"
+def checkpoint_path(root: Path, scale: str, model: str, recipe: str = RECOMMENDED) -> Path:
+    """Where the best checkpoint of ``model`` trained with ``recipe`` at ``scale`` lives."""
+    return root / "results" / scale / "checkpoints" / recipe / model / "best.pt"
 
 
 def reproduce(scale: str = "paper", seed: int = 42, from_scratch: bool = False,
@@ -161,9 +160,13 @@ def reproduce(scale: str = "paper", seed: int = 42, from_scratch: bool = False,
     """Run the notebooks in order: data, (training,) one closed loop per driver, the paper.
 
     At paper scale the default evaluates the committed checkpoints; ``from_scratch`` also
-    generates the training recording and trains both models. The ``ci`` scale always runs from
-    scratch. Notebooks 05_sweep and 06_what_if read the committed sweep tables at paper scale;
-    ``sweep`` (and the ci scale) runs the sweeps first (:data:`SWEEPS`). Figures go to ``figures/`` at paper scale, else to ``results/<scale>/figures/``.
+    generates the training recordings and trains both models with the paper's recipe as
+    specified and with the recommended one, every stage. The ``ci`` scale always runs from
+    scratch. The closed loops (notebook 03) and the paper's tables (04) drive the recommended
+    recipe's checkpoints as they record (its plan steps). Notebooks 05_sweep and 06_what_if
+    read the committed sweep tables at paper scale; ``sweep`` (and the ci scale) runs the
+    sweeps first (:data:`SWEEPS`). Figures go to ``figures/`` at paper scale, else to
+    ``results/<scale>/figures/``.
     """
     check_parameters(scale, seed)
     root = Path(root)
@@ -171,18 +174,21 @@ def reproduce(scale: str = "paper", seed: int = 42, from_scratch: bool = False,
     figures_dir = "figures" if scale == "paper" else f"results/{scale}/figures"
     common = {"scale": scale, "seed": seed, "data_dir": "data", "results_dir": "results",
               "figures_dir": figures_dir}
+    recipes = (AS_SPECIFIED, RECOMMENDED)
     if not scratch:
-        missing = [str(checkpoint_path(root, scale, m)) for m in MODELS
-                   if not checkpoint_path(root, scale, m).is_file()]
+        missing = [str(checkpoint_path(root, scale, m, r)) for m in MODELS for r in recipes
+                   if not checkpoint_path(root, scale, m, r).is_file()]
         if missing:
             raise InputError(f"no committed checkpoint {', '.join(missing)}: run `make reproduce "
                              f"FROM_SCRATCH=1` to train the models")
     run_notebook("01_data", {**common, "parts": ["train", "eval"] if scratch else ["eval"]},
                  root, scale)
-    for model in MODELS if scratch else ():
-        run_notebook("02_train", {**common, "model": model, "checkpoint_dir": str(
-            checkpoint_path(root, scale, model).parent.relative_to(root))}, root, scale,
-            label=f"02_train_{model}")
+    for recipe in recipes if scratch else ():
+        for model in MODELS:
+            folder = checkpoint_path(root, scale, model, recipe).parent.parent
+            run_notebook("02_train", {**common, "model": model, "recipe": recipe,
+                                      "checkpoint_dir": str(folder.relative_to(root))},
+                         root, scale, label=f"02_train_{recipe}_{model}")
     for driver in ("constant-velocity", *MODELS):
         checkpoint = (str(checkpoint_path(root, scale, driver).relative_to(root))
                       if driver in MODELS else "")
@@ -191,6 +197,5 @@ def reproduce(scale: str = "paper", seed: int = 42, from_scratch: bool = False,
     shown = {k: common[k] for k in ("scale", "results_dir", "figures_dir")}
     run_notebook("04_paper", shown, root, scale)
     run_notebook("05_sweep", {**shown, "run_sweep": sweep or scratch}, root, scale)
-    for name in (n for n in SWEEPS[scale] if n.startswith("what_if")):
-        run_notebook("06_what_if", {**shown, "run_sweep": sweep or scratch, "sweep": name}, root,
-                     scale, label="06_what_if" if name == "what_if" else f"06_{name}")
+    run_notebook("06_what_if", {**shown, "run_sweep": sweep or scratch, "sweep": "what_if"},
+                 root, scale)

@@ -1,7 +1,7 @@
 """History perturbation of training exemplars: learning to recover from one's own errors.
 
 In the loop a learned driver's history is its own output, which drifts off SUMO's lanes and, for
-a standing car, creeps a few centimetres a step (issue 11). Trained on SUMO's exact histories
+a standing car, creeps a few centimetres a step. Trained on SUMO's exact histories
 only, the models never saw either and extrapolate the drift. After ChauffeurNet (Bansal et
 al., arXiv 1812.03079) and DART (Laskey et al., arXiv 1703.09327), a share of every batch is
 perturbed, each exemplar by one of two perturbations, both described in the actor's route frame
@@ -15,17 +15,12 @@ perturbed, each exemplar by one of two perturbations, both described in the acto
 * **creep**: an actor that stands (history speed below :data:`STANDING_SPEED`) is given a
   history of creeping along its route at a speed uniform in +-:data:`CREEP_SPEED` ending at its
   true current position; the target is SUMO's future unchanged, so the model learns that a
-  creeping history does not mean "go on creeping" (the backward launches at green). With a
-  ``creep_min_speed`` the speeds are log-uniform from it to :data:`CREEP_SPEED`, either sign:
-  the creep of a standing car in the loop is millimetres a step, which a uniform draw over
-  +-0.4 m/s almost never shows.
+  creeping history does not mean "go on creeping" (the backward launches at green).
 
 Only the inputs and targets of the exemplar change; the data and the feature builder do not.
 """
 
 from __future__ import annotations
-
-import math
 
 import torch
 
@@ -36,14 +31,13 @@ from .constants import STEP_LENGTH
 #: Largest lateral offset (m) of the drift: a third of a 3.2 m lane, the size of the loop's
 #: lateral errors before a vehicle is lost.
 LATERAL_OFFSET_M = 1.0
-#: Largest creep speed (m/s): ten times the -4 cm/s bias measured at rest in the loop.
+#: Largest creep speed (m/s): ten times the creep bias of a standing car in the loop.
 CREEP_SPEED = 0.4
 #: A history whose last second is slower than this (m/s) is a standing vehicle.
 STANDING_SPEED = 0.1
 
 
-def perturb(batch: Batch, share: float, generator: torch.Generator,
-            creep_min_speed: float | None = None) -> Batch:
+def perturb(batch: Batch, share: float, generator: torch.Generator) -> Batch:
     """``batch`` (world axes, with ``future``) with a random ``share`` of its exemplars
     perturbed (module docstring); the same generator state gives the same perturbation."""
     if share <= 0:
@@ -65,10 +59,6 @@ def perturb(batch: Batch, share: float, generator: torch.Generator,
 
     # Creep: positions (k - 19) dt u along the route, constant velocity u, no acceleration.
     u = (2 * draws[:, 1] - 1) * CREEP_SPEED * creep
-    if creep_min_speed is not None:  # the same draw: its sign, and its size on a log scale
-        low = math.log(creep_min_speed)
-        size = torch.exp(low + (2 * draws[:, 1] - 1).abs() * (math.log(CREEP_SPEED) - low))
-        u = torch.sign(2 * draws[:, 1] - 1) * size * creep
     along = rotate(torch.stack([u, torch.zeros_like(u)], -1).unsqueeze(1), rotation, True)[:, 0]
     history[..., 0:2] += (k - (HISTORY_STEPS - 1))[None, :, None] * dt * along[:, None] * mask
     history[..., 2:4] += along[:, None] * mask

@@ -36,12 +36,12 @@ from tqdm import tqdm
 
 from .checkpoint import (BEST_NAME, CONFIG_NAME, LAST_NAME, METRICS_NAME, TrainConfig,
                          read_checkpoint, resolve_device, save_checkpoint)
-from .constants import VEHICLE_LENGTH
 from .errors import InputError
 from .open_loop import exemplar_tensors, gather, open_loop_metrics
 from .features import FEATURE_VERSION, PERMISSIVE_CLASS
 from .fileio import atomic_write
 from .models import FOE_BRANCH, build_model
+from .penalties import RulePenalty
 from .perturbation import perturb
 from .provenance import code_version
 
@@ -79,11 +79,12 @@ def _epoch_generator(seed: int, epoch: int, offset: int, device: torch.device) -
 def train(config: TrainConfig, data_dir: str | Path | list, out_dir: str | Path,
           device: str | torch.device = "auto", resume: str | Path | None = None,
           progress: bool = True, threads: int | None = None,
-          init: str | Path | None = None) -> dict:
+          init: str | Path | None = None, recipe: dict | None = None) -> dict:
     """Train (or, with ``resume``, go on training) one model; returns the last epoch's metrics.
 
     ``init``: the checkpoint a fine-tuning run starts from (its weights; ``config`` from
-    :func:`.checkpoint.fine_tune_config`, whose ``init_sha256`` it must match).
+    :func:`.recipe.fine_tune_config`, whose ``init_sha256`` it must match). ``recipe``: what
+    the checkpoints record of the recipe stage this run is (:meth:`.recipe.Recipe.record`).
 
     With ``resume`` (a ``last.pt``), ``config`` must be the checkpoint's own configuration
     except perhaps ``epochs``, which may be raised to train longer (:func:`resume_config`);
@@ -96,7 +97,8 @@ def train(config: TrainConfig, data_dir: str | Path | list, out_dir: str | Path,
     if threads is not None and threads < 1:
         raise InputError(f"--threads {threads} is not positive: pass at least 1")
     with locked_folder(out_dir):
-        return _train(config, data_dir, Path(out_dir), device, resume, progress, threads, init)
+        return _train(config, data_dir, Path(out_dir), device, resume, progress, threads, init,
+                      recipe)
 
 
 def _checked_resume(config: TrainConfig, out: Path, resume: str | Path | None,
@@ -171,30 +173,6 @@ def permissive_with_foes(arrays: dict[str, np.ndarray]) -> np.ndarray:
     return (arrays["signal"][:, 4 + PERMISSIVE_CLASS] > 0) & arrays["foe_mask"].any(axis=1)
 
 
-#: A braking leader (:func:`braking_leaders`): the vehicle ahead in the lane, at most this far
-#: (m, bumper to bumper), braking harder than this (m/s^2) while the actor drives faster than
-#: this (m/s). 0.96 % of the paper recording's exemplars.
-BRAKING_LEADER_GAP_M = 25.0
-BRAKING_LEADER_DECEL = 1.5
-BRAKING_LEADER_FOLLOWER_SPEED = 3.0
-
-
-def braking_leaders(arrays: dict[str, np.ndarray]) -> np.ndarray:
-    """Mask of the exemplars whose actor drives behind a leader that brakes
-    (:data:`BRAKING_LEADER_GAP_M` and the rest; along the actor's direction of travel): a
-    follower that must brake in time (:attr:`.checkpoint.TrainConfig.braking_leader_repeats`)."""
-    velocity = arrays["history"][:, -1, 2:4]
-    speed = np.hypot(velocity[:, 0], velocity[:, 1])
-    forward = velocity / np.maximum(speed, 1e-9)[:, None]
-    leader = arrays["neighbours"][:, 0, -1]
-    gap = (leader[:, 0:2] * forward).sum(1) - VEHICLE_LENGTH
-    # Neighbour accelerations are relative to the actor's own.
-    decel = -((leader[:, 4:6] + arrays["history"][:, -1, 4:6]) * forward).sum(1)
-    return (arrays["neighbour_mask"][:, 0] & arrays["neighbour_step_mask"][:, 0, -1]
-            & (speed > BRAKING_LEADER_FOLLOWER_SPEED) & (gap > 0) & (gap < BRAKING_LEADER_GAP_M)
-            & (decel > BRAKING_LEADER_DECEL))
-
-
 def _train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
                  tensors: dict[str, torch.Tensor], order: np.ndarray, config: TrainConfig,
                  epoch: int, steps_per_epoch: int, dev: torch.device,
@@ -204,16 +182,16 @@ def _train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
     ``generators``: the epoch's latent noise and history perturbation."""
     noise, perturbation = generators
     model.train()
-    totals = dict.fromkeys(("loss", "nll_q", "kl", *(("feasibility",) if any(
-        w > 0 for w in config.penalty_weights) else ())), 0.0)
+    penalty = RulePenalty(config.penalty_weights, config.yield_everywhere)
+    penalty = penalty if penalty.active else None
+    totals = dict.fromkeys(("loss", "nll_q", "kl", *(("feasibility",) if penalty else ())), 0.0)
     bar = tqdm(range(steps_per_epoch), desc=f"{config.model.model} epoch {epoch + 1}/"
                f"{config.epochs}", unit="batch", disable=not progress, mininterval=1.0)
     for i in bar:
         beta = beta_at(config, epoch * steps_per_epoch + i, steps_per_epoch)
         batch = gather(tensors, order[i * config.batch_size:(i + 1) * config.batch_size], dev)
-        batch = perturb(batch, config.perturb_share, perturbation, config.creep_min_speed)
-        loss, stats = model.loss(batch, beta, noise, config.penalty_weights, config.braking_limit,
-                                 config.yield_everywhere)
+        batch = perturb(batch, config.perturb_share, perturbation)
+        loss, stats = model.loss(batch, beta, noise, penalty)
         if not torch.isfinite(loss):
             raise RuntimeError(f"non-finite training loss at epoch {epoch + 1}, batch {i}: "
                                f"lower the learning rate or the gradient clip")
@@ -233,11 +211,13 @@ def _train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
 def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
            device: str | torch.device,
            resume: str | Path | None, progress: bool, threads: int | None,
-           init: str | Path | None) -> dict:
+           init: str | Path | None, recipe: dict | None) -> dict:
     from .dataset import load_exemplars
 
     dev = resolve_device(device)
     ckpt, threads = _checked_resume(config, out, resume, threads)
+    if ckpt is not None and recipe is None:
+        recipe = ckpt.get("recipe")  # a resumed stage keeps its record
     start_weights = _checked_init(config, init) if ckpt is None else None
     if threads is not None:
         torch.set_num_threads(threads)
@@ -255,11 +235,10 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
     train_idx, val_idx = _split(config, dirs, sets)
     arrays = sets[0].arrays if len(sets) == 1 else {
         k: np.concatenate([ex.arrays[k] for ex in sets]) for k in sets[0].arrays}
-    repeated = [np.repeat(train_idx[chosen(arrays)[train_idx]], repeats - 1)
-                for chosen, repeats in ((permissive_with_foes, config.permissive_foe_repeats),
-                                        (braking_leaders, config.braking_leader_repeats))
-                if repeats > 1]
-    train_idx = np.concatenate([train_idx, *repeated])
+    if config.permissive_foe_repeats > 1:
+        chosen = train_idx[permissive_with_foes(arrays)[train_idx]]
+        train_idx = np.concatenate([train_idx,
+                                    np.repeat(chosen, config.permissive_foe_repeats - 1)])
     tensors = exemplar_tensors(arrays)
 
     torch.manual_seed(config.seed)
@@ -307,10 +286,11 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
                   "train_exemplars_per_s": per_epoch / train_seconds,
                   "seconds": time.perf_counter() - t0}
         metrics.append(record)
-        save_checkpoint(out / LAST_NAME, model, config, sha, epoch + 1, metrics, optimizer)
+        save_checkpoint(out / LAST_NAME, model, config, sha, epoch + 1, metrics, optimizer,
+                        recipe)
         finite = [m["val_nll"] for m in metrics if math.isfinite(m["val_nll"])]
         if not (out / BEST_NAME).exists() or (finite and record["val_nll"] <= min(finite)):
-            save_checkpoint(out / BEST_NAME, model, config, sha, epoch + 1, metrics, None)
+            save_checkpoint(out / BEST_NAME, model, config, sha, epoch + 1, metrics, None, recipe)
         _write_metrics(out / METRICS_NAME, metrics)
         if progress:
             print(f"epoch {epoch + 1}: train loss {record['train_loss']:.2f}, val NLL "
