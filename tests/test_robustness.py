@@ -99,10 +99,9 @@ def test_an_output_path_that_is_a_file_or_below_one_is_refused_before_any_work(t
     (["simulate", "--driver", "sumo", "--scale", "ci", "--duration", "nan"], "finite"),
     (["train", "--model", "inttrajsim", "--scale", "ci", "--seed", str(2**64)], "out of range"),
     (["train", "--model", "inttrajsim", "--scale", "ci", "--threads", "0"], "not positive"),
-    (["train", "--model", "inttrajsim", "--scale", "ci", "--perturb", "0.3",
-      "--creep-min-speed", "0.5"], "below the largest creep"),
-    (["train", "--model", "inttrajsim", "--scale", "ci", "--creep-min-speed", "0.001"],
-     "pass --perturb too"),
+    (["train", "--model", "inttrajsim", "--scale", "ci", "--epochs", "1001"], "from 1 to 1000"),
+    (["train", "--model", "inttrajsim", "--scale", "ci", "--stop-line-weight", "nan"],
+     "not a number"),
 ])
 def test_out_of_range_numbers_are_one_line_and_exit_2(tmp_path, capsys, argv, message,
                                                       recording_dir):
@@ -152,7 +151,7 @@ def small_checkpoint(tmp_path_factory):
 
 def test_checkpoints_without_config_or_with_nan_weights_are_refused(tmp_path, small_checkpoint):
     from inttrajsim.drivers import make_driver
-    from inttrajsim.checkpoint import read_checkpoint
+    from inttrajsim.checkpoint import content_checksum, read_checkpoint
 
     path, _, _ = small_checkpoint
     payload = torch.load(path, weights_only=True)
@@ -161,8 +160,18 @@ def test_checkpoints_without_config_or_with_nan_weights_are_refused(tmp_path, sm
     nan = {**payload, "state_dict": {k: torch.full_like(v, float("nan"))
                                      if v.is_floating_point() else v
                                      for k, v in payload["state_dict"].items()}}
+    nan["checksum"] = content_checksum(nan)  # a run that diverged: its own, valid checksum
+    flipped = {**payload, "state_dict": dict(payload["state_dict"])}
+    name0 = next(k for k, v in flipped["state_dict"].items() if v.is_floating_point())
+    weight = flipped["state_dict"][name0].clone()
+    weight.view(-1)[0] = 2.8e36  # a bit flipped in storage: finite, but not what was trained
+    flipped["state_dict"][name0] = weight
+    heads = {**payload, "config": {**payload["config"],
+                                   "model": {**payload["config"]["model"], "heads": 0}}}
     for name, content, message in (("noconfig", no_config, "corrupted .no config"),
                                    ("badconfig", bad_config, "corrupted config"),
+                                   ("flipped", flipped, "fails its checksum"),
+                                   ("heads", heads, "heads 0 is not a positive integer"),
                                    ("nan", nan, "NaN or infinite weights")):
         torch.save(content, tmp_path / f"{name}.pt")
         with pytest.raises(InputError, match=message):
@@ -172,12 +181,12 @@ def test_checkpoints_without_config_or_with_nan_weights_are_refused(tmp_path, sm
 
 
 def test_resume_with_another_thread_count_is_refused(tmp_path, small_checkpoint):
-    from inttrajsim.checkpoint import resume_config
+    from inttrajsim.recipe import resume_config
     from inttrajsim.train import train
 
     path, _, _ = small_checkpoint
     recorded = torch.load(path, weights_only=True)["threads"]
-    config = resume_config(path, "inttrajsim")
+    config = resume_config(path, "inttrajsim", {})
     with pytest.raises(InputError, match=f"trained with {recorded} torch threads"):
         train(config, tmp_path / "no-data", tmp_path / "out", resume=path, threads=recorded + 1)
 

@@ -10,8 +10,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from .constants import SUMO_DECEL
 from .errors import InputError, SimulationCrashed
+from .options import add_arguments as add_training_options
 from .scales import DEFAULT_SEED, SCALES, get_scale
 
 
@@ -29,7 +29,8 @@ def _simulate(args: argparse.Namespace) -> int:
 
     run_rollout(args.out, args.driver, args.checkpoint, args.scale, args.seed, args.duration,
                 args.plan, args.sample, args.force, progress=not args.quiet,
-                rules=tuple(args.rule or ()), replan_steps=args.replan_steps)
+                rules=None if args.rule is None else tuple(args.rule),
+                replan_steps=args.replan_steps, routes=args.routes)
     return 0
 
 
@@ -64,108 +65,51 @@ def _ssm_check(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from .pipeline import check_run_arguments
-    from .models import FRAMES, ModelConfig
-    from .perturbation import CREEP_SPEED
-    from .checkpoint import default_config, fine_tune_config, resume_config
+    from .options import given
+    from .pipeline import train_recipe
+    from .recipe import fine_tune_config, new_config, resume_config
     from .train import train
 
-    if args.epochs is not None and args.epochs < 1:
-        raise InputError(f"--epochs {args.epochs} is not positive: pass at least 1")
-    check_run_arguments(args.seed)
-    get_scale(args.scale)
-    data = [Path(d) for d in args.data] if args.data else [Path("data") / args.scale / "train"]
+    values = given(args)
+    if args.recipe:
+        extra = sorted({*values} - {"seed"}) + [f for f in ("data", "fine_tune", "resume")
+                                                if getattr(args, f)]
+        if extra:
+            raise InputError(f"--recipe {args.recipe} runs the recipe's own stages and options "
+                             f"(src/inttrajsim/recipes/{args.recipe}.toml): pass no "
+                             f"{', '.join('--' + e.replace('_', '-') for e in extra)} with it "
+                             f"(rerunning the same command resumes it)")
+        best = train_recipe(args.recipe, args.scale or "paper",
+                            (args.model,) if args.model else None, seed=values.get("seed", 0),
+                            out=args.out, device=args.device, threads=args.threads,
+                            progress=not args.quiet)
+        for model, path in best.items():
+            print(f"{model}: recipe {args.recipe} trained, best checkpoint {path}")
+        return 0
+    if not args.model or not args.out:
+        raise InputError("pass --model inttrajsim|earlier and --out DIR, or --recipe NAME "
+                         "(e.g. --recipe rest)")
+    if args.resume and args.fine_tune:
+        raise InputError("--resume goes on with a run, --fine-tune starts one: pass one")
+    start = args.resume or args.fine_tune
+    scale = args.scale or "paper"
+    data = [Path(d) for d in args.data] if args.data else [Path("data") / scale / "train"]
+    if len(set(data)) != len(data):
+        raise InputError(f"--data {' '.join(map(str, data))} repeats a recording: list each once")
     for folder in data:
         if not (folder / "recording.json").exists():
             raise InputError(f"no training recording in {folder}: write one with `inttrajsim "
-                             f"generate --scale {args.scale} --out data/{args.scale}` or pass "
-                             f"--data")
-    for flag, weight in (("--feasibility-weight", args.feasibility_weight),
-                         ("--braking-weight", args.braking_weight),
-                         ("--stop-line-weight", args.stop_line_weight),
-                         ("--yield-weight", args.yield_weight),
-                         ("--leader-weight", args.leader_weight)):
-        if weight is not None and not 0.0 <= weight <= 100.0:
-            raise InputError(f"{flag} {weight}: pass a weight from 0 (none, the paper's) to 100")
-    for flag, repeats in (("--permissive-foe-repeats", args.permissive_foe_repeats),
-                          ("--braking-leader-repeats", args.braking_leader_repeats)):
-        if not 1 <= repeats <= 100:
-            raise InputError(f"{flag} {repeats}: pass a count from 1 (each exemplar once, the "
-                             f"paper's) to 100")
-    if not 0.0 < args.braking_limit <= SUMO_DECEL:
-        raise InputError(f"--braking-limit {args.braking_limit} m/s^2: pass a deceleration above "
-                         f"0 and at most SUMO's {SUMO_DECEL}")
-    penalised = any(w > 0 for w in (args.feasibility_weight, args.stop_line_weight,
-                                    args.yield_weight, args.leader_weight))
-    penalty_flags = "--feasibility-weight, --stop-line-weight, --yield-weight and --leader-weight"
-    if penalised and not args.resume and not args.fine_tune and args.frame != "route":
-        raise InputError(f"{penalty_flags} need the route frame: pass --frame route")
-    if args.resume and args.fine_tune:
-        raise InputError("--resume goes on with a run, --fine-tune starts one: pass one")
-    if args.resume and args.foes:
-        raise InputError("--foes with --resume: a resumed run keeps its architecture; pass "
-                         "--foes to a new run or with --fine-tune")
+                             f"generate --scale {scale} --out data/{scale}` or pass --data")
     if args.resume:
-        config = resume_config(args.resume, args.model, args.epochs)
+        config = resume_config(args.resume, args.model, values)
     elif args.fine_tune:
-        if args.epochs is None:
-            raise InputError("--fine-tune needs --epochs: how many epochs to go on for")
-        config = fine_tune_config(args.fine_tune, args.model, args.epochs, args.seed,
-                                  args.feasibility_weight, args.braking_weight,
-                                  args.braking_limit, add_foes=args.foes,
-                                  stop_line_weight=args.stop_line_weight,
-                                  yield_weight=args.yield_weight,
-                                  permissive_foe_repeats=args.permissive_foe_repeats,
-                                  yield_everywhere=args.yield_everywhere,
-                                  leader_weight=args.leader_weight,
-                                  braking_leader_repeats=args.braking_leader_repeats)
-        if penalised and config.model.frame != "route":
-            raise InputError(f"{penalty_flags} need the route frame, and {args.fine_tune} works "
-                             f"in world axes")
+        config = fine_tune_config(args.fine_tune, args.model, values)
     else:
-        overrides = {}
-        if args.exemplars_per_epoch is not None:
-            if args.exemplars_per_epoch < 1:
-                raise InputError(f"--exemplars-per-epoch {args.exemplars_per_epoch} is not "
-                                 f"positive")
-            overrides["exemplars_per_epoch"] = args.exemplars_per_epoch
-        if not 0.0 <= args.perturb <= 1.0:
-            raise InputError(f"--perturb {args.perturb} is not a share: pass a number from 0 "
-                             f"to 1")
-        if args.frame not in FRAMES:
-            raise InputError(f"--frame {args.frame!r}: use one of {', '.join(FRAMES)}")
-        if not 0.0 < args.sigma_floor < 20.0:
-            raise InputError(f"--sigma-floor {args.sigma_floor} m: pass a standard deviation "
-                             f"above 0 and below 20 m (the paper's: 0.01)")
-        overrides["perturb_share"] = args.perturb
-        overrides["drop_forced_stops"] = args.drop_forced_stops
-        if args.creep_min_speed is not None:
-            if not 0.0 < args.creep_min_speed < CREEP_SPEED:
-                raise InputError(f"--creep-min-speed {args.creep_min_speed} m/s: pass a speed "
-                                 f"above 0 and below the largest creep, {CREEP_SPEED} m/s")
-            if args.perturb == 0.0:
-                raise InputError("--creep-min-speed shapes the history perturbation: pass "
-                                 "--perturb too (e.g. --perturb 0.3)")
-        overrides["creep_min_speed"] = args.creep_min_speed
-        overrides["feasibility_weight"] = args.feasibility_weight
-        overrides["braking_weight"] = args.braking_weight
-        overrides["braking_limit"] = args.braking_limit
-        overrides["stop_line_weight"] = args.stop_line_weight
-        overrides["yield_weight"] = args.yield_weight
-        overrides["permissive_foe_repeats"] = args.permissive_foe_repeats
-        overrides["yield_everywhere"] = args.yield_everywhere
-        overrides["leader_weight"] = args.leader_weight
-        overrides["braking_leader_repeats"] = args.braking_leader_repeats
-        overrides["model_config"] = ModelConfig(model=args.model, frame=args.frame,
-                                                sigma_floor_m=args.sigma_floor, foes=args.foes)
-        config = default_config(args.model, args.scale, seed=args.seed, epochs=args.epochs,
-                                **overrides)
-    if config.yield_everywhere and config.yield_weight == 0:
-        raise InputError("--yield-everywhere widens the yield term: pass --yield-weight too "
-                         "(e.g. 30)")
-    if config.permissive_foe_repeats > 1 and not config.model.foes:
-        raise InputError("--permissive-foe-repeats repeats the exemplars that show foes to a "
-                         "model that reads none: pass --foes too")
+        get_scale(scale)
+        config = new_config(args.model, scale, values)
+    if start and args.scale and args.scale != config.scale:
+        raise InputError(f"--scale {args.scale}: {start} was trained at scale {config.scale}, "
+                         f"which it keeps")
     last = train(config, data, args.out, device=args.device, resume=args.resume,
                  progress=not args.quiet, threads=args.threads, init=args.fine_tune)
     print(f"{args.out}: {config.model.model} trained for {last.get('epoch', 0)} epochs, "
@@ -238,77 +182,30 @@ def build_parser() -> argparse.ArgumentParser:
     gen.set_defaults(func=_generate)
 
     tr = sub.add_parser(
-        "train", help="train IntTrajSim or the earlier model on a training recording",
-        description="Train one model; writes OUT/best.pt, OUT/last.pt, OUT/metrics.csv and "
-                    "OUT/config.json. Features are built once per recording and cached.")
-    tr.add_argument("--model", required=True, help="inttrajsim or earlier")
-    tr.add_argument("--scale", default="paper", help=f"one of {', '.join(SCALES)}: sets the "
-                    "epochs, batch size and exemplars per epoch (default paper)")
+        "train", help="train IntTrajSim or the earlier model: a named recipe, or one run",
+        description="--recipe NAME runs every stage of a named recipe (src/inttrajsim/recipes/; "
+                    "default out results/SCALE/checkpoints/NAME), generating its recordings "
+                    "where missing; rerun the command to resume it. Otherwise one run of "
+                    "--model into --out: best.pt, last.pt, metrics.csv and config.json.")
+    tr.add_argument("--recipe", help="a named recipe: as_specified (the paper's) or rest (the "
+                    "recommended)")
+    tr.add_argument("--model", help="inttrajsim or earlier (with --recipe: one of its models)")
+    tr.add_argument("--scale", help=f"one of {', '.join(SCALES)}: sets the epochs, batch size "
+                    "and exemplars per epoch (default paper; a fine-tuned or resumed run keeps "
+                    "its checkpoint's)")
     tr.add_argument("--data", action="append", help="training recording folder (default "
                     "data/SCALE/train); repeat it to train on several (e.g. a --random-stops "
                     "recording): the first one validates")
-    tr.add_argument("--epochs", type=int, help="epochs (default: the scale's; with --resume, "
-                    "the checkpoint's, or more to train longer)")
-    tr.add_argument("--seed", type=int, default=0, help="weights, data order, latent noise")
-    tr.add_argument("--exemplars-per-epoch", type=int, help="random training exemplars per "
-                    "epoch (default: the scale's)")
-    tr.add_argument("--frame", default="world", help="world (the paper's) or route: inputs "
-                    "and target rotated into each vehicle's route direction")
-    tr.add_argument("--perturb", type=float, default=0.0, help="share of each batch whose "
-                    "history is perturbed (lateral drift or creep; default 0, the paper's)")
-    tr.add_argument("--creep-min-speed", type=float, default=None, metavar="V",
-                    help="creep perturbation speeds log-uniform from V m/s to 0.4 m/s "
-                    "(default: uniform in +-0.4 m/s)")
-    tr.add_argument("--drop-forced-stops", action="store_true", help="leave out the exemplars "
-                    "whose future is a forced stop of a --random-stops recording")
-    tr.add_argument("--sigma-floor", type=float, default=0.01, metavar="M", help="floor of "
-                    "each predicted step's standard deviation in m (default 0.01, the paper's)")
-    tr.add_argument("--feasibility-weight", type=float, default=0.0, metavar="W",
-                    help="weight of the kinematic penalty on the trained mode (backward travel, "
-                    "braking beyond 4.5 m/s^2; route frame; default 0, the paper's)")
-    tr.add_argument("--braking-weight", type=float, default=None, metavar="W",
-                    help="weight of the penalty's braking term alone (default: the "
-                    "--feasibility-weight)")
-    tr.add_argument("--braking-limit", type=float, default=SUMO_DECEL, metavar="M/S2",
-                    help="deceleration beyond which the braking term counts (default SUMO's "
-                    f"{SUMO_DECEL})")
-    tr.add_argument("--stop-line-weight", type=float, default=0.0, metavar="W",
-                    help="weight of the penalty on the trained mode ending its 2 s unable to "
-                    "stop, at the braking limit, by a line that its link's red or yellow holds "
-                    "and the logged future stops before (route frame; default 0, the paper's)")
-    tr.add_argument("--yield-weight", type=float, default=0.0, metavar="W",
-                    help="weight of the penalty on the trained mode ending its 2 s unable to "
-                    "stop, at the braking limit, where the logged future comes to rest at a "
-                    "permissive green (a left yielding; route frame; default 0, the paper's)")
-    tr.add_argument("--yield-everywhere", action="store_true",
-                    help="the yield term holds wherever the logged future comes to rest, at "
-                    "any signal (behind a standing leader too), not only at a permissive green")
-    tr.add_argument("--leader-weight", type=float, default=0.0, metavar="W",
-                    help="weight of the penalty on the trained mode ending its 2 s unable to "
-                    "stop, at the braking limit, SUMO's 2.5 m behind where the vehicle ahead in "
-                    "its lane would stop (unless the logged future does not either; route "
-                    "frame; default 0, the paper's)")
-    tr.add_argument("--permissive-foe-repeats", type=int, default=1, metavar="K",
-                    help="draw the exemplars at a permissive green that show a foe K times as "
-                    "often as the others (1.1 %% of the paper recording's; needs --foes; "
-                    "default 1, the paper's)")
-    tr.add_argument("--braking-leader-repeats", type=int, default=1, metavar="K",
-                    help="draw the exemplars whose vehicle follows a braking leader (within "
-                    "25 m, braking harder than 1.5 m/s^2; 0.96 %% of the paper recording's) K "
-                    "times as often as the others (default 1, the paper's)")
-    tr.add_argument("--foes", action="store_true", help="the model also reads the two nearest "
-                    "vehicles on crossing or merging links (the oncoming traffic of a "
-                    "permissive left); with --fine-tune the branch is added to the checkpoint's "
-                    "model, initialised to change nothing (default: not, the paper's)")
+    add_training_options(tr)
     tr.add_argument("--fine-tune", metavar="CHECKPOINT", help="start from the weights of "
-                    "CHECKPOINT (its recipe, the learning rate where its decay left it) and "
-                    "train --epochs more, e.g. with --feasibility-weight")
+                    "CHECKPOINT and train --epochs more with its options, except those given "
+                    "(the learning rate goes on where its decay left it)")
     tr.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
     tr.add_argument("--threads", type=int, help="torch CPU threads (default: torch's, or with "
                     "--resume the checkpoint's); results depend on it and it is recorded")
     tr.add_argument("--resume", help="OUT/last.pt of an interrupted run: go on from there "
-                    "with its configuration")
-    tr.add_argument("--out", required=True, help="output folder")
+                    "with its configuration (only --epochs may change)")
+    tr.add_argument("--out", help="output folder")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_train)
 
@@ -330,7 +227,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "by the driver. Writes DIR/recording.parquet and DIR/recording.json.")
     sim.add_argument("--driver", required=True,
                      help="sumo, constant-velocity, inttrajsim or earlier")
-    sim.add_argument("--checkpoint", help="model checkpoint (drivers inttrajsim and earlier)")
+    sim.add_argument("--checkpoint", help="model checkpoint of driver inttrajsim or earlier "
+                     "(default: the recommended recipe's, results/paper/checkpoints/rest/)")
     sim.add_argument("--sample", action="store_true",
                      help="sample the next position instead of the most likely mode's mean")
     sim.add_argument("--rule", action="append",
@@ -338,9 +236,13 @@ def build_parser() -> argparse.ArgumentParser:
                      "holds a car slower than 1 m/s still at a red or yellow, no_reverse drops "
                      "the backward part of a step, decel_limit brakes at most 4.5 m/s^2 (SUMO's "
                      "passenger car); reported in the sidecar")
-    sim.add_argument("--replan-steps", type=int, default=1, metavar="N",
+    sim.add_argument("--replan-steps", type=int, default=None, metavar="N",
                      help="a learned driver drives the first N steps (0.1 s each) of each plan "
-                     "before it plans again (default 1: every step, the paper's loop; 1-20)")
+                     "before it plans again (1-20; default: as its checkpoint's recipe "
+                     "records, 5 for the recommended one, 1 for the paper's loop)")
+    sim.add_argument("--routes", metavar="FILE", help="a SUMO route file (.rou.xml) on the "
+                     "map's edges to run instead of the scale's demand (its vehicles, trips "
+                     "and flows; --duration defaults to its last departure)")
     sim.add_argument("--scale", default="paper", help=f"one of {', '.join(SCALES)} "
                      "(default paper: the 4000 s evaluation demand)")
     sim.add_argument("--seed", type=int, default=DEFAULT_SEED,

@@ -393,6 +393,8 @@ class _Loop:
                 "timing_s": {k: round(v, 3) for k, v in self.watch.totals.items()}}
         meta = run.metadata("rollout" if driver.moves_vehicles else "ground_truth", driver.name,
                             frame, checkpoint_sha256=getattr(driver, "checkpoint_sha256", None),
-                            driver_settings=getattr(driver, "settings", None), loop=loop,
+                            driver_settings=getattr(driver, "settings", None),
+                            checkpoint=getattr(driver, "checkpoint", None),
+                            recipe=getattr(driver, "recipe", None), loop=loop,
                             vehicles=accounting)
         return Recording(frame, meta)

@@ -129,11 +129,15 @@ CRASH_PLACEMENTS_NAME = "crash_placements.csv"
 def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
                 scale: str = "paper", seed: int = DEFAULT_SEED, duration: float | None = None,
                 plan: str = "paper", sample: bool = False, force: bool = False,
-                progress: bool = True, rules: tuple[str, ...] = (),
-                driver_seed: int | None = None, replan_steps: int = 1) -> Path:
+                progress: bool = True, rules: tuple[str, ...] | None = None,
+                driver_seed: int | None = None, replan_steps: int | None = None,
+                routes: str | Path | None = None) -> Path:
     """Simulation-in-the-loop on the scale's evaluation demand (seed + 1000), into ``out``;
     ``rules``: named rules of a learned driver (:data:`.model_driver.RULES`);
-    ``replan_steps``: steps a learned driver drives of each plan; ``driver_seed``:
+    ``replan_steps``: steps a learned driver drives of each plan (both None: as its checkpoint
+    records; a learned driver without ``checkpoint`` is the recommended one); ``routes``: a
+    SUMO route file to run instead of the scale's demand (:func:`.scenario.check_routes`);
+    ``driver_seed``:
     the seed of a sampling driver's draws (default ``seed``; a sweep's repetitions of one
     demand differ in it).
 
@@ -155,8 +159,16 @@ def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
     driver_seed = seed if driver_seed is None else driver_seed
     the_driver = make_driver(driver, checkpoint, sample=sample, seed=driver_seed, imap=imap,
                              rules=rules, replan_steps=replan_steps)
-    scenario = Scenario(load_plan(plan, n_links=imap.n_links), eval_seed(seed),
-                        duration if duration is not None else sizes.eval_duration)
+    route_file = None
+    if routes is not None:
+        from .routes import check_routes, network_edges
+        from .scenario import compile_network
+
+        route_file = check_routes(routes, network_edges(compile_network()))
+    horizon = (duration if duration is not None else
+               route_file.last_depart + 1.0 if route_file else sizes.eval_duration)
+    scenario = Scenario(load_plan(plan, n_links=imap.n_links), eval_seed(seed), horizon,
+                        routes=route_file)
     expected = {"scenario": scenario.to_json(), "driver": the_driver.name,
                 "checkpoint_sha256": getattr(the_driver, "checkpoint_sha256", None),
                 "driver_settings": getattr(the_driver, "settings", None)}
@@ -165,10 +177,13 @@ def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
             return folder
         (folder / SIDECAR_NAME).unlink(missing_ok=True)  # the old run no longer vouched for
         (folder / CRASH_PLACEMENTS_NAME).unlink(missing_ok=True)
-        job = {"out": str(folder), "driver": driver, "checkpoint": checkpoint, "sample": sample,
+        job = {"out": str(folder), "driver": driver,
+               "checkpoint": getattr(the_driver, "checkpoint", None), "sample": sample,
                "seed": driver_seed, "plan": str(plan), "scenario_seed": scenario.seed,
                "duration": scenario.duration, "scale": sizes.name, "progress": progress,
-               "rules": list(rules), "replan_steps": replan_steps}
+               "rules": list(getattr(the_driver, "rules", ())),
+               "replan_steps": getattr(the_driver, "replan_steps", 1),
+               "routes": route_file.path if route_file else None}
         result = _watch_rollout(folder, job)
     print(result)
     return folder
@@ -245,8 +260,14 @@ def rollout_child() -> None:
         driver = make_driver(job["driver"], job["checkpoint"], sample=job["sample"],
                              seed=job["seed"], imap=imap, rules=tuple(job["rules"]),
                              replan_steps=job["replan_steps"])
+        route_file = None
+        if job.get("routes"):
+            from .routes import check_routes, network_edges
+            from .scenario import compile_network
+
+            route_file = check_routes(job["routes"], network_edges(compile_network()))
         scenario = Scenario(load_plan(job["plan"], n_links=imap.n_links), job["scenario_seed"],
-                            job["duration"])
+                            job["duration"], routes=route_file)
         recording = simulate(scenario, driver, imap, progress=job["progress"],
                              log=PlacementLog(folder / _PLACEMENT_LOG))
         path = write_recording(recording.with_meta(scale=job["scale"]), folder)
@@ -332,3 +353,75 @@ def evaluate_open_loop(checkpoints: list[str | Path], data_dir: str | Path, out_
         rows.append({"predictor": ckpt["model"], "exemplars": len(index), **metrics,
                      "checkpoint": str(path), "data_sha256": sha})
     return write_table(rows, Path(out_dir) / "open_loop.csv")
+
+
+def recipe_checkpoint_dir(recipe: str, scale: str = "paper", seed: int = 0,
+                          root: str | Path = ".") -> Path:
+    """Where a recipe run's checkpoints live: ``results/SCALE/checkpoints/RECIPE[_seedN]/``,
+    one folder per model (its last stage; earlier stages under ``MODEL/stages/STAGE``)."""
+    return Path(root) / "results" / scale / "checkpoints" / (
+        recipe if seed == 0 else f"{recipe}_seed{seed}")
+
+
+def train_recipe(name: str, scale: str = "paper", models: tuple[str, ...] | None = None,
+                 seed: int = 0, out: str | Path | None = None, data_dir: str | Path = "data",
+                 device: str = "auto", threads: int | None = None,
+                 progress: bool = True) -> dict[str, Path]:
+    """Every stage of recipe ``name`` (:mod:`.recipe`) for each of ``models`` (default: the
+    recipe's), generating its recordings under ``data_dir/SCALE`` where missing: each model's
+    best checkpoint of the last stage, by model.
+
+    Resumable: a stage whose run finished is kept, one that was killed goes on from its
+    ``last.pt``, so rerunning the same command after an interruption finishes the recipe.
+    ``seed`` seeds every stage (its replicate runs)."""
+    from .checkpoint import BEST_NAME, LAST_NAME, read_checkpoint
+    from .recipe import fine_tune_config, get_recipe, new_config, resume_config, stage_values
+    from .train import train
+
+    recipe = get_recipe(name)
+    get_scale(scale)
+    check_seed(seed)
+    models = tuple(models or recipe.models)
+    unknown = sorted(set(models) - set(recipe.models))
+    if unknown:
+        raise InputError(f"recipe {name} trains {', '.join(recipe.models)}, not "
+                         f"{', '.join(unknown)}")
+    out = Path(out) if out is not None else recipe_checkpoint_dir(name, scale, seed)
+    data = {}
+    for spec in recipe.recordings.values():  # every recording first: no long run fails late
+        folder = Path(data_dir) / scale / spec.name
+        generate_recordings(folder, scale, spec.seed(), spec.duration(scale),
+                            random_stops=spec.random_stops, progress=progress)
+        data[spec.name] = folder
+    best = {}
+    for model in models:
+        folders = {s.name: out / model / "stages" / s.name for s in recipe.stages[:-1]}
+        folders[recipe.stages[-1].name] = out / model
+        for stage in recipe.stages:
+            folder, values = folders[stage.name], stage_values(recipe, stage, scale, seed)
+            parent = folders[stage.parent] / BEST_NAME if stage.parent else None
+            done = folder / BEST_NAME
+            if (folder / LAST_NAME).exists():
+                last = read_checkpoint(folder / LAST_NAME, model)
+                if last["epoch"] >= last["config"]["epochs"]:
+                    print(f"{folder}: stage {stage.name} of {name} already trained, kept")
+                    continue
+                config, resume = resume_config(folder / LAST_NAME, model, {}), folder / LAST_NAME
+            elif done.exists():
+                print(f"{folder}: stage {stage.name} of {name} already trained, kept")
+                continue
+            else:
+                resume = None
+                if parent is None:
+                    config = new_config(model, scale, values)
+                else:
+                    values.setdefault("epochs", get_scale(scale).training["epochs"])
+                    config = fine_tune_config(parent, model, values)
+            parent_sha = config.init_sha256
+            print(f"[recipe {name}] {model}: stage {stage.name} ({config.epochs} epochs) "
+                  f"-> {folder}", flush=True)
+            train(config, [data[d] for d in stage.data], folder, device=device, resume=resume,
+                  progress=progress, threads=threads, init=None if resume else parent,
+                  recipe=recipe.record(stage.name, parent_sha))
+        best[model] = folders[recipe.stages[-1].name] / BEST_NAME
+    return best

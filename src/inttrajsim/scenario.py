@@ -26,6 +26,7 @@ import sumo
 from .constants import MAX_DURATION_S, MAX_PHASE_DURATION_S, STEP_LENGTH
 from .errors import InputError
 from .fileio import build_cached, digest
+from .routes import RouteFile
 
 #: Traffic-light id of the junction in the network sources.
 TLS_ID = "C"
@@ -296,11 +297,13 @@ def generate_demand(seed: int, duration: float) -> Path:
 
 @dataclass(frozen=True)
 class Scenario:
-    """What one SUMO run simulates: the signal plan, the demand seed and its horizon (s)."""
+    """What one SUMO run simulates: the signal plan, the demand seed and its horizon (s);
+    ``routes``: a user's route file instead of the randomTrips.py demand (:mod:`.routes`)."""
 
     plan: SignalPlan
     seed: int
     duration: float
+    routes: RouteFile | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration) and 0 < self.duration <= MAX_DURATION_S):
@@ -311,7 +314,8 @@ class Scenario:
     def sumo_command(self) -> list[str]:
         """The full command line of the SUMO run (binary first), building artefacts as needed."""
         return [str(sumo_tool("sumo")), "--net-file", str(compile_network()),
-                "--route-files", str(generate_demand(self.seed, self.duration)),
+                "--route-files", (self.routes.path if self.routes else
+                                  str(generate_demand(self.seed, self.duration))),
                 "--additional-files", str(self.plan.path),
                 "--seed", str(self.seed), *SUMO_OPTIONS]
 
@@ -319,8 +323,9 @@ class Scenario:
         return {"network": "W University Ave @ NW 17th St (inttrajsim/network)",
                 "network_hash": network_hash(), "sumo_version": sumo_version(),
                 "plan": self.plan.to_json(), "seed": self.seed, "duration_s": self.duration,
-                "demand": {"tool": "randomTrips.py",
-                           "options": demand_options(self.seed, self.duration)},
+                "demand": (self.routes.to_json() if self.routes else
+                           {"tool": "randomTrips.py",
+                            "options": demand_options(self.seed, self.duration)}),
                 "sumo_options": list(SUMO_OPTIONS)}
 
 
