@@ -390,13 +390,17 @@ def test_rollout_keys_hold_contents_not_paths(tmp_path):
     assert second["checkpoint_sha256"] != first["checkpoint_sha256"]
     moved = tmp_path / "elsewhere.pt"
     checkpoint.rename(moved)
-    assert rollout_key(spec._replace(checkpoint=str(moved)) if hasattr(spec, "_replace")
-                       else RolloutSpec("m", "inttrajsim", str(moved), "paper", 3),
-                       "ci", None) == second
+    assert rollout_key(RolloutSpec("m", "inttrajsim", str(moved), "paper", 3), "ci",
+                       None) == second  # the same contents at another path: the same key
     assert rollout_key(RolloutSpec("m", "inttrajsim", str(moved), "paper", 3,
                                    rules=("no_reverse",)), "ci", None) != second
     assert rollout_key(RolloutSpec("m", "inttrajsim", str(moved), "paper", 3), "ci",
                        20.0) != second
+    assert rollout_key(RolloutSpec("m", "inttrajsim", str(moved), "paper", 3, sample=True),
+                       "ci", None) != second
+    # --sample changes nothing for a driver that does not sample: its rollouts are kept
+    assert (rollout_key(RolloutSpec("sumo", "sumo", None, "paper", 3, sample=True), "ci", None)
+            == rollout_key(RolloutSpec("sumo", "sumo", None, "paper", 3), "ci", None))
 
 
 from test_closed_loop import tiny_checkpoint  # noqa: E402,F401  (the fixture, shared)

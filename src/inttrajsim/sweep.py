@@ -243,14 +243,17 @@ def rollout_key(spec: RolloutSpec, scale: str, duration: float | None) -> dict:
     their paths), the driver and its settings (label, plan steps, rules, sampling and its
     seed) and the scenario (scale, demand seed, duration). A rollout folder whose key differs
     is run again."""
+    from .registry import LEARNED_DRIVERS
     from .scenario import load_plan
 
     plan = load_plan(spec.plan)
+    sampled = spec.sample and spec.driver in LEARNED_DRIVERS  # others ignore --sample
     return {"key_version": KEY_VERSION, "label": spec.label, "driver": spec.driver,
             "checkpoint_sha256": (_file_sha256(spec.checkpoint, "checkpoint")
                                   if spec.checkpoint else None),
             "plan": plan.name, "plan_sha256": plan.sha256, "replan_steps": spec.replan_steps,
-            "rules": list(spec.rules), "sample": spec.sample, "driver_seed": spec.driver_seed,
+            "rules": list(spec.rules), "sample": sampled,
+            "driver_seed": spec.driver_seed if sampled else None,
             "scale": scale, "seed": spec.seed, "repetition": spec.repetition,
             "duration_s": duration if duration is not None else get_scale(scale).eval_duration}
 
@@ -290,7 +293,6 @@ def finished_damage(folder: Path, key: str) -> str | None:
         if _rows_key(rows_path) != key:
             return "made from other inputs"
         pd.read_parquet(rows_path, columns=["wall_s"])
-        read_metadata(folder)
         check_data(folder, read_metadata(folder))
         for name in (QUANTITIES_NAME, EVENTS_NAME):
             pq.read_metadata(folder / name)
