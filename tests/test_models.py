@@ -734,6 +734,8 @@ def test_the_foe_branch_starts_at_zero_and_then_reads_the_foes(name, batch):
 def test_version_1_checkpoints_drive_unless_they_read_foes(tmp_path):
     """Feature version 2 only added the foe arrays: a version-1 checkpoint without the foe
     branch loads; one claiming the branch on version-1 features is refused with the fix."""
+    from inttrajsim.checkpoint import content_checksum
+
     config = default_config("inttrajsim", "ci", seed=0)
     path = tmp_path / "v1.pt"
     save_checkpoint(path, make("inttrajsim"), config, "sha", 1, [{"epoch": 1}], None)
@@ -742,6 +744,7 @@ def test_version_1_checkpoints_drive_unless_they_read_foes(tmp_path):
     torch.save(old, path)
     load_checkpoint(path, expected_model="inttrajsim")
     old["config"]["model"]["foes"] = True
+    old["checksum"] = content_checksum(old)
     torch.save(old, tmp_path / "v1_foes.pt")
     with pytest.raises(InputError, match="feature version 1.*retrain the model"):
         load_checkpoint(tmp_path / "v1_foes.pt")

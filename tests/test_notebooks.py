@@ -10,6 +10,7 @@ import pandas as pd
 import papermill
 import pytest
 
+from inttrajsim.checkpoint import read_checkpoint
 from inttrajsim.notebook import NOTEBOOKS, REPO_ROOT, reproduce
 
 NOTEBOOK_DIR = REPO_ROOT / "notebooks"
@@ -49,12 +50,14 @@ def test_every_figure_the_readme_links_exists():
 
 
 def test_ci_scale_pipeline_through_all_notebooks(tmp_path):
-    """`inttrajsim reproduce --scale ci`: data, both models trained, three closed loops, the
+    """`inttrajsim reproduce --scale ci`: data, both models trained with the paper's recipe and
+    every stage of the recommended one, three closed loops with the recommended pair, the
     paper's tables and figures, every notebook executed by papermill."""
     reproduce("ci", root=tmp_path)
     results = tmp_path / "results" / "ci"
     executed = {p.stem for p in (results / "notebooks").glob("*.ipynb")}
-    assert executed == {"01_data", "02_train_inttrajsim", "02_train_earlier",
+    assert executed == {"01_data", *(f"02_train_{r}_{m}" for r in ("as_specified", "rest")
+                                     for m in ("inttrajsim", "earlier")),
                         "03_closed_loop_constant-velocity", "03_closed_loop_inttrajsim",
                         "03_closed_loop_earlier", "04_paper", "05_sweep", "06_what_if"}
     for name in ("table1", "table2", "table3"):
@@ -62,16 +65,24 @@ def test_ci_scale_pipeline_through_all_notebooks(tmp_path):
             assert (results / "tables" / f"{name}.{ext}").is_file()
     sweep = results / "sweep"
     rollouts = pd.read_csv(sweep / "paper_rollouts.csv")
-    assert (rollouts["status"] == "finished").all() and len(rollouts) == 6
+    assert (rollouts["status"] == "finished").all() and len(rollouts) == 10
     for name in ("table1_intervals.md", "claims_intervals.csv", "what_if_plans.csv",
                  "what_if_ranks.csv"):
         assert (sweep / "tables" / name).is_file(), name
     assert (sweep / "paper_realism.csv").is_file()
     claims = (results / "tables" / "claims.md").read_text()
     assert claims.count("\n") == 8 and "for us" in claims
-    for model in ("inttrajsim", "earlier"):
-        assert (results / "checkpoints" / model / "best.pt").is_file()
-        assert (results / "checkpoints" / model / "open_loop.csv").is_file()
+    for recipe in ("as_specified", "rest"):
+        for model in ("inttrajsim", "earlier"):
+            assert (results / "checkpoints" / recipe / model / "best.pt").is_file()
+            assert (results / "checkpoints" / recipe / model / "open_loop.csv").is_file()
+    stages = read_checkpoint(results / "checkpoints" / "rest" / "inttrajsim" / "best.pt")
+    assert stages["recipe"]["stage"] == "rest" and stages["recipe"]["parent_sha256"]
+    # The closed loop drove the recommended checkpoint as it records: 0.5 s plans.
+    sidecar = json.loads((tmp_path / "data" / "ci" / "rollouts" / "inttrajsim" / "recording.json")
+                         .read_text())
+    assert sidecar["driver_settings"]["replan_steps"] == 5
+    assert sidecar["checkpoint"].endswith("results/ci/checkpoints/rest/inttrajsim/best.pt")
     figures = {p.name for p in (results / "figures").glob("*.png")}
     assert {"fig1_data_flow.png", "fig2_architecture.png", "fig3_map.png",
             "metrics_comparison.png", "sample_rollouts.png",

@@ -44,7 +44,8 @@ def evaluate(recording: Recording, imap: IntersectionMap) -> Evaluation:
     vehicles = vehicle_metrics(rows, imap, events)
     outcome = vehicle_outcomes(rows, imap)
     vehicles = vehicles.assign(exit=outcome["exit"].to_numpy(),
-                               max_backward_m=outcome["max_backward_m"].to_numpy())
+                               max_backward_m=outcome["max_backward_m"].to_numpy(),
+                               footprint_contact=outcome["footprint_contact"].to_numpy())
     return Evaluation(rows=rows, vehicles=vehicles, table=cluster_table(vehicles, imap),
                       events=events,
                       macro=macro_table(vehicles, rows, imap),

@@ -28,9 +28,9 @@ DRIVERS = tuple(ALL_DRIVERS)
 _SEEDS = [42, 43, 44, 45, 46]
 _AS_SPECIFIED = ["inttrajsim:results/paper/checkpoints/as_specified/inttrajsim/best.pt",
                  "earlier:results/paper/checkpoints/as_specified/earlier/best.pt"]
-# The recommended recipe's pair, driving 0.5 s plans as its checkpoints record.
-_REST = ["inttrajsim-rest=inttrajsim:results/paper/checkpoints/rest/inttrajsim/best.pt@5",
-         "earlier-rest=earlier:results/paper/checkpoints/rest/earlier/best.pt@5"]
+# The recommended recipe's pair (each checkpoint records its 0.5 s plans: no @N needed).
+_REST = ["inttrajsim-rest=inttrajsim:results/paper/checkpoints/rest/inttrajsim/best.pt",
+         "earlier-rest=earlier:results/paper/checkpoints/rest/earlier/best.pt"]
 SWEEPS: dict[str, dict[str, dict]] = {
     "paper": {
         # Tables I-III over seeds: the paper's recipe as specified and the recommended pair.
@@ -43,9 +43,9 @@ SWEEPS: dict[str, dict[str, dict]] = {
         # The recommended recipe's three training runs (seeds 0, 1, 2 of its last stage).
         "replicates": {"drivers": ["sumo", _REST[0],
                                    "inttrajsim-rest-seed1=inttrajsim:results/paper/checkpoints/"
-                                   "rest_seed1/inttrajsim/best.pt@5",
+                                   "rest_seed1/inttrajsim/best.pt",
                                    "inttrajsim-rest-seed2=inttrajsim:results/paper/checkpoints/"
-                                   "rest_seed2/inttrajsim/best.pt@5"],
+                                   "rest_seed2/inttrajsim/best.pt"],
                        "plans": ["paper"], "seeds": _SEEDS},
     },
     "ci": {

@@ -121,7 +121,11 @@ def get_recipe(name: str) -> Recipe:
     path = RECIPE_DIR / f"{name}.toml"
     if name not in recipe_names():
         raise InputError(f"no recipe {name!r}: use one of {', '.join(recipe_names())}")
-    return _parse(path)
+    try:
+        return _parse(path)
+    except (ValueError, KeyError, TypeError) as exc:  # tomllib's errors are ValueErrors
+        raise InputError(f"recipe {path} is malformed ({type(exc).__name__}: {exc}): fix the "
+                         f"file (docs/recipes.md shows the format)") from None
 
 
 def checked(config: TrainConfig | None = None, **fields: Any) -> TrainConfig:

@@ -112,7 +112,7 @@ class DriverSpec(NamedTuple):
     label: str
     driver: str
     checkpoint: str | None
-    replan_steps: int  # @N, by default 1
+    replan_steps: int | None  # @N; None: as the checkpoint records (1 for other drivers)
     rules: tuple[str, ...]  # +RULE, each one of model_driver.RULES
 
 
@@ -150,7 +150,7 @@ def parse_driver(text: str) -> DriverSpec:
                              f"{escape}")
     if len(set(rules)) != len(rules):
         raise InputError(f"--driver {text!r} repeats a +RULE: name each rule once")
-    replan = 1
+    replan = None
     head, at, tail = rest.rpartition("@")
     if at:
         if not (tail.isascii() and tail.isdigit()):
@@ -199,14 +199,19 @@ def plan_sweep(drivers: list[str], plans: list[str], seeds: list[int], repetitio
     if len(set(labels)) != len(labels):
         raise InputError(f"driver labels {', '.join(labels)} repeat: name each checkpoint "
                          f"apart with LABEL=, e.g. route=inttrajsim:PATH")
+    resolved = []
     for label, driver, checkpoint, replan, rules in parsed:
         if not FOLDER_NAME.fullmatch(label):
             raise InputError(f"driver label {label!r} is no folder name: use letters, digits, "
                              f"'-' and '_'")
-        make_driver(driver, checkpoint, sample=sample, imap=imap, replan_steps=replan,
-                    rules=rules)
+        # A learned driver's checkpoint (the recommended one if none), plan steps and rules as
+        # it will drive: "PATH" and "PATH@N" with the N it records are the same rollouts.
+        made = make_driver(driver, checkpoint, sample=sample, imap=imap, replan_steps=replan,
+                           rules=rules or None)
+        resolved.append((label, driver, getattr(made, "checkpoint", None),
+                         getattr(made, "replan_steps", 1), tuple(getattr(made, "rules", ()))))
     return [RolloutSpec(label, driver, checkpoint, plan, seed, r, sample, replan, rules)
-            for label, driver, checkpoint, replan, rules in parsed for plan in plans
+            for label, driver, checkpoint, replan, rules in resolved for plan in plans
             for seed in seeds
             for r in range(repetitions if sample and driver in LEARNED_DRIVERS else 1)]
 
