@@ -22,7 +22,7 @@ DRIVERS = tuple(ALL_DRIVERS)
 #: The sweeps of notebooks 05_sweep (``paper``: Tables I-III over seeds, the paper's recipe as
 #: specified and the recommended pair; ``replicates``, where a scale has it: the recommended
 #: recipe's training runs) and 06_what_if (``what_if``: the signal plans with the recommended
-#: pair), per scale: `inttrajsim sweep` driver specs (checkpoints relative to the repository),
+#: driver), per scale: `inttrajsim sweep` driver specs (checkpoints relative to the repository),
 #: plans and seeds. All sweep into results/SCALE/sweep and share its finished rollouts. The
 #: evaluation seeds are not the validation seeds (7, 8) that chose the recipe.
 _SEEDS = [42, 43, 44, 45, 46]
@@ -36,8 +36,8 @@ SWEEPS: dict[str, dict[str, dict]] = {
         # Tables I-III over seeds: the paper's recipe as specified and the recommended pair.
         "paper": {"drivers": ["sumo", *_AS_SPECIFIED, *_REST], "plans": ["paper"],
                   "seeds": _SEEDS},
-        # The signal plans, recommended pair (trained on the paper plan only).
-        "what_if": {"drivers": ["sumo", *_REST],
+        # The signal plans, the recommended driver (trained on the paper plan only).
+        "what_if": {"drivers": ["sumo", _REST[0]],
                     "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
                     "seeds": _SEEDS},
         # The recommended recipe's three training runs (seeds 0, 1, 2 of its last stage).
