@@ -29,4 +29,4 @@ benchmark: $(STAMP)
 	$(VENV)/bin/python benchmarks/generate.py --train
 	$(VENV)/bin/python benchmarks/metrics.py
 	$(VENV)/bin/python benchmarks/train.py
-	$(VENV)/bin/python benchmarks/closed_loop.py --driver inttrajsim --checkpoint results/paper/checkpoints/inttrajsim/best.pt
+	$(VENV)/bin/python benchmarks/closed_loop.py --driver inttrajsim

@@ -1,15 +1,16 @@
 """The sweep's speed-up: the same rollouts on the local Dask cluster and one after another.
 
-    python benchmarks/sweep.py [--driver inttrajsim:results/paper/checkpoints/inttrajsim/best.pt]
-        [--seeds 101 ... 108] [--duration 600] [--workers 2]
+    python benchmarks/sweep.py [--driver inttrajsim] [--seeds 101 ... 108] [--duration 600]
+        [--workers 2]
 
-Runs the rollouts (one plan, one seed each, paper-scale demand cut to ``--duration`` seconds)
-first one after another in this process (``workers=0``), then into a fresh folder on a local
-cluster of ``--workers`` single-threaded worker processes, and prints both wall times, the
-speed-up (goal: at least 1.8x on 2 cores), rollouts per hour, and the sweep's overhead per
-rollout beyond the rollout itself (goal: under 2 s): the workers' total busy time (sweep wall
-time x workers) minus the rollouts' own wall times (rollout and evaluation, measured inside
-each task), per rollout.
+The default driver is the recommended one (``inttrajsim``: the recommended recipe's checkpoint,
+driven as it records, 0.5 s plans). Runs the rollouts (one plan, one seed each, paper-scale
+demand cut to ``--duration`` seconds) first one after another in this process
+(``workers=0``), then into a fresh folder on a local cluster of ``--workers`` single-threaded
+worker processes, and prints both wall times, the speed-up (goal: at least 1.8x on 2 cores),
+rollouts per hour, and the sweep's overhead per rollout beyond the rollout itself (goal: under
+2 s): the workers' total busy time (sweep wall time x workers) minus the rollouts' own wall
+times (rollout and evaluation, measured inside each task), per rollout.
 """
 
 from __future__ import annotations
@@ -23,8 +24,7 @@ from inttrajsim.sweep import default_workers, plan_sweep, run_sweep
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--driver", default="inttrajsim:results/paper/checkpoints/inttrajsim/"
-                        "best.pt")
+    parser.add_argument("--driver", default="inttrajsim", help="a sweep's --driver spec")
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(101, 109)))
     parser.add_argument("--duration", type=float, default=600.0)
     parser.add_argument("--workers", type=int, default=default_workers())

@@ -222,3 +222,67 @@ def test_the_decel_limit_rule_brakes_at_most_as_hard_as_sumo_cars(imap, paper_pl
                      driven.groupby("vehicle_id")["y"].diff())
     slowing = -steps.groupby(driven["vehicle_id"]).diff() / 0.1**2
     assert len(driven) > 100 and slowing.max() <= DECEL_LIMIT + 1e-3
+
+
+class ReferenceDriver:
+    """The learned driver's planning written as plainly as it can be: every step the features
+    of every controlled vehicle (:meth:`.ModelDriver.features`), each vehicle's plan held as a
+    list of steps it still has to drive, cut at the next replanning step (a multiple of N) when
+    it is made, and the model called on the rows that plan, in the scene's order. The loop's
+    driver must drive exactly this (it builds features only for the vehicles that plan, at the
+    steps where one does, and keeps each plan's step of making instead)."""
+
+    def __init__(self, driver) -> None:
+        self.driver, self.name = driver, driver.name
+        self.history_steps, self.moves_vehicles = driver.history_steps, True
+        self.left: dict[str, list[np.ndarray]] = {}
+        self.calls: list[tuple[int, int]] = []  # (step, batch) of each model call
+
+    def predict(self, scene):
+        driver, n = self.driver, self.driver.replan_steps
+        feats, current = driver.features(scene)
+        ids = [v for v, c in zip(scene.vehicle_ids, scene.controlled) if c]
+        self.left = {v: self.left[v] for v in ids if self.left.get(v)}
+        planners = [k for k, v in enumerate(ids) if v not in self.left]
+        if planners:
+            arrays = {name: a[planners] for name, a in feats.arrays().items()}
+            if driver.sample:
+                arrays["uniform"] = driver.rng.random(len(planners), dtype=np.float32)
+                arrays["normal"] = driver.rng.standard_normal((len(planners), n, 2),
+                                                              dtype=np.float32)
+            plan = driver.plan(arrays).astype(np.float64)
+            self.calls.append((scene.step, len(planners)))
+            for k, steps in zip(planners, np.diff(plan, axis=1, prepend=0.0)):
+                self.left[ids[k]] = list(steps[:n - scene.step % n])
+        if not ids:
+            return np.empty((0, 2))
+        return current + np.stack([self.left[v].pop(0) for v in ids])
+
+
+@pytest.mark.parametrize("sample, duration", [(False, 300.0), (True, 120.0)],
+                         ids=["most-likely", "sample"])
+def test_the_recommended_driver_drives_what_the_plain_reference_drives(sample, duration, imap,
+                                                                      paper_plan):
+    """The recommended checkpoint (0.5 s plans) on a ci-scale demand: the loop's driver gives
+    the same rollout, row for row, as :class:`ReferenceDriver`; the model is called at the
+    replanning steps with every driven vehicle and in between only for vehicles just taken
+    over, so at most one call in N steps plus one per vehicle driven."""
+    scenario = Scenario(paper_plan, 12, duration)
+    fast = make_driver("inttrajsim", imap=imap, sample=sample, seed=3)
+    n = fast.replan_steps
+    assert n == 5 and fast.recipe.get("replan_steps") == 5
+    calls = []
+    plan = fast.plan
+    fast.plan = lambda arrays: calls.append(len(arrays["history"])) or plan(arrays)
+    reference = ReferenceDriver(make_driver("inttrajsim", imap=imap, sample=sample, seed=3))
+    ours = simulate(scenario, fast, imap, progress=False)
+    theirs = simulate(scenario, reference, imap, progress=False)
+    pd.testing.assert_frame_equal(ours.frame, theirs.frame)
+    assert ours.vehicles == theirs.vehicles
+    assert (ours.frame["controller"] == "inttrajsim").sum() > 500
+    assert calls == [batch for _, batch in reference.calls]
+    driven = ours.vehicles["driven_by_driver"]
+    between = [batch for step, batch in reference.calls if step % n]
+    assert len(between) <= driven and sum(between) <= driven
+    steps = ours.frame["step"].nunique()
+    assert len(calls) <= steps / n + driven + 1

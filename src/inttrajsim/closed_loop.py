@@ -174,16 +174,19 @@ class _Fleet:
 
 
 class _Stopwatch:
-    """Wall time per named part of the loop: each lap is charged to the part it ends."""
+    """Wall and CPU time (of this process) per named part of the loop: each lap is charged to
+    the part it ends. On a loaded machine the CPU seconds are the steadier measure."""
 
     def __init__(self, *parts: str) -> None:
         self.totals = dict.fromkeys(parts, 0.0)
-        self._last = time.perf_counter()
+        self.cpu_totals = dict.fromkeys(parts, 0.0)
+        self._last, self._last_cpu = time.perf_counter(), time.process_time()
 
     def lap(self, part: str) -> None:
-        now = time.perf_counter()
+        now, cpu = time.perf_counter(), time.process_time()
         self.totals[part] += now - self._last
-        self._last = now
+        self.cpu_totals[part] += cpu - self._last_cpu
+        self._last, self._last_cpu = now, cpu
 
 
 def _raw_frame(steps: list[tuple[np.ndarray, ...]]) -> pd.DataFrame:
@@ -390,7 +393,8 @@ class _Loop:
         loop = {"warmup_steps": WARMUP_STEPS, "lifetime_cap_s": LIFETIME_CAP_S,
                 "off_map_distance_m": OFF_MAP_DISTANCE_M,
                 "placement": "speed along the route, speed mode 0",
-                "timing_s": {k: round(v, 3) for k, v in self.watch.totals.items()}}
+                "timing_s": {k: round(v, 3) for k, v in self.watch.totals.items()},
+                "cpu_s": {k: round(v, 3) for k, v in self.watch.cpu_totals.items()}}
         meta = run.metadata("rollout" if driver.moves_vehicles else "ground_truth", driver.name,
                             frame, checkpoint_sha256=getattr(driver, "checkpoint_sha256", None),
                             driver_settings=getattr(driver, "settings", None),

@@ -49,6 +49,13 @@ from .checkpoint import load_checkpoint
 
 
 _EXPORT_LOCK = threading.Lock()
+#: ONNX Runtime's intra-op threads for the loop's model calls: one. The loop's batches (a few
+#: to a few tens of vehicles) are too small to split; on the 2-core machine two threads took
+#: about twice the CPU time for the same call at every batch size from 1 to 50, and the sweep's
+#: workers each have one core (docs/benchmarks.md).
+INFERENCE_THREADS = 1
+#: The link state of a vehicle new to the scene (:func:`.links.carry_links`).
+_NO_LINK = (-1, False)
 
 
 class _Plan(torch.nn.Module):
@@ -91,6 +98,11 @@ class OnnxPlan:
                               dynamic_axes={name: {0: "batch"} for name in names})
         model.train(was_training)
         options = onnxruntime.SessionOptions()
+        # Every graph optimisation (constant folding, node fusions; ONNX Runtime's default,
+        # chosen here on purpose: ORT_ENABLE_BASIC was up to 1.4x slower at batches of 10, and
+        # the levels differ by at most 1e-6 m in the plans), one graph node at a time.
+        options.graph_optimization_level = onnxruntime.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.execution_mode = onnxruntime.ExecutionMode.ORT_SEQUENTIAL
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
         self.session = onnxruntime.InferenceSession(graph.getvalue(), options,
@@ -103,6 +115,13 @@ class OnnxPlan:
         the feature arrays (and ``uniform`` (B,), ``normal`` (B, steps, 2) to sample)."""
         feed = {name: np.ascontiguousarray(arrays[name]) for name in self.inputs}
         return self.session.run(None, feed)[0]
+
+
+def _actor_signal(scene: Scene, actors: np.ndarray, state: str) -> np.ndarray:
+    """The signal state character each actor's link shows, "" where it has none (no link
+    known yet, or on its exit lane)."""
+    return np.array([state[k] if k >= 0 and not r else ""
+                     for k, r in zip(scene.link[actors], scene.reached_exit[actors])])
 
 
 #: Rules a learned driver may apply to the model's output, each a named option that the
@@ -158,7 +177,6 @@ class ModelDriver:
         self.replan_steps = replan_steps
         self.rules = tuple(sorted(set(rules)))
         self.checkpoint = str(checkpoint)
-        self._threads = torch.get_num_threads()
         self.name = name
         self.checkpoint_sha256 = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()
         self.imap, self.fmap = imap, FeatureMap.from_map(imap)
@@ -172,16 +190,39 @@ class ModelDriver:
                          **({"rules": list(self.rules)} if self.rules else {}),
                          **({"replan_steps": replan_steps} if replan_steps != 1 else {})}
         self._links: dict[str, tuple[int, bool]] = {}
-        #: Each controlled vehicle's steps still to drive of its last plan (replan_steps > 1).
-        self._plans: dict[str, list[np.ndarray]] = {}
-        #: Seconds spent building features and running the model (the closed-loop benchmark).
+        #: Each controlled vehicle's last plan: the step it was made at and its steps (N, 2).
+        self._plans: dict[str, tuple[int, np.ndarray]] = {}
+        #: Seconds spent building features and running the model (the closed-loop benchmark):
+        #: wall time, and this process's CPU time.
         self.timing_s = {"features": 0.0, "model": 0.0}
+        self.cpu_s = {"features": 0.0, "model": 0.0}
 
     @cached_property
     def plan(self) -> OnnxPlan:
         """The exported inference graph, made at the first prediction: a driver made only to
         check its checkpoint and settings (the parent of a watched rollout) exports nothing."""
-        return OnnxPlan(self.model, self.sample, threads=self._threads, steps=self.replan_steps)
+        return OnnxPlan(self.model, self.sample, threads=INFERENCE_THREADS,
+                        steps=self.replan_steps)
+
+    def _track_links(self, scene: LiveScene) -> Scene:
+        """Track the links of every scene vehicle one step on; the scene as the feature
+        builder takes it (positions, validity, movement, links, signal state)."""
+        history = np.asarray(scene.history, dtype=np.float64)
+        valid = np.isfinite(history).all(axis=-1)
+        positions = np.where(valid[..., None], history, 0.0)
+        movement = scene.movement
+        current = positions[:, -1]
+        lane_index, _ = self.imap.nearest_lane(current, scene.heading, movement)
+        observed, on_exit = observed_links(self.link_rule, lane_index,
+                                           self.imap.in_junction(current), movement)
+        get = self._links.get
+        previous = [get(v, _NO_LINK) for v in scene.vehicle_ids]
+        link, reached = carry_links(observed, on_exit,
+                                    np.fromiter((p[0] for p in previous), np.int64, len(previous)),
+                                    np.fromiter((p[1] for p in previous), bool, len(previous)))
+        # Vehicles that left the scene are forgotten: a vehicle is in every scene until it leaves.
+        self._links = dict(zip(scene.vehicle_ids, zip(link.tolist(), reached.tolist())))
+        return Scene.single(positions, valid, movement, link, reached, scene.signal_state)
 
     def features(self, scene: LiveScene, replanned: np.ndarray | None = None
                  ) -> tuple[Features, np.ndarray]:
@@ -192,59 +233,62 @@ class ModelDriver:
         Returns the features and the current positions (n_controlled, 2) of the controlled
         vehicles, in the scene's order.
         """
-        history = np.asarray(scene.history, dtype=np.float64)
-        valid = np.isfinite(history).all(axis=-1)
-        positions = np.where(valid[..., None], history, 0.0)
-        movement = scene.movement
-        current = positions[:, -1]
-        match = self.imap.match(current, scene.heading, movement)
-        observed, on_exit = observed_links(self.link_rule, match.lane_index, match.in_junction,
-                                           movement)
-        previous = [self._links.get(v, (-1, False)) for v in scene.vehicle_ids]
-        link, reached = carry_links(observed, on_exit,
-                                    np.array([p[0] for p in previous], dtype=np.int64),
-                                    np.array([p[1] for p in previous], dtype=bool))
-        # Vehicles that left the scene are forgotten: a vehicle is in every scene until it leaves.
-        self._links = {v: (int(k), bool(r)) for v, k, r in zip(scene.vehicle_ids, link, reached)}
+        live = self._track_links(scene)
         actors = np.flatnonzero(scene.controlled)
-        live = Scene.single(positions, valid, movement, link, reached, scene.signal_state)
-        self._actor_signal = np.array([scene.signal_state[k] if k >= 0 and not r else ""
-                                       for k, r in zip(link[actors], reached[actors])])
         chosen = actors if replanned is None else actors[replanned]
-        return build_features(self.fmap, live, chosen), current[actors]
+        return build_features(self.fmap, live, chosen), live.positions[actors, -1]
 
     def predict(self, scene: LiveScene) -> np.ndarray:
         """Next positions (n_controlled, 2) of the controlled vehicles.
 
         The model plans the next :attr:`replan_steps` steps of every controlled vehicle that
-        has no step of its last plan left; each vehicle drives the next step of its plan (one
-        step: the paper's loop, replanning every step).
+        has no step of its last plan left, all of them in one batch; each vehicle drives the
+        next step of its plan (one step: the paper's loop, replanning every step). The scene's
+        links are tracked every step; features are built only for the vehicles that plan, and
+        only at the steps where one does.
         """
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         ids = [v for v, c in zip(scene.vehicle_ids, scene.controlled) if c]
-        self._plans = {v: self._plans[v] for v in ids if self._plans.get(v)}
-        replanned = np.array([v not in self._plans for v in ids], dtype=bool)
-        feats, current = self.features(scene, replanned)
-        built = time.perf_counter()
+        t, n = scene.step, self.replan_steps
+        plans = self._plans
+        # Every plan ends at the next replanning step (a multiple of N): there every driven
+        # vehicle plans, in one batch; a vehicle taken over in between plans at once and drives
+        # its plan's first steps up to that replanning step.
+        replanned = np.fromiter((v not in plans or plans[v][0] // n != t // n for v in ids),
+                                bool, len(ids))
+        live = self._track_links(scene)
+        actors = np.flatnonzero(scene.controlled)
+        current = live.positions[actors, -1]
+        planners = np.flatnonzero(replanned)
+        if len(planners):
+            feats = build_features(self.fmap, live, actors[planners])
+        built, built_cpu = time.perf_counter(), time.process_time()
         self.timing_s["features"] += built - start
-        if len(current) == 0:
+        self.cpu_s["features"] += built_cpu - start_cpu
+        if len(ids) == 0:
+            self._plans = {}
             return np.empty((0, 2))
-        n_new = int(replanned.sum())
-        if n_new:
+        if len(planners):
             arrays = feats.arrays()
             if self.sample:
-                arrays["uniform"] = self.rng.random(n_new, dtype=np.float32)
-                arrays["normal"] = self.rng.standard_normal((n_new, self.replan_steps, 2),
+                arrays["uniform"] = self.rng.random(len(planners), dtype=np.float32)
+                arrays["normal"] = self.rng.standard_normal((len(planners), n, 2),
                                                             dtype=np.float32)
             # Planned positions relative to now -> the step each vehicle drives, one by one.
             steps = np.diff(self.plan(arrays).astype(np.float64), axis=1, prepend=0.0)
-            for k, v in zip(np.flatnonzero(replanned), steps):
-                self._plans[ids[k]] = list(v)
-        step = np.stack([self._plans[v].pop(0) for v in ids])
+            for k, v in zip(planners.tolist(), steps):
+                plans[ids[k]] = (t, v)
+        # Vehicles no longer driven are forgotten: a driven vehicle is in every scene until it
+        # leaves.
+        self._plans = {v: plans[v] for v in ids}
+        step = np.array([plans[v][1][t - plans[v][0]] for v in ids])
         if self.rules:
+            if "hold_at_red" in self.rules:
+                self._actor_signal = _actor_signal(live, actors, scene.signal_state)
             step = self._apply_rules(step, current, np.asarray(scene.history)[
                 scene.controlled, -2], scene.movement[scene.controlled])
         self.timing_s["model"] += time.perf_counter() - built
+        self.cpu_s["model"] += time.process_time() - built_cpu
         return current + step
 
     def _apply_rules(self, step: np.ndarray, current: np.ndarray, previous: np.ndarray,
