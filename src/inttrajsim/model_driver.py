@@ -117,11 +117,10 @@ class OnnxPlan:
         return self.session.run(None, feed)[0]
 
 
-def _actor_signal(scene: Scene, actors: np.ndarray, state: str) -> np.ndarray:
-    """The signal state character each actor's link shows, "" where it has none (no link
+def _actor_signal(link: np.ndarray, reached_exit: np.ndarray, state: str) -> np.ndarray:
+    """The signal state character each vehicle's link shows, "" where it has none (no link
     known yet, or on its exit lane)."""
-    return np.array([state[k] if k >= 0 and not r else ""
-                     for k, r in zip(scene.link[actors], scene.reached_exit[actors])])
+    return np.array([state[k] if k >= 0 and not r else "" for k, r in zip(link, reached_exit)])
 
 
 #: Rules a learned driver may apply to the model's output, each a named option that the
@@ -204,9 +203,10 @@ class ModelDriver:
         return OnnxPlan(self.model, self.sample, threads=INFERENCE_THREADS,
                         steps=self.replan_steps)
 
-    def _track_links(self, scene: LiveScene) -> Scene:
-        """Track the links of every scene vehicle one step on; the scene as the feature
-        builder takes it (positions, validity, movement, links, signal state)."""
+    def _track_links(self, scene: LiveScene) -> tuple[np.ndarray, ...]:
+        """Track the links of every scene vehicle one step on. Returns the positions (NaN as
+        0), their validity, each vehicle's link and whether it has reached its exit lane: the
+        scene's arrays as the feature builder takes them (:class:`.features.Scene`)."""
         history = np.asarray(scene.history, dtype=np.float64)
         valid = np.isfinite(history).all(axis=-1)
         positions = np.where(valid[..., None], history, 0.0)
@@ -222,7 +222,7 @@ class ModelDriver:
                                     np.fromiter((p[1] for p in previous), bool, len(previous)))
         # Vehicles that left the scene are forgotten: a vehicle is in every scene until it leaves.
         self._links = dict(zip(scene.vehicle_ids, zip(link.tolist(), reached.tolist())))
-        return Scene.single(positions, valid, movement, link, reached, scene.signal_state)
+        return positions, valid, link, reached
 
     def features(self, scene: LiveScene, replanned: np.ndarray | None = None
                  ) -> tuple[Features, np.ndarray]:
@@ -233,7 +233,8 @@ class ModelDriver:
         Returns the features and the current positions (n_controlled, 2) of the controlled
         vehicles, in the scene's order.
         """
-        live = self._track_links(scene)
+        positions, valid, link, reached = self._track_links(scene)
+        live = Scene.single(positions, valid, scene.movement, link, reached, scene.signal_state)
         actors = np.flatnonzero(scene.controlled)
         chosen = actors if replanned is None else actors[replanned]
         return build_features(self.fmap, live, chosen), live.positions[actors, -1]
@@ -256,11 +257,13 @@ class ModelDriver:
         # its plan's first steps up to that replanning step.
         replanned = np.fromiter((v not in plans or plans[v][0] // n != t // n for v in ids),
                                 bool, len(ids))
-        live = self._track_links(scene)
+        positions, valid, link, reached = self._track_links(scene)
         actors = np.flatnonzero(scene.controlled)
-        current = live.positions[actors, -1]
+        current = positions[actors, -1]
         planners = np.flatnonzero(replanned)
         if len(planners):
+            live = Scene.single(positions, valid, scene.movement, link, reached,
+                                scene.signal_state)
             feats = build_features(self.fmap, live, actors[planners])
         built, built_cpu = time.perf_counter(), time.process_time()
         self.timing_s["features"] += built - start
@@ -284,7 +287,8 @@ class ModelDriver:
         step = np.array([plans[v][1][t - plans[v][0]] for v in ids])
         if self.rules:
             if "hold_at_red" in self.rules:
-                self._actor_signal = _actor_signal(live, actors, scene.signal_state)
+                self._actor_signal = _actor_signal(link[actors], reached[actors],
+                                                   scene.signal_state)
             step = self._apply_rules(step, current, np.asarray(scene.history)[
                 scene.controlled, -2], scene.movement[scene.controlled])
         self.timing_s["model"] += time.perf_counter() - built
