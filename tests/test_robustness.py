@@ -289,3 +289,70 @@ def test_a_sumo_crash_is_one_clear_error_with_the_last_placements(tmp_path):
     assert len(kept) == 20 and kept["step"].max() == 109
     assert sorted(p.name for p in folder.iterdir()) == [CRASH_PLACEMENTS_NAME]
     assert PlacementLog.CAPACITY > 0 and np.isfinite(kept["x"]).all()
+
+
+def _edited_recording(source, out, edit):
+    """A copy of the recording in ``source`` with its table edited by ``edit`` (a DataFrame to
+    DataFrame function) and its sidecar's checksum and row count updated to match, so that
+    only a check of the table itself can tell."""
+    import hashlib
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    out.mkdir()
+    frame = edit(pq.read_table(source / "recording.parquet").to_pandas())
+    pq.write_table(pa.Table.from_pandas(frame, preserve_index=False), out / "recording.parquet")
+    meta = json.loads((source / "recording.json").read_text())
+    meta["parquet_sha256"] = hashlib.sha256((out / "recording.parquet").read_bytes()).hexdigest()
+    meta["rows"] = len(frame)
+    (out / "recording.json").write_text(json.dumps(meta))
+    return out
+
+
+def _set(column, value, row=3):
+    def edit(frame):
+        frame = frame.copy()
+        frame[column] = frame[column].astype(object)
+        frame.loc[row, column] = value
+        return frame.astype({column: type(value)}) if value is not None else frame
+    return edit
+
+
+@pytest.mark.parametrize("edit, message", [
+    (_set("x", float("nan")), "column x has NaN, infinite or missing values"),
+    (_set("speed", float("inf")), "column speed has NaN, infinite or missing values"),
+    (lambda f: f.drop(columns=["x"]), "has no column x"),
+    (lambda f: f.drop(columns=["lane_id"]), "has no column lane_id"),
+    (lambda f: f.astype({"x": str}), "string, not double"),
+    (_set("approach", "XX"), "column approach has 'XX'"),
+    (_set("maneuver", "U"), "column maneuver has 'U'"),
+    (_set("lane_id", "bogus_0"), "column lane_id has 'bogus_0'"),
+    (_set("vehicle_id", None), "column vehicle_id has missing values"),
+    (_set("approach", None), "column approach has missing values"),
+    (lambda f: __import__("pandas").concat([f, f.head(10)]), "10 duplicated (vehicle_id, step)"),
+], ids=["nan_x", "inf_speed", "no_x", "no_lane_id", "x_as_text", "approach", "maneuver",
+        "lane", "null_vehicle", "null_approach", "duplicated_rows"])
+def test_an_edited_parquet_with_its_checksum_updated_is_one_line_and_exit_2(
+        tmp_path, capsys, recording_dir, edit, message):
+    """Issue 30: a parquet edited and its sidecar's checksum updated passes the checksum, so
+    the table itself is checked as a whole before any command uses it."""
+    from inttrajsim.dataset import load_exemplars
+    from inttrajsim.recording import read_recording
+
+    rec = _edited_recording(recording_dir, tmp_path / "rec", edit)
+    code, _, err = run(capsys, "evaluate", str(rec), "--out", str(tmp_path / "ev"))
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert "inttrajsim generate" in err and "--force" in err
+    assert not (tmp_path / "ev" / "table.csv").exists()
+    with pytest.raises(InputError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        read_recording(rec)
+    with pytest.raises(InputError, match="inttrajsim generate"):
+        load_exemplars(rec, progress=False)
+
+
+def test_an_unedited_recording_reads_back_unchanged(tmp_path, recording_dir):
+    from inttrajsim.recording import read_recording
+
+    rec = _edited_recording(recording_dir, tmp_path / "rec", lambda f: f)
+    assert read_recording(rec).frame.equals(read_recording(recording_dir).frame)

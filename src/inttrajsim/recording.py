@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from .errors import InputError
@@ -220,11 +221,90 @@ def check_data(rec_dir: str | Path, meta: dict) -> None:
                          f"corrupted or modified): regenerate the recording")
 
 
-def read_recording(rec_dir: str | Path, verify: bool = True) -> Recording:
+#: The characters of a SUMO signal state (one per link); "" once past the links.
+_SIGNAL_CHARS = frozenset("rRyYgGsuoO")
+#: Each schema type and the stored types read as it (an edited file may widen or narrow them).
+_SAME_KIND = {pa.int64(): pa.types.is_integer, pa.float64(): pa.types.is_floating,
+              pa.string(): lambda t: pa.types.is_string(t) or pa.types.is_large_string(t)
+              or pa.types.is_string_view(t), pa.bool_(): pa.types.is_boolean}
+
+
+def _remedy(rec_dir: str | Path, meta: dict) -> str:
+    if meta.get("driver") == "sumo":
+        return f"regenerate it with `inttrajsim generate --out {rec_dir} ... --force`"
+    return (f"regenerate it with `inttrajsim simulate --out {rec_dir} ... --force` (or "
+            f"`inttrajsim generate ... --force` for SUMO's ground truth)")
+
+
+def check_table(table: pa.Table, meta: dict, imap: IntersectionMap | None,
+                where: str | Path) -> pa.Table:
+    """The Recording table ``table`` (as stored) cast to :data:`SCHEMA`, checked as a whole:
+    every column present with its type and no missing values, positions and other numbers
+    finite, one row per vehicle and step, and approach, maneuver, lane and signal values
+    the map knows; :class:`InputError` naming the column otherwise. Vectorised: a paper-scale
+    recording (~1.7M rows) takes well under a second."""
+    def bad(problem: str) -> InputError:
+        return InputError(f"{where}: {problem}: {_remedy(Path(where).parent, meta)}")
+
+    for field in SCHEMA:
+        if field.name not in table.column_names:
+            raise bad(f"has no column {field.name}")
+        stored = table.schema.field(field.name).type
+        if not _SAME_KIND[field.type](stored):
+            raise bad(f"column {field.name} is {stored}, not {field.type}")
+    table = table.select(list(COLUMNS))
+    try:
+        table = table.cast(SCHEMA)
+    except (pa.ArrowException, ValueError) as exc:
+        raise bad(f"its columns do not convert to the schema ({exc})") from None
+    for name in _FLOAT_COLUMNS:  # pandas writes NaN as a missing value
+        values = table.column(name).to_numpy(zero_copy_only=False)
+        if table.column(name).null_count or not np.isfinite(values).all():
+            count = int((~np.isfinite(values)).sum())  # missing values read as NaN
+            raise bad(f"column {name} has NaN, infinite or missing values ({count} rows)")
+    for name in COLUMNS:
+        if table.column(name).null_count:
+            raise bad(f"column {name} has missing values ({table.column(name).null_count} rows)")
+    if table.num_rows != meta.get("rows"):
+        raise bad(f"has {table.num_rows} rows, its sidecar says {meta.get('rows')}")
+    steps = table.column("step").to_numpy()
+    if len(steps) and steps.min() < 0:
+        raise bad(f"column step has negative steps ({steps.min()})")
+    imap = imap or IntersectionMap()
+    approaches = sorted({a for a, _ in imap.movements})
+    known = {"approach": approaches, "maneuver": sorted({m for _, m in imap.movements}),
+             "lane_id": ["", *imap.lane_ids],
+             "signal": ["", *sorted(_SIGNAL_CHARS)]}
+    for name, values in known.items():
+        seen = pc.unique(table.column(name)).to_pylist()
+        unknown = sorted(set(seen) - set(values))
+        if unknown:
+            shown = ", ".join(values) if len(values) < 12 else "those of the network"
+            raise bad(f"column {name} has {unknown[0]!r}, not a value the map knows "
+                      f"(it knows {shown})")
+    movements = pa.table({"approach": table.column("approach"),
+                          "maneuver": table.column("maneuver")}).group_by(
+        ["approach", "maneuver"]).aggregate([]).to_pylist()
+    unknown = sorted({(m["approach"], m["maneuver"]) for m in movements} - set(imap.movements))
+    if unknown:
+        raise bad(f"columns approach, maneuver have the movement {''.join(unknown[0])}, which "
+                  f"the map does not have")
+    vehicles = pc.dictionary_encode(table.column("vehicle_id")).combine_chunks().indices
+    key = pa.table({"v": vehicles, "s": table.column("step")})
+    groups = key.group_by(["v", "s"]).aggregate([])
+    if groups.num_rows != table.num_rows:
+        raise bad(f"has {table.num_rows - groups.num_rows} duplicated (vehicle_id, step) rows")
+    return table
+
+
+def read_recording(rec_dir: str | Path, verify: bool = True,
+                   imap: IntersectionMap | None = None) -> Recording:
     """Load a Recording folder (its table sorted by step then vehicle).
 
     With ``verify`` the parquet's checksum is compared with the sidecar's, so a truncated or
-    altered file is an error, not silently wrong data.
+    altered file is an error, not silently wrong data. The table is always checked as a
+    whole (:func:`check_table`, against ``imap`` or the default map): a file edited with its
+    checksum updated is an error too.
     """
     meta = read_metadata(rec_dir)
     parquet = Path(rec_dir) / PARQUET_NAME
@@ -233,7 +313,8 @@ def read_recording(rec_dir: str | Path, verify: bool = True) -> Recording:
     elif not parquet.exists():
         raise InputError(f"{parquet} is missing: regenerate the recording")
     try:
-        table = pq.read_table(parquet, schema=SCHEMA)
+        table = pq.read_table(parquet)
     except (pa.ArrowException, OSError) as exc:
-        raise InputError(f"{parquet} cannot be read ({exc}): regenerate the recording") from None
-    return Recording(table.to_pandas(), meta)
+        raise InputError(f"{parquet} cannot be read ({exc}): "
+                         f"{_remedy(rec_dir, meta)}") from None
+    return Recording(check_table(table, meta, imap, parquet).to_pandas(), meta)
