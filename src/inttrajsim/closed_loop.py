@@ -2,9 +2,11 @@
 
 SUMO inserts the demand and runs the signal plan. Each vehicle is driven by SUMO upstream and
 for its first :data:`.driver_base.WARMUP_STEPS` steps inside the study area, then by a
-:class:`.driver_base.Driver`: every step all driver-controlled vehicles are predicted in one
-batch and each next position is appended to the vehicle's own history. The Recording of the
-run holds the driver's own positions (never SUMO's) in the same schema as the ground truth.
+:class:`.driver_base.Driver`: every step the driver is shown the scene and gives the next
+positions of all driver-controlled vehicles in one batch (a learned driver with plans asks its
+model only at its replanning steps, for all vehicles together: :mod:`.model_driver`), and each
+next position is appended to the vehicle's own history. The Recording of the run holds the
+driver's own positions (never SUMO's) in the same schema as the ground truth.
 
 How SUMO learns where the driver put a vehicle (so that the vehicles SUMO drives react to
 it): SUMO keeps its own copy of the vehicle on the vehicle's route, and every step the loop

@@ -9,19 +9,27 @@ signal link from step to step (:func:`.links.carry_links`: the loop shows it eve
 every scene, from each vehicle's entry), builds the features of the controlled vehicles with the
 same builder as training, and returns the first step of the predicted future: the most likely
 mode's mean, or with ``sample`` a draw from the mixture. With ``replan_steps`` N > 1 a vehicle
-drives the first N steps of each plan before the model plans for it again (docs/DESIGN.md
-section 7, "Executing a plan"): replanning every step, the paper's loop, drives the first
-step of each plan only, and the first step of a plan never brakes or accelerates by much (a
-change of speed that SUMO's drivers make at an unpredictable step is, from any one step, most
-likely a step or more away), so the deceleration that every plan holds is never driven.
+drives the steps of each plan up to the next replanning step before the model plans for it
+again (docs/DESIGN.md section 7, "Executing a plan"): replanning every step, the paper's loop,
+drives the first step of each plan only, and the first step of a plan never brakes or
+accelerates by much (a change of speed that SUMO's drivers make at an unpredictable step is,
+from any one step, most likely a step or more away), so the deceleration that every plan holds
+is never driven. The replanning steps are the multiples of N, shared by every vehicle: there
+all driven vehicles plan in one batch, and a vehicle taken over in between plans at once and
+drives the first steps of that plan up to the next replanning step (its first plan is 1 to N
+steps long, every later one N). Features are built only for the vehicles that plan, at the
+steps where one does; the links of every scene vehicle are tracked every step.
 
 The whole inference step (scene encoder, prior, mode choice, N GRU steps) runs in ONNX Runtime
 (:class:`OnnxPlan`): the checkpoint's own PyTorch methods, exported once, at the driver's
-first prediction, in float32 like all inference. A loop step predicts about ten vehicles; at such batch
-sizes PyTorch's per-call costs (oneDNN LSTM set-up, module dispatch) outweigh the arithmetic,
-and ONNX Runtime runs the same graph about twice as fast. Sampling takes its random numbers as
-inputs (:meth:`.models.LatentDecoder.sample_from_noise`), drawn from the driver's seeded
-generator.
+first prediction, in float32 like all inference, on ONNX Runtime's CPU execution provider with
+one intra-op thread (:data:`INFERENCE_THREADS`). A replanning step predicts a few to a few tens
+of vehicles; at such batch sizes PyTorch's per-call costs (oneDNN LSTM set-up, module dispatch)
+outweigh the arithmetic, and ONNX Runtime runs the same graph about twice as fast. Its fixed
+cost per call (about 0.7 ms for the graph's ~470 nodes) is why the vehicles plan together. No
+GPU provider is wired in: a CUDA path is untested on hardware. Sampling takes its random
+numbers as inputs (:meth:`.models.LatentDecoder.sample_from_noise`), drawn from the driver's
+seeded generator.
 """
 
 from __future__ import annotations
@@ -99,8 +107,9 @@ class OnnxPlan:
         model.train(was_training)
         options = onnxruntime.SessionOptions()
         # Every graph optimisation (constant folding, node fusions; ONNX Runtime's default,
-        # chosen here on purpose: ORT_ENABLE_BASIC was up to 1.4x slower at batches of 10, and
-        # the levels differ by at most 1e-6 m in the plans), one graph node at a time.
+        # named on purpose: at the loop's batch sizes the levels measured within noise of each
+        # other, ORT_ENABLE_BASIC once 1.5x slower, and their plans differ by at most 1e-6 m),
+        # one graph node at a time.
         options.graph_optimization_level = onnxruntime.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.execution_mode = onnxruntime.ExecutionMode.ORT_SEQUENTIAL
         options.intra_op_num_threads = threads
