@@ -4,6 +4,7 @@ ci scale running every stage, recording its recipe, inheriting options and resum
 from __future__ import annotations
 
 import hashlib
+import re
 import shutil
 
 import pytest
@@ -38,16 +39,18 @@ def test_the_shipped_recipes_and_the_recommended_one():
      '[[stages]]\nname = "a"\ndata = ["train"]\noptions = { perturbb = 0.3 }\n',
      "no training option perturbb"),
     ('description = "x"\nmodels = ["inttrajsim"]\nreplan_steps = 5\n[recordings.train]\n'
-     '[[stages]]\nname = "a"\ndata = ["train"]\nparent = "b"\n', "from scratch"),
+     '[[stages]]\nname = "a"\ndata = ["train"]\nparent = "b"\n', "no earlier stage"),
     ('description = "x"\nmodels = ["inttrajsim"]\nreplan_steps = 5\n[recordings.train]\n'
      '[[stages]]\nname = "a"\ndata = ["stops"]\n', "not among its recordings"),
     ('description = "x"\nmodels = ["inttrajsim"]\nreplan_steps = 50\n[recordings.train]\n'
      '[[stages]]\nname = "a"\ndata = ["train"]\n', "replan_steps 50"),
+    ('description = "x"\nmodels = ["inttrajsim"]\nreplan_steps = 5\nstages = []\n'
+     '[recordings.train]\n', "no [[stages]]"),
 ])
 def test_a_malformed_recipe_file_is_one_clear_error(tmp_path, monkeypatch, text, message):
     monkeypatch.setattr(recipes, "RECIPE_DIR", tmp_path)
     (tmp_path / "mine.toml").write_text(text)
-    with pytest.raises(InputError, match=message):
+    with pytest.raises(InputError, match=re.escape(message)):
         recipes.get_recipe("mine")
 
 
@@ -121,3 +124,75 @@ def test_every_checkpoint_a_sweep_or_variant_names_exists_and_no_other_is_commit
     used |= {str(recommended_checkpoint(m)) for m in ("inttrajsim", "earlier")}
     committed = {str(p) for p in (REPO_ROOT / "results" / "paper").rglob("*.pt")}
     assert committed <= used, f"committed but used by nothing: {sorted(committed - used)}"
+
+
+def test_simulate_with_no_other_flag_drives_the_recommended_checkpoint(tmp_path, capsys):
+    """`inttrajsim simulate --driver inttrajsim --scale ci --out DIR` from a fresh clone: the
+    sidecar names the recommended checkpoint, its recipe and its 0.5 s plans."""
+    import json
+
+    from inttrajsim.drivers import recommended_checkpoint
+
+    out = tmp_path / "run"
+    assert main(["simulate", "--driver", "inttrajsim", "--scale", "ci", "--duration", "20",
+                 "--out", str(out), "--quiet"]) == 0
+    meta = json.loads((out / "recording.json").read_text())
+    assert meta["checkpoint"] == str(recommended_checkpoint("inttrajsim"))
+    assert meta["recipe"]["name"] == recipes.RECOMMENDED
+    assert meta["driver_settings"]["replan_steps"] == 5
+    assert meta["checkpoint_sha256"] == hashlib.sha256(
+        recommended_checkpoint("inttrajsim").read_bytes()).hexdigest()
+    # An explicit --replan-steps overrides the record.
+    assert main(["simulate", "--driver", "inttrajsim", "--scale", "ci", "--duration", "20",
+                 "--replan-steps", "1", "--out", str(tmp_path / "every-step"), "--quiet"]) == 0
+    meta = json.loads((tmp_path / "every-step" / "recording.json").read_text())
+    assert "replan_steps" not in meta["driver_settings"]
+
+
+_ROUTES = """<routes>
+  <vType id="car" length="5" minGap="2.5"/>
+  <route id="eb_through" edges="EB_in EB_out"/>
+  {extra}
+</routes>
+"""
+
+
+@pytest.mark.parametrize("extra, message", [
+    ('<vehicle id="a" route="eb_through" depart="0"/><route id="r2" edges="EB_in Main_St"/>',
+     "names edge 'Main_St', not on the map"),
+    ('<vehicle id="a" route="nowhere" depart="0"/>', "uses route 'nowhere'"),
+    ('<vehicle id="a" route="eb_through" type="truck" depart="0"/>', "vehicle type 'truck'"),
+    ('<trip id="t" from="NB_in" to="Exit_7" depart="1"/>', "names edge 'Exit_7'"),
+    ('<vehicle id="a" route="eb_through" depart="soon"/>', "not a time"),
+    ('<route id="u" edges="EB_in WB_out"/><vehicle id="a" route="u" depart="0"/>',
+     "which the map does not connect"),
+    ('<trip id="t" from="NB_in" to="SB_out" depart="1"/>', "no route on the map connects"),
+    ('', "nothing to simulate"),
+])
+def test_a_route_file_with_an_unknown_edge_route_or_type_is_refused_before_sumo(
+        tmp_path, capsys, extra, message):
+    routes = tmp_path / "mine.rou.xml"
+    routes.write_text(_ROUTES.format(extra=extra))
+    assert main(["simulate", "--driver", "sumo", "--scale", "ci", "--routes", str(routes),
+                 "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()  # refused before the folder, the child or SUMO
+
+
+def test_your_own_route_file_runs_its_vehicles_through_the_api(tmp_path):
+    """`inttrajsim.simulate(routes=...)` runs exactly the file's vehicles (a flow and a trip
+    included) and `inttrajsim.evaluate` tabulates them."""
+    import inttrajsim
+
+    routes = tmp_path / "mine.rou.xml"
+    routes.write_text(_ROUTES.format(extra=(
+        '<vehicle id="v0" type="car" route="eb_through" depart="0"/>'
+        '<trip id="t0" from="NB_in" to="NB_out" depart="2"/>'
+        '<flow id="f" route="eb_through" begin="4" end="10" number="3"/>')))
+    rollout = inttrajsim.simulate(driver="sumo", scale="ci", routes=routes,
+                                  out=tmp_path / "run", progress=False)
+    assert set(rollout.frame["vehicle_id"].unique()) == {"v0", "t0", "f.0", "f.1", "f.2"}
+    assert rollout.meta["scenario"]["demand"]["tool"] == "route file"
+    table = inttrajsim.evaluate(rollout)
+    assert int(table.set_index("Trajectory Cluster").loc["Total", "Total Count"]) == 5

@@ -9,8 +9,9 @@ import pandas as pd
 import pytest
 
 from inttrajsim.cli import main
-from inttrajsim.intervals import (goal_table, halved_divergences, paired_difference,
+from inttrajsim.intervals import (goal_table, headline_table, paired_difference,
                                   seed_intervals, t_interval, verdict)
+from inttrajsim.tables import paper_table
 from inttrajsim.scenario import plans_dir
 from inttrajsim.errors import InputError
 from inttrajsim.sweep import (DISTRIBUTIONS_PATH, ROLLOUTS_DIR, ROWS_NAME, divergence_table,
@@ -79,7 +80,7 @@ def test_a_failing_rollout_is_reported_and_the_others_finish(tmp_path):
 @pytest.mark.parametrize("argv, message", [
     (["--driver", "sumo", "--plan", "no_such_plan", "--seeds", "1"], "no_such_plan"),
     (["--driver", "bus", "--seeds", "1"], "unknown driver"),
-    (["--driver", "inttrajsim", "--seeds", "1"], "needs --checkpoint"),
+    (["--driver", "sumo+no_reverse", "--seeds", "1"], "takes no --rule"),
     (["--driver", "inttrajsim:missing.pt", "--seeds", "1"], "missing.pt"),
     (["--driver", "sumo", "--seeds", "1", "1"], "repeats a seed"),
     (["--driver", "sumo", "--seeds", "-4"], "out of range"),
@@ -143,11 +144,22 @@ def test_goal_table_known_answers():
     speed = goals.loc["JS divergence of speed_mps to sumo (bits)"]
     assert speed["measured"].startswith("0.020") and speed["met"] == "yes"
     assert goals.loc["JS divergence of accel_mps2 to sumo (bits)", "met"] == "no"  # 0.06
-    to_truth = pd.DataFrame({"quantity": ["speed_mps", "accel_mps2", "speed_mps", "speed_mps"],
-                             "group": ["all", "all", "EB T", "all"],
-                             "js_bits": [0.04, 0.1, 0.5, 0.9],
-                             "driver": ["inttrajsim", "inttrajsim", "inttrajsim", "earlier"]})
-    assert halved_divergences(to_truth) == {"speed_mps": 0.02, "accel_mps2": 0.05}
+    # The headline row of the same driver, with TTC events (10 and 20) and footprint contact
+    # (1 % and 3 %) added, beside the paper's published Table I.
+    extra = [{**rows[0], "seed": seed, "source": source, "cluster": cluster, "metric": metric,
+              "value": value}
+             for seed, (ttc, contact) in enumerate([(10.0, 1.0), (20.0, 3.0)])
+             for source, cluster, metric, value in (("table", "Total", "TTC Events", ttc),
+                                                    ("outcomes", "all", "footprint contact %",
+                                                     contact))]
+    headline = headline_table(pd.DataFrame(rows + extra), {"m": "model"},
+                              {"paper's": paper_table("inttrajsim")}).set_index("driver")
+    assert headline.loc["model", "through an exit lane %"].startswith("98.0 [")
+    assert headline.loc["model", "Red Light Violation %"].startswith("4.0 [")
+    assert headline.loc["model", "TTC events"].startswith("15 [")
+    assert headline.loc["model", "footprint contact %"].startswith("2.0 [")
+    assert headline.loc["paper's", "Red Light Violation %"] == "16.5"  # 169 of 1026
+    assert headline.loc["paper's", "TTC events"] == "378"
 
 
 def test_t_interval_known_answer():
@@ -234,9 +246,21 @@ def test_realism_score_known_answers():
 def test_driver_specs_parse_label_checkpoint_plan_steps_and_rules():
     from inttrajsim.sweep import parse_driver
 
-    assert parse_driver("sumo") == ("sumo", "sumo", None, 1, ())
+    assert parse_driver("sumo") == ("sumo", "sumo", None, None, ())
     assert parse_driver("fix=inttrajsim:a/best.pt@5+no_reverse+hold_at_red") == (
         "fix", "inttrajsim", "a/best.pt", 5, ("no_reverse", "hold_at_red"))
+
+
+def test_a_sweep_drives_a_checkpoint_as_it_records_and_the_recommended_one_by_default():
+    """No @N: the plan steps the checkpoint records (the recommended one's 5); no checkpoint:
+    the recommended one. Both resolve to the same rollouts as the explicit spec."""
+    from inttrajsim.drivers import recommended_checkpoint
+
+    path = str(recommended_checkpoint("inttrajsim"))
+    implicit, explicit, default = (plan_sweep([spec], ["paper"], [1])[0] for spec in (
+        f"inttrajsim:{path}", f"inttrajsim:{path}@5", "inttrajsim"))
+    assert implicit == explicit == default and implicit.replan_steps == 5
+    assert implicit.checkpoint == path
 
 
 def test_a_plan_named_by_another_spelling_is_a_repeat_and_an_empty_out_is_refused(tmp_path,

@@ -222,13 +222,40 @@ def goal_table(table: pd.DataFrame, label: str, reference: str = "sumo", plan: s
     return pd.DataFrame.from_records(rows)
 
 
-def halved_divergences(divergence_to_truth: pd.DataFrame, driver: str = "inttrajsim",
-                       quantities: tuple[str, ...] = ("speed_mps", "accel_mps2")
-                       ) -> dict[str, float]:
-    """The realism work's divergence goals: half of ``driver``'s Jensen-Shannon divergence (all
-    vehicles) of each of ``quantities`` in the paper tables' divergence to the ground truth
-    (notebook 04, ``tables/divergence_to_ground_truth.csv``)."""
-    mine = divergence_to_truth[(divergence_to_truth["driver"] == driver)
-                               & (divergence_to_truth["group"] == "all")]
-    js = mine.set_index("quantity")["js_bits"]
-    return {q: float(js[q]) / 2 for q in quantities if q in js.index}
+#: The headline table's shares of the Total row (:func:`headline_table`).
+HEADLINE_SHARES = ("Red Light Violation", "Mid-Intersection Stoppage", "Unsafe Deceleration",
+                   "Reversing")
+
+
+def headline_table(table: pd.DataFrame, drivers: dict[str, str],
+                   paper: dict[str, pd.DataFrame] | None = None, plan: str = "paper"
+                   ) -> pd.DataFrame:
+    """One row per driver: the sweep ``table``'s ``drivers`` (label: name shown) as mean [95 %
+    t interval] over seeds of the share through an exit lane, the Total row's
+    :data:`HEADLINE_SHARES`, the TTC events and the share of vehicles with a footprint contact
+    (:mod:`.footprints`); then ``paper``'s published Total rows (name shown: its table), which
+    report neither exits nor footprints."""
+    rows = []
+    for label, shown in drivers.items():
+        vehicles = _seed_values(table, label, plan, "outcomes", "all", "vehicles")
+        row = {"driver": shown, "seeds": len(vehicles),
+               "vehicles": f"{vehicles.mean():.0f}"}
+        exit_share = 100 * _seed_values(table, label, plan, "outcomes", "all", "exit_lane") / vehicles
+        row["through an exit lane %"] = format_interval(*t_interval(exit_share.to_numpy()))
+        for metric in HEADLINE_SHARES:
+            share = 100 * _seed_values(table, label, plan, "table", "Total", metric) / vehicles
+            row[f"{metric} %"] = format_interval(*t_interval(share.to_numpy()))
+        ttc = _seed_values(table, label, plan, "table", "Total", "TTC Events")
+        row["TTC events"] = format_interval(*t_interval(ttc.to_numpy()), 0)
+        contact = _seed_values(table, label, plan, "outcomes", "all", "footprint contact %")
+        row["footprint contact %"] = (format_interval(*t_interval(contact.to_numpy()))
+                                      if len(contact) else "")
+        rows.append(row)
+    for shown, published in (paper or {}).items():
+        total = published.set_index("Trajectory Cluster").loc["Total"]
+        n = float(total["Total Count"])
+        rows.append({"driver": shown, "seeds": 1, "vehicles": f"{n:.0f}",
+                     "through an exit lane %": "",
+                     **{f"{m} %": f"{100 * total[m] / n:.1f}" for m in HEADLINE_SHARES},
+                     "TTC events": f"{total['TTC Events']:.0f}", "footprint contact %": ""})
+    return pd.DataFrame.from_records(rows)

@@ -105,13 +105,10 @@ class ModelConfig:
     future_hidden: int = 64  # per direction: h_fut = [forward, backward] is 128 wide
     horizon: int = FUTURE_STEPS
     # In training the LSTM encoders (scene and future) run under bfloat16 autocast by
-    # default: on CPUs with native bfloat16 (AMX, AVX512-BF16; this project's machines) it is
-    # ~1.4x faster at training batch sizes, and the recurrences stay numerically harmless. The
-    # decoder, whose means accumulate over 20 steps with centimetre standard deviations, and the
-    # likelihood always run in float32. Inference (eval mode: open loop, closed loop) runs
-    # everything in float32, the precision of the weights themselves: on small batches it is
-    # the faster path, and the paper-scale checkpoints score the same or marginally better
-    # (IntTrajSim ADE 0.1300 m vs 0.1302 m on 20,000 evaluation exemplars).
+    # default: faster on CPUs with native bfloat16 (docs/models.md), and the recurrences stay
+    # numerically harmless. The decoder, whose means accumulate over 20 steps with centimetre
+    # standard deviations, and the likelihood always run in float32. Inference (eval mode)
+    # runs everything in float32, the precision of the weights themselves.
     encoder_precision: str = "bfloat16"
     # "world" (the paper's recipe) or "route" (the module docstring); checkpoints from before
     # the option have no such key and are "world".

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from .models import FRAMES
+from .scales import MAX_SEED
 
 #: Most epochs of one stage, and most exemplars an epoch draws: sane bounds, far above any run.
 MAX_EPOCHS = 1000
@@ -59,7 +60,9 @@ class Option:
         if not numeric or (self.kind is int and value != int(value)) or value != value:
             return f"{self.flag} {value!r} is not {'an integer' if self.kind is int else 'a number'}"
         if not self.low <= value <= self.high:
-            return f"{self.flag} {value}: pass a value from {self.low:g} to {self.high:g}"
+            shown = (lambda x: f"{int(x)}") if self.kind is int else (lambda x: f"{x:g}")
+            return (f"{self.flag} {value} is out of range: pass a value from {shown(self.low)} "
+                    f"to {shown(self.high)}")
         return None
 
 
@@ -71,7 +74,7 @@ OPTIONS: tuple[Option, ...] = (
            "crossing or merging links (a fine-tuning stage may add the branch)", fine_tune="add"),
     Option("epochs", "epochs", int, "epochs of this run or stage (default: the scale's)",
            low=1, high=MAX_EPOCHS),
-    Option("seed", "seed", int, "weights, data order, latent noise", low=0, high=2**31 - 1),
+    Option("seed", "seed", int, "weights, data order, latent noise", low=0, high=MAX_SEED),
     Option("exemplars_per_epoch", "exemplars_per_epoch", int, "random training exemplars per "
            "epoch (default: the scale's)", low=1, high=MAX_EXEMPLARS_PER_EPOCH, none_ok=True),
     Option("perturb", "perturb_share", float, "share of each batch whose history is perturbed "

@@ -283,8 +283,10 @@ def rollout_child() -> None:
 
 
 def driver_exam(driver: str, checkpoint: str | None, out: str | Path,
-                rules: tuple[str, ...] = (), replan_steps: int = 1) -> pd.DataFrame:
-    """The driving exam (:mod:`.exam`) of a driver, written to ``out/exam.csv``; its results."""
+                rules: tuple[str, ...] | None = None, replan_steps: int | None = None
+                ) -> pd.DataFrame:
+    """The driving exam (:mod:`.exam`) of a driver, written to ``out/exam.csv``; its results.
+    ``rules`` and ``replan_steps``: None drives a checkpoint as it records."""
     from .drivers import make_driver
     from .exam import run_exam
     from .fileio import atomic_write

@@ -103,8 +103,8 @@ def _parse(path: Path) -> Recipe:
             raise ValueError(f"{where}: stage {stage.name} twice")
         seen.add(stage.name)
         stages.append(stage)
-    if not stages or stages[0].parent is not None:
-        raise ValueError(f"{where}: the first stage trains from scratch (no parent)")
+    if not stages:  # the first stage has no earlier one to start from: it trains from scratch
+        raise ValueError(f"{where}: no [[stages]]")
     recipe = Recipe(path.stem, raw["description"], tuple(raw["models"]), int(raw["replan_steps"]),
                     tuple(raw.get("rules", ())), recordings, tuple(stages))
     if not 1 <= recipe.replan_steps <= 20:  # the rules are checked where a driver is made

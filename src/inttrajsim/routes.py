@@ -40,8 +40,19 @@ def _edges(element: ET.Element) -> list[str]:
     return names + (element.get("via") or "").split()
 
 
-def check_routes(path: str | Path, map_edges: set[str]) -> RouteFile:
-    """The route file at ``path``, checked against the map's edges ``map_edges``."""
+def _reachable(start: str, links: dict[str, set[str]]) -> set[str]:
+    seen, todo = {start}, [start]
+    while todo:
+        for nxt in links.get(todo.pop(), ()):
+            if nxt not in seen:
+                seen.add(nxt)
+                todo.append(nxt)
+    return seen
+
+
+def check_routes(path: str | Path, map_edges: dict[str, set[str]]) -> RouteFile:
+    """The route file at ``path``, checked against the map: ``map_edges`` maps each edge to
+    the edges a vehicle may drive onto from it (:func:`network_edges`)."""
     from .errors import InputError
 
     path = Path(path)
@@ -65,11 +76,23 @@ def check_routes(path: str | Path, map_edges: set[str]) -> RouteFile:
     departs = []
     for element in root.iter():
         if element.tag in ("route", *_TRAFFIC):
+            name = f"<{element.tag} id={element.get('id')!r}>"
             unknown = [e for e in _edges(element) if e not in map_edges]
             if unknown:
-                raise InputError(f"route file {path}: <{element.tag} id={element.get('id')!r}> "
-                                 f"names edge {unknown[0]!r}, not on the map (its edges: "
-                                 f"{', '.join(sorted(map_edges))})")
+                raise InputError(f"route file {path}: {name} names edge {unknown[0]!r}, not on "
+                                 f"the map (its edges: {', '.join(sorted(map_edges))})")
+            edges = (element.get("edges") or "").split()
+            for a, b in zip(edges, edges[1:]):
+                if b not in map_edges[a]:
+                    raise InputError(f"route file {path}: {name} drives from {a} onto {b}, "
+                                     f"which the map does not connect: from {a} a vehicle may "
+                                     f"take {', '.join(sorted(map_edges[a])) or 'no edge'}")
+            ends = [element.get("from"), *(element.get("via") or "").split(), element.get("to")]
+            ends = [e for e in ends if e]
+            for a, b in zip(ends, ends[1:]):
+                if b not in _reachable(a, map_edges):
+                    raise InputError(f"route file {path}: {name} goes from {a} to {b}, which "
+                                     f"no route on the map connects")
         if element.tag not in _TRAFFIC:
             continue
         name = f"<{element.tag} id={element.get('id')!r}>"
@@ -104,8 +127,10 @@ def check_routes(path: str | Path, map_edges: set[str]) -> RouteFile:
                      max(departs, default=0.0))
 
 
-def network_edges(net_file: str | Path) -> set[str]:
-    """The ids of the compiled network's edges (internal junction edges left out)."""
+def network_edges(net_file: str | Path) -> dict[str, set[str]]:
+    """Each edge of the compiled network (internal junction edges left out) and the edges its
+    connections lead onto (sumolib)."""
     import sumolib
 
-    return {edge.getID() for edge in sumolib.net.readNet(str(net_file)).getEdges()}
+    net = sumolib.net.readNet(str(net_file))
+    return {edge.getID(): {out.getID() for out in edge.getOutgoing()} for edge in net.getEdges()}

@@ -29,15 +29,11 @@ class Scale:
     training: dict = field(default_factory=dict)
 
 
-#: ``paper`` training: 1,344,177 training exemplars (6 h recording, the last 10 % of its time
-#: held out: 151,103 validation exemplars, of which an evenly spaced 10,000 validate each
-#: epoch). An epoch presents a fresh random 700,000 training exemplars (consecutive steps of
-#: one vehicle are nearly identical, so a subsample loses little and gives more frequent
-#: validation and checkpoints); 10 epochs = 7M exemplars, about 5.2 passes over the data.
-#: Measured on the 2-core development machine (paper data, batch 512): IntTrajSim trains at
-#: ~3,200 exemplars/s and validates in ~13 s, i.e. ~3.9 min per epoch and ~40 min per run; the
-#: earlier model at ~3,700/s, ~3.4 min per epoch, ~35 min. The committed checkpoints were
-#: trained this way with the two models side by side, one core each. On a GPU: minutes.
+#: ``paper`` training: the 6 h recording with the last 10 % of its time held out (an evenly
+#: spaced 10,000 of its exemplars validate each epoch). An epoch presents a fresh random 700,000
+#: training exemplars (consecutive steps of one vehicle are nearly identical, so a subsample
+#: loses little and gives more frequent validation and checkpoints). Its speed on 2 cores is in
+#: docs/models.md.
 SCALES: dict[str, Scale] = {
     "ci": Scale("ci", 600.0, 300.0, "plumbing only: minutes on 2 cores, numbers not meaningful",
                 dict(epochs=2, batch_size=256, exemplars_per_epoch=None, learning_rate=1e-3,
