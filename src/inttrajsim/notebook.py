@@ -21,8 +21,8 @@ MODELS = LEARNED_DRIVERS
 DRIVERS = tuple(ALL_DRIVERS)
 #: The sweeps of notebooks 05_sweep (``paper``: Tables I-III over seeds, the paper's recipe as
 #: specified and the recommended pair; ``replicates``, where a scale has it: the recommended
-#: recipe's training runs) and 06_what_if (``what_if``: the signal plans with the recommended
-#: driver), per scale: `inttrajsim sweep` driver specs (checkpoints relative to the repository),
+#: recipe's other training runs) and 06_what_if (``what_if``: the signal plans with the
+#: recommended driver), per scale: `inttrajsim sweep` driver specs (checkpoints relative to the repository),
 #: plans and seeds. All sweep into results/SCALE/sweep and share its finished rollouts. The
 #: evaluation seeds are not the validation seeds (7, 8) that chose the recipe.
 _SEEDS = [42, 43, 44, 45, 46]
@@ -40,13 +40,6 @@ SWEEPS: dict[str, dict[str, dict]] = {
         "what_if": {"drivers": ["sumo", _REST[0]],
                     "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
                     "seeds": _SEEDS},
-        # The recommended recipe's three training runs (seeds 0, 1, 2 of its last stage).
-        "replicates": {"drivers": ["sumo", _REST[0],
-                                   "inttrajsim-rest-seed1=inttrajsim:results/paper/checkpoints/"
-                                   "rest_seed1/inttrajsim/best.pt",
-                                   "inttrajsim-rest-seed2=inttrajsim:results/paper/checkpoints/"
-                                   "rest_seed2/inttrajsim/best.pt"],
-                       "plans": ["paper"], "seeds": _SEEDS},
     },
     "ci": {
         "paper": {"drivers": ["sumo", *(d.replace("/paper/", "/ci/") for d in _AS_SPECIFIED),
