@@ -147,6 +147,9 @@ RULES = ("decel_limit", "hold_at_red", "no_reverse")
 HOLD_SPEED = 1.0
 #: Most steps of a plan a learned driver may drive before it plans again: the horizon.
 MAX_REPLAN_STEPS = 20
+#: How plans of more than one step are scheduled (docs/loop.md, "Planning in batches"): in a
+#: rollout's settings and a sweep's key, so that a rollout planned otherwise is not kept.
+PLANNING = "shared steps"
 
 
 def check_replan_steps(replan_steps: int) -> None:
@@ -196,7 +199,8 @@ class ModelDriver:
         self.settings = {"sample": sample, "seed": seed,
                          "inference": f"onnxruntime {onnxruntime.__version__} float32",
                          **({"rules": list(self.rules)} if self.rules else {}),
-                         **({"replan_steps": replan_steps} if replan_steps != 1 else {})}
+                         **({"replan_steps": replan_steps, "planning": PLANNING}
+                            if replan_steps != 1 else {})}
         self._links: dict[str, tuple[int, bool]] = {}
         #: Each controlled vehicle's last plan: the step it was made at and its steps (N, 2).
         self._plans: dict[str, tuple[int, np.ndarray]] = {}

@@ -248,6 +248,7 @@ def rollout_key(spec: RolloutSpec, scale: str, duration: float | None) -> dict:
     their paths), the driver and its settings (label, plan steps, rules, sampling and its
     seed) and the scenario (scale, demand seed, duration). A rollout folder whose key differs
     is run again."""
+    from .model_driver import PLANNING
     from .registry import LEARNED_DRIVERS
     from .scenario import load_plan
 
@@ -257,6 +258,7 @@ def rollout_key(spec: RolloutSpec, scale: str, duration: float | None) -> dict:
             "checkpoint_sha256": (_file_sha256(spec.checkpoint, "checkpoint")
                                   if spec.checkpoint else None),
             "plan": plan.name, "plan_sha256": plan.sha256, "replan_steps": spec.replan_steps,
+            "planning": PLANNING if spec.replan_steps > 1 else None,
             "rules": list(spec.rules), "sample": sampled,
             "driver_seed": spec.driver_seed if sampled else None,
             "scale": scale, "seed": spec.seed, "repetition": spec.repetition,
