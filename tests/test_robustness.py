@@ -356,3 +356,22 @@ def test_an_unedited_recording_reads_back_unchanged(tmp_path, recording_dir):
 
     rec = _edited_recording(recording_dir, tmp_path / "rec", lambda f: f)
     assert read_recording(rec).frame.equals(read_recording(recording_dir).frame)
+
+
+def test_a_full_disk_is_one_line_before_the_rollout_starts_and_leaves_no_litter(
+        tmp_path, capsys, monkeypatch):
+    """The rollout's memory-mapped placement log is allocated before the child starts, so a
+    disk that cannot hold it is exit 2 and one line, not a SIGBUS reported as SUMO's crash."""
+    import errno
+    import os
+
+    def full(fd, offset, length):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "posix_fallocate", full)
+    out = tmp_path / "run"
+    code, _, err = run(capsys, "simulate", "--driver", "sumo", "--scale", "ci", "--duration",
+                       "10", "--out", str(out), "--quiet")
+    assert code == 2 and "cannot reserve" in err and "No space left" in err
+    assert len(err.strip().splitlines()) == 1
+    assert not list(out.iterdir())

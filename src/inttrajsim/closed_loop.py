@@ -35,6 +35,7 @@ what preceded a crash of the process (:func:`.pipeline.run_rollout`).
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -46,6 +47,7 @@ import pandas as pd
 
 from .constants import STEP_LENGTH
 from .driver_base import WARMUP_STEPS, Driver, LiveScene
+from .errors import InputError
 from .features import HEADING_MIN_STEP
 from .intersection_map import IntersectionMap
 from .scenario import Scenario
@@ -79,9 +81,27 @@ class PlacementLog:
     ROW = np.dtype([("step", np.int64), ("vehicle_id", "S32"), ("x", np.float64),
                     ("y", np.float64)])
 
+    SIZE = 16 + CAPACITY * ROW.itemsize
+
+    @classmethod
+    def reserve(cls, path: str | Path) -> None:
+        """Allocate the file's blocks now: a memory map written past a full disk dies of
+        SIGBUS, here it is one :class:`InputError` before the run starts."""
+        path = Path(path)
+        try:
+            with open(path, "wb") as f:
+                os.posix_fallocate(f.fileno(), 0, cls.SIZE)
+        except OSError as exc:
+            path.unlink(missing_ok=True)
+            raise InputError(f"cannot reserve the rollout's {cls.SIZE / 2**20:.0f} MiB placement "
+                             f"log in {path.parent} ({exc.strerror}): free disk space there or "
+                             f"choose another --out") from None
+
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        self._header = np.memmap(self.path, dtype=np.int64, mode="w+", shape=(2,))
+        if not self.path.is_file() or self.path.stat().st_size != self.SIZE:
+            self.reserve(self.path)
+        self._header = np.memmap(self.path, dtype=np.int64, mode="r+", shape=(2,))
         self._header[:] = (0, -1)  # rows written, last step placed
         self._rows = np.memmap(self.path, dtype=self.ROW, mode="r+", offset=16,
                                shape=(self.CAPACITY,))

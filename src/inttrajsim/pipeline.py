@@ -205,6 +205,7 @@ def _watch_rollout(folder: Path, job: dict, command: list[str] | None = None) ->
 
     log, result = folder / _PLACEMENT_LOG, folder / _CHILD_RESULT
     result.unlink(missing_ok=True)
+    PlacementLog.reserve(log)  # a full disk is one line here, not a SIGBUS in the child
     try:
         proc = subprocess.run(
             command or [sys.executable, "-c", "from inttrajsim.pipeline import rollout_child; "
