@@ -240,7 +240,8 @@ def headline_table(table: pd.DataFrame, drivers: dict[str, str],
         vehicles = _seed_values(table, label, plan, "outcomes", "all", "vehicles")
         row = {"driver": shown, "seeds": len(vehicles),
                "vehicles": f"{vehicles.mean():.0f}"}
-        exit_share = 100 * _seed_values(table, label, plan, "outcomes", "all", "exit_lane") / vehicles
+        exits = _seed_values(table, label, plan, "outcomes", "all", "exit_lane")
+        exit_share = 100 * exits / vehicles
         row["through an exit lane %"] = format_interval(*t_interval(exit_share.to_numpy()))
         for metric in HEADLINE_SHARES:
             share = 100 * _seed_values(table, label, plan, "table", "Total", metric) / vehicles

@@ -52,13 +52,15 @@ class Option:
         if value is None and self.none_ok:
             return None
         if self.kind is bool:
-            return None if isinstance(value, bool) else f"{self.flag} {value!r} is not true or false"
+            return (None if isinstance(value, bool) else
+                    f"{self.flag} {value!r} is not true or false")
         if self.choices is not None:
             return (None if value in self.choices else
                     f"{self.flag} {value!r}: use one of {', '.join(self.choices)}")
         numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
         if not numeric or (self.kind is int and value != int(value)) or value != value:
-            return f"{self.flag} {value!r} is not {'an integer' if self.kind is int else 'a number'}"
+            kind = "an integer" if self.kind is int else "a number"
+            return f"{self.flag} {value!r} is not {kind}"
         if not self.low <= value <= self.high:
             shown = (lambda x: f"{int(x)}") if self.kind is int else (lambda x: f"{x:g}")
             return (f"{self.flag} {value} is out of range: pass a value from {shown(self.low)} "

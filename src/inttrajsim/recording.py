@@ -188,6 +188,11 @@ def write_recording(recording: Recording, out_dir: str | Path) -> Path:
     return parquet
 
 
+#: The fix of a damaged recording: a command that finds its folder holding one refuses to
+#: overwrite it without --force.
+_REGENERATE = "regenerate the recording (rerun the command that wrote it, with --force)"
+
+
 def read_metadata(rec_dir: str | Path) -> dict:
     """The sidecar of the recording in ``rec_dir``; :class:`InputError` if absent or corrupted."""
     sidecar = Path(rec_dir) / SIDECAR_NAME
@@ -197,17 +202,16 @@ def read_metadata(rec_dir: str | Path) -> dict:
     try:
         meta = json.loads(sidecar.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{sidecar} is corrupted ({exc}): regenerate the recording") from None
+        raise InputError(f"{sidecar} is corrupted ({exc}): {_REGENERATE}") from None
     if not isinstance(meta, dict):
         raise InputError(f"{sidecar} is corrupted (a JSON {type(meta).__name__}, not an "
-                         f"object): regenerate the recording")
+                         f"object): {_REGENERATE}")
     missing = [key for key in SIDECAR_KEYS if key not in meta]
     if missing:
-        raise InputError(f"{sidecar} is corrupted (no {', '.join(missing)}): regenerate the "
-                         f"recording")
+        raise InputError(f"{sidecar} is corrupted (no {', '.join(missing)}): {_REGENERATE}")
     if meta.get("recording_version") != RECORDING_VERSION:
         raise InputError(f"{sidecar} has recording version {meta.get('recording_version')}, "
-                         f"this code reads version {RECORDING_VERSION}: regenerate the recording")
+                         f"this code reads version {RECORDING_VERSION}: {_REGENERATE}")
     return meta
 
 
@@ -215,10 +219,10 @@ def check_data(rec_dir: str | Path, meta: dict) -> None:
     """:class:`InputError` unless the folder's parquet exists and has its sidecar's checksum."""
     parquet = Path(rec_dir) / PARQUET_NAME
     if not parquet.is_file():
-        raise InputError(f"{parquet} is missing: regenerate the recording")
+        raise InputError(f"{parquet} is missing: {_REGENERATE}")
     if _sha256(parquet) != meta["parquet_sha256"]:
         raise InputError(f"{parquet} does not match the checksum in its sidecar (truncated, "
-                         f"corrupted or modified): regenerate the recording")
+                         f"corrupted or modified): {_REGENERATE}")
 
 
 #: The characters of a SUMO signal state (one per link); "" once past the links.
@@ -311,7 +315,7 @@ def read_recording(rec_dir: str | Path, verify: bool = True,
     if verify:
         check_data(rec_dir, meta)
     elif not parquet.exists():
-        raise InputError(f"{parquet} is missing: regenerate the recording")
+        raise InputError(f"{parquet} is missing: {_REGENERATE}")
     try:
         table = pq.read_table(parquet)
     except (pa.ArrowException, OSError) as exc:
