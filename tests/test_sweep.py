@@ -137,6 +137,14 @@ def test_goal_table_known_answers():
     travel = goals.loc["mean travel time of every movement vs sumo (the worst one, %)"]
     assert travel["measured"].startswith("EB T: 15.0") and travel["met"] == "no"  # +10, +20 %
     assert not goals.index.str.startswith("JS").any()  # no divergence table given
+    assert "vehicles with a footprint contact (%)" not in goals.index  # not in the table
+    contacts = [{**rows[0], "label": who, "seed": seed, "source": "outcomes", "cluster": "all",
+                 "metric": "footprint contact %", "value": value}
+                for who, values in (("m", (0.5, 0.7)), ("sumo", (0.4, 0.4)))
+                for seed, value in enumerate(values)]
+    contact = goal_table(pd.DataFrame(rows + contacts), "m").set_index("goal").loc[
+        "vehicles with a footprint contact (%)"]
+    assert contact["target"] == "<= sumo + 0.2 (0.6)" and contact["met"] == "yes"  # 0.6
     divergence = pd.DataFrame({"label": "m", "plan": "paper", "seed": [0, 1], "repetition": 0,
                                "speed_mps": [0.01, 0.03], "accel_mps2": [0.05, 0.07]})
     goals = goal_table(pd.DataFrame(rows), "m", divergence=divergence, divergence_bounds={

@@ -162,6 +162,8 @@ def markdown(table: pd.DataFrame, caption: str = "") -> str:
 SHARE_BOUNDS = {"Reversing": 2.5, "Unsafe Deceleration": 1.1, "Red Light Violation": 5.0}
 SHARE_MULTIPLES = {"Mid-Intersection Stoppage": 2.0, "Pre-Stopbar Stoppage": 2.0}
 MIN_EXIT_LANE_PCT = 97.0
+#: Footprint contact (:mod:`.footprints`): at most the reference's share plus these points.
+FOOTPRINT_CONTACT_MARGIN = 0.2
 MAX_TRAVEL_TIME_OFF = 0.10
 
 
@@ -171,7 +173,8 @@ def goal_table(table: pd.DataFrame, label: str, reference: str = "sumo", plan: s
     """``label``'s goals on ``plan``, each as mean [t interval] over seeds against its target
     and met or not (by the mean; "no backward exit" in every seed): no vehicle back across its
     entry, exit-lane share, the :data:`SHARE_BOUNDS` and :data:`SHARE_MULTIPLES` of the Total
-    row's shares, the mean travel time of every movement within
+    row's shares, footprint contact within :data:`FOOTPRINT_CONTACT_MARGIN` of the reference's
+    (where the table has it), the mean travel time of every movement within
     :data:`MAX_TRAVEL_TIME_OFF` of the reference's on the same demands (the worst movement's
     mean relative difference over seeds) and, given the ``divergence`` table of the sweep
     (:func:`.sweep.divergence_table`, first repetitions), its divergence of each quantity of
@@ -202,6 +205,13 @@ def goal_table(table: pd.DataFrame, label: str, reference: str = "sumo", plan: s
         ref = 100 * values(reference, "table", "Total", metric) / ref_vehicles
         add(f"{metric} (%)", f"<= {factor:g} x {reference} ({ref.mean():.1f})", share,
             share.mean() <= factor * ref.mean())
+    contact = values(label, "outcomes", "all", "footprint contact %")
+    ref_contact = values(reference, "outcomes", "all", "footprint contact %")
+    if len(contact) and len(ref_contact):
+        bound = ref_contact.mean() + FOOTPRINT_CONTACT_MARGIN
+        add("vehicles with a footprint contact (%)",
+            f"<= {reference} + {FOOTPRINT_CONTACT_MARGIN:g} ({bound:.1f})", contact,
+            contact.mean() <= bound)
     movements = sorted(c for c in table.loc[table["source"] == "macro", "cluster"].unique()
                        if c.startswith("movement ") and c != "movement all")
     off = {m: (values(label, "macro", m, "travel_time_mean_s")
