@@ -215,3 +215,38 @@ def test_metrics_do_not_depend_on_row_order_or_controller(short_recording, imap)
         controller="some-model")
     b = vehicle_metrics(rows_of(Recording(shuffled, short_recording.meta), imap), imap)
     pd.testing.assert_frame_equal(a.drop(columns="controller"), b.drop(columns="controller"))
+
+
+def test_standstill_gaps_of_a_standing_queue(imap):
+    """Three cars standing in the EB through lane with fronts 10 m, 17.5 m and 22 m before the
+    line: gaps 17.5 - 10 - 5 = 2.5 m and 22 - 17.5 - 5 = -0.5 m (an overlap); a moving car, one
+    in another lane and one past the line are no part of a queue."""
+    from inttrajsim.macro import spacing_stats, standstill_gaps
+
+    ebt = link_of(imap, "EB", "T", "EBT")
+    ebl = link_of(imap, "EB", "L", "EBL")
+    line = stop_line_s(imap, ebt)
+    stand = lambda s: np.full(30, s)  # noqa: E731
+    vehicles = [vehicle(imap, "a", ebt, stand(line - 10.0)),
+                vehicle(imap, "b", ebt, stand(line - 17.5)),
+                vehicle(imap, "c", ebt, stand(line - 22.0)),
+                vehicle(imap, "moving", ebt, constant_speed(line - 60.0, 8.0, 30)),
+                vehicle(imap, "left", ebl, stand(line - 16.0)),
+                vehicle(imap, "past", ebt, stand(line + 3.0))]
+    rows = rows_of(recording(imap, vehicles), imap)
+    gaps = standstill_gaps(rows)
+    assert len(gaps) == 2 * 30
+    assert sorted(set(np.round(gaps, 6))) == [-0.5, 2.5]
+    stats = spacing_stats(rows).iloc[0]
+    assert stats["standstill_gap_median_m"] == pytest.approx(1.0)
+    assert stats["standstill_follower_steps"] == 60
+
+
+def test_sumo_stands_its_min_gap_behind_a_standing_leader(short_recording, imap):
+    """SUMO's Krauss drivers stop their 2.5 m minGap behind a standing leader (the median of
+    every follower-step, within lane-keeping noise), and none overlaps."""
+    from inttrajsim.macro import standstill_gaps
+
+    gaps = standstill_gaps(rows_of(short_recording, imap))
+    assert len(gaps) > 100
+    assert np.median(gaps) == pytest.approx(2.5, abs=0.3) and gaps.min() > 0.0

@@ -145,6 +145,13 @@ def test_goal_table_known_answers():
     contact = goal_table(pd.DataFrame(rows + contacts), "m").set_index("goal").loc[
         "vehicles with a footprint contact (%)"]
     assert contact["target"] == "<= sumo + 0.2 (0.6)" and contact["met"] == "yes"  # 0.6
+    gaps = [{**rows[0], "label": who, "seed": seed, "source": "macro", "cluster": "spacing all",
+             "metric": "standstill_gap_median_m", "value": value}
+            for who, values in (("m", (1.6, 2.0)), ("sumo", (2.5, 2.5)))
+            for seed, value in enumerate(values)]
+    gap = goal_table(pd.DataFrame(rows + gaps), "m").set_index("goal").loc[
+        "median standstill gap (m)"]
+    assert gap["measured"].startswith("1.80 [") and gap["met"] == "no"  # 0.7 m closer
     divergence = pd.DataFrame({"label": "m", "plan": "paper", "seed": [0, 1], "repetition": 0,
                                "speed_mps": [0.01, 0.03], "accel_mps2": [0.05, 0.07]})
     goals = goal_table(pd.DataFrame(rows), "m", divergence=divergence, divergence_bounds={

@@ -164,6 +164,9 @@ SHARE_MULTIPLES = {"Mid-Intersection Stoppage": 2.0, "Pre-Stopbar Stoppage": 2.0
 MIN_EXIT_LANE_PCT = 97.0
 #: Footprint contact (:mod:`.footprints`): at most the reference's share plus these points.
 FOOTPRINT_CONTACT_MARGIN = 0.2
+#: The median bumper-to-bumper gap of standing followers (:func:`.macro.standstill_gaps`):
+#: within this many metres of the reference's.
+MAX_STANDSTILL_GAP_OFF_M = 0.5
 MAX_TRAVEL_TIME_OFF = 0.10
 
 
@@ -174,7 +177,8 @@ def goal_table(table: pd.DataFrame, label: str, reference: str = "sumo", plan: s
     and met or not (by the mean; "no backward exit" in every seed): no vehicle back across its
     entry, exit-lane share, the :data:`SHARE_BOUNDS` and :data:`SHARE_MULTIPLES` of the Total
     row's shares, footprint contact within :data:`FOOTPRINT_CONTACT_MARGIN` of the reference's
-    (where the table has it), the mean travel time of every movement within
+    and the median standstill gap within :data:`MAX_STANDSTILL_GAP_OFF_M` of its (where the
+    table has them), the mean travel time of every movement within
     :data:`MAX_TRAVEL_TIME_OFF` of the reference's on the same demands (the worst movement's
     mean relative difference over seeds) and, given the ``divergence`` table of the sweep
     (:func:`.sweep.divergence_table`, first repetitions), its divergence of each quantity of
@@ -212,6 +216,12 @@ def goal_table(table: pd.DataFrame, label: str, reference: str = "sumo", plan: s
         add("vehicles with a footprint contact (%)",
             f"<= {reference} + {FOOTPRINT_CONTACT_MARGIN:g} ({bound:.1f})", contact,
             contact.mean() <= bound)
+    gap = values(label, "macro", "spacing all", "standstill_gap_median_m").dropna()
+    ref_gap = values(reference, "macro", "spacing all", "standstill_gap_median_m").dropna()
+    if len(gap) and len(ref_gap):
+        add("median standstill gap (m)",
+            f"within +-{MAX_STANDSTILL_GAP_OFF_M:g} of {reference} ({ref_gap.mean():.2f})", gap,
+            abs(gap.mean() - ref_gap.mean()) <= MAX_STANDSTILL_GAP_OFF_M, 2)
     movements = sorted(c for c in table.loc[table["source"] == "macro", "cluster"].unique()
                        if c.startswith("movement ") and c != "movement all")
     off = {m: (values(label, "macro", m, "travel_time_mean_s")

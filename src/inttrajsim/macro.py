@@ -1,9 +1,9 @@
 """Macro statistics and distribution summaries of a Recording ("macro- and micro-statistics").
 
 Beyond the paper's tables: per movement throughput, travel time and control delay; per
-approach the longest queue of each signal cycle; fixed-bin histograms of speed, longitudinal
-acceleration and travel time, and the KL and Jensen-Shannon divergences that compare a
-rollout's histograms with the ground truth's.
+approach the longest queue of each signal cycle; the bumper-to-bumper gaps of standing queues;
+fixed-bin histograms of speed, longitudinal acceleration and travel time, and the KL and
+Jensen-Shannon divergences that compare a rollout's histograms with the ground truth's.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pandas as pd
 
 from .intersection_map import IntersectionMap
 from .metrics import Rows
-from .constants import STEP_LENGTH
+from .constants import STEP_LENGTH, VEHICLE_LENGTH
 
 #: Fixed histogram bins (edges). Values outside are counted in the first or last bin, so every
 #: row or vehicle is in some bin and histograms of different recordings are comparable.
@@ -68,11 +68,43 @@ def queue_stats(rows: Rows) -> pd.DataFrame:
             .reset_index().round(3))
 
 
+def standstill_gaps(rows: Rows) -> np.ndarray:
+    """The bumper-to-bumper gap (m) of every standing vehicle queued behind a standing leader:
+    at each step, in each approach lane upstream of the stop line, consecutive standing
+    vehicles by their distance past the line; the leader's rear (its front less
+    :data:`.constants.VEHICLE_LENGTH`) less the follower's front. Negative: they overlap.
+    SUMO's drivers stand their ``minGap`` (2.5 m) apart."""
+    f = rows.frame
+    held = rows.stopped & (rows.along < 0.0) & (f["lane_id"].to_numpy() != "")
+    if not held.any():
+        return np.zeros(0)
+    queue = pd.DataFrame({"step": f["step"].to_numpy()[held],
+                          "lane": f["lane_id"].to_numpy()[held],
+                          "along": rows.along[held]}).sort_values(["step", "lane", "along"])
+    same = ((queue["step"].to_numpy()[1:] == queue["step"].to_numpy()[:-1])
+            & (queue["lane"].to_numpy()[1:] == queue["lane"].to_numpy()[:-1]))
+    along = queue["along"].to_numpy()
+    return (along[1:] - VEHICLE_LENGTH - along[:-1])[same]
+
+
+def spacing_stats(rows: Rows) -> pd.DataFrame:
+    """The standstill gaps (:func:`standstill_gaps`) of the recording: their median, 10th
+    percentile and how many follower-steps they are."""
+    gaps = standstill_gaps(rows)
+    some = len(gaps) > 0
+    return pd.DataFrame([{"scope_key": "all",
+                          "standstill_gap_median_m": float(np.median(gaps)) if some else np.nan,
+                          "standstill_gap_p10_m": float(np.quantile(gaps, 0.1)) if some else np.nan,
+                          "standstill_follower_steps": float(len(gaps))}]).round(3)
+
+
 def macro_table(vehicles: pd.DataFrame, rows: Rows, imap: IntersectionMap) -> pd.DataFrame:
-    """Movement and queue statistics in one long table: ``scope, key, statistic, value``."""
+    """Movement, queue and spacing statistics in one long table: ``scope, key, statistic,
+    value``."""
     parts = []
     for scope, table, key in (("movement", movement_stats(vehicles, rows, imap), "movement"),
-                              ("approach", queue_stats(rows), "approach")):
+                              ("approach", queue_stats(rows), "approach"),
+                              ("spacing", spacing_stats(rows), "scope_key")):
         long = table.melt(id_vars=key, var_name="statistic", value_name="value")
         parts.append(long.rename(columns={key: "key"}).assign(scope=scope))
     return pd.concat(parts)[["scope", "key", "statistic", "value"]].reset_index(drop=True)
