@@ -375,3 +375,56 @@ def test_a_full_disk_is_one_line_before_the_rollout_starts_and_leaves_no_litter(
     assert code == 2 and "cannot reserve" in err and "No space left" in err
     assert len(err.strip().splitlines()) == 1
     assert not list(out.iterdir())
+
+
+_BREAK_ROUTES = "<routes>\n  <route id=\"r\" edges=\"EB_in EB_out\"/>\n  {extra}\n</routes>\n"
+
+
+@pytest.mark.parametrize("extra, message", [
+    ('<vehicle id="a" route="r" depart="5"/><vehicle id="b" route="r" depart="1"/>',
+     "departs at 1 s, before <vehicle id='a'> at 5 s"),
+    ('<vehicle id="a" route="r" depart="0"/><vehicle id="a" route="r" depart="1"/>',
+     "id 'a' twice"),
+    ('<flow id="f" route="r" begin="0" end="20"/>', "no vehsPerHour, period, probability"),
+    ('<flow id="f" route="r" begin="0" end="20" vehsPerHour="-3"/>', "vehsPerHour='-3'"),
+    ('<flow id="f" route="r" begin="0" end="20" probability="7"/>', "probability='7'"),
+    ('<flow id="f" route="r" begin="10" end="5" number="5"/>', "ends before it begins"),
+    ('<flow id="f" route="r" begin="0" end="20" number="2.5"/>', "number='2.5'"),
+], ids=["unsorted", "duplicate_id", "flow_without_rate", "negative_rate", "probability",
+        "end_before_begin", "fractional_number"])
+def test_a_route_file_sumo_would_drop_or_refuse_is_one_line_before_sumo(
+        tmp_path, capsys, extra, message):
+    """Break-it pass: SUMO drops an unsorted departure silently (its warning is switched off)
+    and refuses these flows and repeated ids with a traceback of the rollout child."""
+    routes = tmp_path / "mine.rou.xml"
+    routes.write_text(_BREAK_ROUTES.format(extra=extra))
+    code, _, err = run(capsys, "simulate", "--driver", "sumo", "--scale", "ci", "--routes",
+                       str(routes), "--duration", "20", "--out", str(tmp_path / "out"))
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("extra, said", [
+    ('<vehicle id="a" route="r" depart="0" departLane="7"/>', "departLane"),
+    ('<vType id="t" length="-4"/><vehicle id="a" type="t" route="r" depart="0"/>', "length"),
+], ids=["depart_lane", "negative_length"])
+def test_a_route_file_that_sumo_refuses_is_one_line_with_sumos_reason(
+        tmp_path, capsys, extra, said):
+    """Whatever else SUMO refuses in a route file ends in one line and exit 2, not a
+    traceback of the rollout child."""
+    routes = tmp_path / "mine.rou.xml"
+    routes.write_text(_BREAK_ROUTES.format(extra=extra))
+    code, _, err = run(capsys, "simulate", "--driver", "sumo", "--scale", "ci", "--routes",
+                       str(routes), "--duration", "20", "--out", str(tmp_path / "out"))
+    last = err.strip().splitlines()[-1]
+    assert code == 2 and "SUMO refused route file" in last and said in last, err
+    assert "Traceback" not in err
+
+
+def test_train_recipe_into_an_empty_out_is_refused(tmp_path, capsys, monkeypatch):
+    """Break-it pass: `train --recipe rest --out ''` trained into the working directory."""
+    monkeypatch.chdir(tmp_path)
+    code, _, err = run(capsys, "train", "--recipe", "rest", "--scale", "ci", "--out", "",
+                       "--quiet")
+    assert code == 2 and "--out is empty" in err
+    assert list(tmp_path.iterdir()) == []

@@ -254,6 +254,8 @@ def rollout_child() -> None:
     from .recording import write_recording
     from .scenario import Scenario, load_plan
 
+    import libsumo
+
     job = json.loads(sys.stdin.read())
     folder = Path(job["out"])
     try:
@@ -274,6 +276,14 @@ def rollout_child() -> None:
         path = write_recording(recording.with_meta(scale=job["scale"]), folder)
     except InputError as exc:
         atomic_write_text(folder / _CHILD_RESULT, json.dumps({"error": str(exc)}))
+        sys.exit(2)
+    except (libsumo.TraCIException, libsumo.FatalTraCIError) as exc:
+        if not job.get("routes"):
+            raise
+        # what routes.check_routes does not check, SUMO refuses as it loads the file
+        atomic_write_text(folder / _CHILD_RESULT, json.dumps({"error": (
+            f"SUMO refused route file {job['routes']} ({exc}; SUMO's own message, if any, "
+            f"is above): fix the file")}))
         sys.exit(2)
     v = recording.vehicles
     removed = ", ".join(f"{k} {len(ids)}" for k, ids in v["removed"].items()) or "none"
@@ -389,6 +399,9 @@ def train_recipe(name: str, scale: str = "paper", models: tuple[str, ...] | None
     if unknown:
         raise InputError(f"recipe {name} trains {', '.join(recipe.models)}, not "
                          f"{', '.join(unknown)}")
+    if out is not None and not str(out).strip():
+        raise InputError("--out is empty: pass the path of a folder (or leave --out out for "
+                         "the recipe's own)")
     out = Path(out) if out is not None else recipe_checkpoint_dir(name, scale, seed)
     data = {}
     for spec in recipe.recordings.values():  # every recording first: no long run fails late

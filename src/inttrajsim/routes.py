@@ -73,7 +73,7 @@ def check_routes(path: str | Path, map_edges: dict[str, set[str]]) -> RouteFile:
                          f"route file")
     types = {t.get("id") for t in root.iter("vType")} | DEFAULT_TYPES
     routes = {r.get("id") for r in root.findall("route")}
-    departs = []
+    departs, ids, previous, top = [], set(), None, {id(e) for e in root}
     for element in root.iter():
         if element.tag in ("route", *_TRAFFIC):
             name = f"<{element.tag} id={element.get('id')!r}>"
@@ -120,11 +120,58 @@ def check_routes(path: str | Path, map_edges: dict[str, set[str]]) -> RouteFile:
                 raise InputError(f"route file {path}: {name} has {key}={value!r}: use a "
                                  f"non-negative number of seconds")
             departs.append(seconds)
+        _check_flow(element, name, path)
+        if element.get("id") in ids:
+            raise InputError(f"route file {path}: id {element.get('id')!r} twice: give each "
+                             f"<vehicle>, <trip> and <flow> its own id")
+        ids.add(element.get("id"))
+        if id(element) in top:  # SUMO reads the file in order and drops an earlier departure
+            first = float(element.get("begin" if element.tag == "flow" else "depart") or 0)
+            if previous is not None and first < previous[1]:
+                raise InputError(f"route file {path}: {name} departs at {first:g} s, before "
+                                 f"{previous[0]} at {previous[1]:g} s above it (SUMO would "
+                                 f"drop it): sort the file by departure time")
+            previous = (name, first)
     if all(next(root.iter(tag), None) is None for tag in _TRAFFIC):
         raise InputError(f"route file {path} has no <vehicle>, <trip> or <flow>: nothing to "
                          f"simulate")
     return RouteFile(str(path.resolve()), hashlib.sha256(data).hexdigest(),
                      max(departs, default=0.0))
+
+
+#: A flow's rates: one is needed; SUMO refuses a non-positive one (and probability above 1).
+_FLOW_RATES = ("vehsPerHour", "period", "probability", "number")
+
+
+def _check_flow(element: ET.Element, name: str, path: Path) -> None:
+    """:class:`InputError` unless the ``<flow>`` ``element`` has a rate SUMO accepts."""
+    from .errors import InputError
+
+    if element.tag != "flow":
+        return
+    given = [k for k in _FLOW_RATES if element.get(k) is not None]
+    if not given:
+        raise InputError(f"route file {path}: {name} has no {', '.join(_FLOW_RATES[:-1])} or "
+                         f"number: give it one")
+    for key in given:
+        value = element.get(key)
+        if key == "period" and value.startswith("exp("):
+            continue  # SUMO's Poisson arrivals
+        try:
+            number = float(value)
+        except ValueError:
+            number = math.nan
+        good = (math.isfinite(number) and number > 0 and
+                (key != "probability" or number <= 1) and
+                (key != "number" or number == int(number)))
+        if not good:
+            allowed = {"probability": "a share above 0, at most 1",
+                       "number": "a whole number above 0"}.get(key, "a positive number")
+            raise InputError(f"route file {path}: {name} has {key}={value!r}: use {allowed}")
+    begin, end = element.get("begin"), element.get("end")
+    if begin is not None and end is not None and float(end) < float(begin):
+        raise InputError(f"route file {path}: {name} ends before it begins (begin={begin}, "
+                         f"end={end}): swap them")
 
 
 def network_edges(net_file: str | Path) -> dict[str, set[str]]:
