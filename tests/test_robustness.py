@@ -428,3 +428,26 @@ def test_train_recipe_into_an_empty_out_is_refused(tmp_path, capsys, monkeypatch
                        "--quiet")
     assert code == 2 and "--out is empty" in err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_api_names_a_wrong_argument_and_leaves_no_temporary_folder(
+        tmp_path, monkeypatch, recording_dir):
+    """Break-it pass: `inttrajsim.evaluate(None)` was an AttributeError, a failed
+    `inttrajsim.simulate()` left its empty temporary folder behind."""
+    import tempfile
+
+    import inttrajsim
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    with pytest.raises(InputError, match="unknown driver"):
+        inttrajsim.simulate(driver="bogus", progress=False)
+    with pytest.raises(TypeError, match="routes"):
+        inttrajsim.simulate(driver="sumo", scale="ci", routes=123, progress=False)
+    assert list(tmp_path.iterdir()) == []
+    for bad in (None, 42):
+        with pytest.raises(TypeError, match="a Recording"):
+            inttrajsim.evaluate(bad)
+    with pytest.raises(InputError, match="no complete recording"):
+        inttrajsim.evaluate(tmp_path / "nowhere")
+    table = inttrajsim.evaluate(str(recording_dir))  # a recording folder is read
+    assert "Total" in set(table["Trajectory Cluster"])

@@ -12,6 +12,7 @@ and :func:`.evaluation.evaluate` (the metrics module's per-cluster table).
 
 from __future__ import annotations
 
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -33,17 +34,32 @@ def simulate(driver: str = "inttrajsim", plan: str = "paper", routes: str | Path
     from .pipeline import run_rollout
     from .recording import read_recording
 
+    if routes is not None and not isinstance(routes, (str, Path)):
+        raise TypeError(f"routes is a {type(routes).__name__}: pass the path of a SUMO route "
+                        f"file (str or Path)")
     folder = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="inttrajsim-"))
-    run_rollout(folder, driver, None if checkpoint is None else str(checkpoint), scale, seed,
-                duration, plan, sample, force, progress=progress, rules=rules,
-                replan_steps=replan_steps, routes=routes)
-    return read_recording(folder)
+    try:
+        run_rollout(folder, driver, None if checkpoint is None else str(checkpoint), scale,
+                    seed, duration, plan, sample, force, progress=progress, rules=rules,
+                    replan_steps=replan_steps, routes=routes)
+        return read_recording(folder)
+    except BaseException:
+        if out is None:  # the temporary folder was ours: leave nothing behind
+            shutil.rmtree(folder, ignore_errors=True)
+        raise
 
 
-def evaluate(rollout: Recording) -> pd.DataFrame:
-    """The traffic-engineering table of a Recording, one row per trajectory cluster (the
-    paper's columns; :mod:`.metrics`)."""
+def evaluate(rollout: Recording | str | Path) -> pd.DataFrame:
+    """The traffic-engineering table of a Recording (or of the recording folder at a path),
+    one row per trajectory cluster (the paper's columns; :mod:`.metrics`)."""
     from .evaluation import evaluate as evaluate_recording
     from .intersection_map import IntersectionMap
+    from .recording import read_recording
 
-    return evaluate_recording(rollout, IntersectionMap()).table
+    imap = IntersectionMap()
+    if isinstance(rollout, (str, Path)):
+        rollout = read_recording(rollout, imap=imap)
+    if not isinstance(rollout, Recording):
+        raise TypeError(f"evaluate takes a Recording (what inttrajsim.simulate returns) or "
+                        f"the path of a recording folder, not {type(rollout).__name__}")
+    return evaluate_recording(rollout, imap).table
