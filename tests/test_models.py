@@ -692,6 +692,8 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
                           ([*common, "--perturb", "2"], "from 0 to 1"),
                           ([*common, "--resume", last, "--foes"], "keeps its own"),
                           ([*common, "--resume", last, "--perturb", "0.5"], "keeps its own"),
+                          ([*common, "--resume", last], "has trained 1 epochs already"),
+                          (["--recipe", "", "--scale", "ci"], "no recipe ''"),
                           ([*common, "--fine-tune", str(base), "--frame", "world"],
                            "cannot change"),
                           ([*common[:2], "--scale", "paper", *common[4:], "--fine-tune",

@@ -451,3 +451,11 @@ def test_the_api_names_a_wrong_argument_and_leaves_no_temporary_folder(
         inttrajsim.evaluate(tmp_path / "nowhere")
     table = inttrajsim.evaluate(str(recording_dir))  # a recording folder is read
     assert "Total" in set(table["Trajectory Cluster"])
+
+
+@pytest.mark.parametrize("driver", ["sumo", "constant-velocity"])
+def test_a_demand_too_short_to_bring_a_vehicle_is_one_line(tmp_path, capsys, driver):
+    code, _, err = run(capsys, "simulate", "--driver", driver, "--scale", "ci", "--duration", "2",
+                       "--out", str(tmp_path / "run"), "--quiet")
+    assert code == 2 and "recorded no vehicle" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "run" / "recording.json").exists()

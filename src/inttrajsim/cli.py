@@ -71,7 +71,7 @@ def _train(args: argparse.Namespace) -> int:
     from .train import train
 
     values = given(args)
-    if args.recipe:
+    if args.recipe is not None:
         extra = sorted({*values} - {"seed"}) + [f for f in ("data", "fine_tune", "resume")
                                                 if getattr(args, f)]
         if extra:

@@ -185,7 +185,11 @@ def resume_config(checkpoint: str | Path, model: str, values: dict[str, Any]) ->
     """The configuration of the run in ``checkpoint``; ``values`` may raise its epochs and
     must otherwise repeat its options (a changed option is refused, not ignored)."""
     _check_values(values)
-    config = TrainConfig.from_dict(read_checkpoint(checkpoint, model)["config"])
+    ckpt = read_checkpoint(checkpoint, model)
+    config = TrainConfig.from_dict(ckpt["config"])
+    if "epochs" in values and values["epochs"] <= ckpt["epoch"]:
+        raise InputError(f"--epochs {values['epochs']}: {checkpoint} has trained "
+                         f"{ckpt['epoch']} epochs already; pass more to go on with it")
     changed = [options.BY_NAME[n].flag for n, v in values.items()
                if n != "epochs" and options.get(config, options.BY_NAME[n]) != v]
     if changed:

@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
+from .errors import InputError
 from .constants import STEP_LENGTH
 from .intersection_map import IntersectionMap
 from .provenance import code_version
@@ -165,6 +166,10 @@ def recording_table(raw: pd.DataFrame, ids: list[str], movements: list[tuple[str
     indices. Kinematics come from the positions over the whole trajectory; rows are kept from
     the vehicle's entry into the study area until it leaves.
     """
+    no_vehicle = ("the run recorded no vehicle in the study area (its demand is too short to "
+                  "bring one there): pass a longer --duration")
+    if raw.empty:
+        raise InputError(no_vehicle)
     raw = raw.sort_values(["vidx", "step"], kind="stable").reset_index(drop=True)
     vidx = raw["vidx"].to_numpy()
     start = np.r_[True, vidx[1:] != vidx[:-1]]
@@ -176,6 +181,8 @@ def recording_table(raw: pd.DataFrame, ids: list[str], movements: list[tuple[str
     entered = _cumany_by_group(inside, start)
     gone = _cumany_by_group(entered & ~inside, start)
     keep = entered & ~gone
+    if not keep.any():
+        raise InputError(no_vehicle)
 
     approach = np.array([m[0] for m in movements], dtype=object)
     maneuver = np.array([m[1] for m in movements], dtype=object)
