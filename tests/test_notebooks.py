@@ -87,3 +87,12 @@ def test_ci_scale_pipeline_through_all_notebooks(tmp_path):
     assert {"fig1_data_flow.png", "fig2_architecture.png", "fig3_map.png",
             "metrics_comparison.png", "sample_rollouts.png",
             "distribution_speed_mps.png", "metrics_intervals.png", "what_if_plans.png"} <= figures
+
+
+def test_the_readme_is_read_in_five_minutes():
+    """At most 12,000 characters: the project in short, the two commands, the recommended
+    driver, one headline and one what-if table, links; each experiment's story is in docs/."""
+    readme = (REPO_ROOT / "README.md").read_text()
+    assert len(readme) <= 12_000, len(readme)
+    assert "make reproduce" in readme and "make test" in readme
+    assert "--driver inttrajsim" in readme and "inttrajsim.simulate(" in readme

@@ -34,6 +34,7 @@ MEASURES = {
     "Red Light Violation %": "lower",
     "Unsafe Deceleration %": "lower",
     "TTC Events": "lower",
+    "footprint contact %": "lower",
 }
 
 
@@ -73,6 +74,9 @@ def plan_measures(table: pd.DataFrame) -> pd.DataFrame:
     total = rows[(rows["source"] == "table") & (rows["cluster"] == "Total")]
     for measure in ("Red Light Violation %", "Unsafe Deceleration %", "TTC Events"):
         parts[measure] = total[total["metric"] == measure].set_index(keys)["value"]
+    contact = rows[(rows["source"] == "outcomes") & (rows["metric"] == "footprint contact %")]
+    if len(contact):  # sweeps from before footprints were measured have none
+        parts["footprint contact %"] = contact.set_index(keys)["value"]
     return pd.concat([s.rename("value").reset_index().assign(measure=m)
                       for m, s in parts.items()], ignore_index=True)
 
