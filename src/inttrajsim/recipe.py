@@ -187,14 +187,14 @@ def resume_config(checkpoint: str | Path, model: str, values: dict[str, Any]) ->
     _check_values(values)
     ckpt = read_checkpoint(checkpoint, model)
     config = TrainConfig.from_dict(ckpt["config"])
-    if "epochs" in values and values["epochs"] <= ckpt["epoch"]:
-        raise InputError(f"--epochs {values['epochs']}: {checkpoint} has trained "
-                         f"{ckpt['epoch']} epochs already; pass more to go on with it")
     changed = [options.BY_NAME[n].flag for n, v in values.items()
                if n != "epochs" and options.get(config, options.BY_NAME[n]) != v]
     if changed:
         raise InputError(f"{', '.join(changed)}: {checkpoint} was trained with other values, "
                          f"and a resumed run keeps its own; start a new run or fine-tune")
+    if "epochs" in values and values["epochs"] <= ckpt["epoch"]:
+        raise InputError(f"--epochs {values['epochs']}: {checkpoint} has trained "
+                         f"{ckpt['epoch']} epochs already; pass more to go on with it")
     return replace(config, epochs=values.get("epochs", config.epochs))
 
 
