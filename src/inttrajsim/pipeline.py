@@ -341,8 +341,10 @@ def evaluate_into(recording: str | Path, out: str | Path) -> pd.DataFrame:
 
 
 def evaluate_open_loop(checkpoints: list[str | Path], data_dir: str | Path, out_dir: str | Path,
-                       device: str = "auto", progress: bool = True) -> Path:
-    """Evaluate each checkpoint and constant velocity on the recording ``data_dir``.
+                       device: str = "auto", progress: bool = True,
+                       exemplars: int | None = None) -> Path:
+    """Evaluate each checkpoint and constant velocity on the recording ``data_dir``: every
+    exemplar, or ``exemplars`` of them evenly spaced (:attr:`.scales.Scale.open_loop_exemplars`).
 
     Writes ``out_dir/open_loop.csv`` (one row per predictor) and returns its path.
     """
@@ -358,6 +360,8 @@ def evaluate_open_loop(checkpoints: list[str | Path], data_dir: str | Path, out_
     ex = load_exemplars(data_dir, progress=progress)
     tensors = exemplar_tensors(ex.arrays)
     index = np.arange(len(ex))
+    if exemplars is not None and exemplars < len(index):
+        index = np.unique(np.linspace(0, len(ex) - 1, exemplars).astype(int))
     sha = ex.meta["parquet_sha256"]
     rows = [{"predictor": CONSTANT_VELOCITY, "exemplars": len(index),
              **constant_velocity_metrics(tensors, index), "checkpoint": "", "data_sha256": sha}]

@@ -20,13 +20,15 @@ MAX_SEED = 2**31 - 1 - EVAL_SEED_OFFSET
 class Scale:
     """Sizes of one scale. Durations are the demand horizons in simulated seconds;
     ``training``: the defaults of a training run (:class:`.checkpoint.TrainConfig` fields; the
-    CLI's --epochs and --seed override them)."""
+    CLI's --epochs and --seed override them); ``open_loop_exemplars``: how many evaluation
+    exemplars (evenly spaced) the notebooks' open-loop evaluation takes (None: all)."""
 
     name: str
     train_duration: float
     eval_duration: float
     description: str
     training: dict = field(default_factory=dict)
+    open_loop_exemplars: int | None = None
 
 
 #: ``paper`` training: the 6 h recording with the last 10 % of its time held out (an evenly
@@ -38,7 +40,7 @@ SCALES: dict[str, Scale] = {
     "ci": Scale("ci", 600.0, 300.0, "plumbing only: minutes on 2 cores, numbers not meaningful",
                 dict(epochs=2, batch_size=256, exemplars_per_epoch=None, learning_rate=1e-3,
                      lr_decay=0.9, grad_clip=5.0, beta_max=1.0, anneal_epochs=1.0,
-                     val_fraction=0.1, val_exemplars=2_000)),
+                     val_fraction=0.1, val_exemplars=2_000), open_loop_exemplars=2_000),
     "paper": Scale("paper", 21600.0, 4000.0, "the paper's sizes: 6 h training, 4000 s evaluation",
                    dict(epochs=10, batch_size=512, exemplars_per_epoch=700_000,
                         learning_rate=1e-3, lr_decay=0.85, grad_clip=5.0, beta_max=1.0,
