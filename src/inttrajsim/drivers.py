@@ -52,10 +52,9 @@ def make_driver(name: str, checkpoint: str | None = None, sample: bool = False,
 def recommended_checkpoint(model: str) -> Path:
     """The recommended recipe's committed checkpoint of ``model`` (``results/paper/
     checkpoints/RECIPE/MODEL/best.pt`` in the checkout); :class:`InputError` if absent."""
-    from .recipe import RECOMMENDED
+    from .recipe import RECOMMENDED, checkpoint_dir
 
-    path = (Path(__file__).resolve().parents[2] / "results" / "paper" / "checkpoints"
-            / RECOMMENDED / model / "best.pt")
+    path = checkpoint_dir(RECOMMENDED, root=Path(__file__).resolve().parents[2]) / model / "best.pt"
     if not path.is_file():
         raise InputError(f"no recommended checkpoint at {path}: pass --checkpoint, or train it "
                          f"with `inttrajsim train --recipe {RECOMMENDED} --model {model} --out "

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from .errors import InputError
-from .recipe import AS_SPECIFIED, RECOMMENDED
+from .recipe import AS_SPECIFIED, RECOMMENDED, checkpoint_dir
 from .registry import DRIVERS as ALL_DRIVERS, LEARNED_DRIVERS
 from .scales import Scale, get_scale
 
@@ -145,7 +145,7 @@ def run_notebook(name: str, parameters: dict, root: Path, scale: str,
 
 def checkpoint_path(root: Path, scale: str, model: str, recipe: str = RECOMMENDED) -> Path:
     """Where the best checkpoint of ``model`` trained with ``recipe`` at ``scale`` lives."""
-    return root / "results" / scale / "checkpoints" / recipe / model / "best.pt"
+    return checkpoint_dir(recipe, scale, root=root) / model / "best.pt"
 
 
 def reproduce(scale: str = "paper", seed: int = 42, from_scratch: bool = False,

@@ -126,6 +126,17 @@ _CHILD_RESULT = ".rollout-result.tmp"
 CRASH_PLACEMENTS_NAME = "crash_placements.csv"
 
 
+def _route_file(routes: str | Path | None):
+    """The checked route file (:func:`.routes.check_routes` against the compiled map), or
+    None: the parent checks it before the child starts, the child reads it the same way."""
+    if routes is None:
+        return None
+    from .routes import check_routes, network_edges
+    from .scenario import compile_network
+
+    return check_routes(routes, network_edges(compile_network()))
+
+
 def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
                 scale: str = "paper", seed: int = DEFAULT_SEED, duration: float | None = None,
                 plan: str = "paper", sample: bool = False, force: bool = False,
@@ -159,12 +170,7 @@ def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
     driver_seed = seed if driver_seed is None else driver_seed
     the_driver = make_driver(driver, checkpoint, sample=sample, seed=driver_seed, imap=imap,
                              rules=rules, replan_steps=replan_steps)
-    route_file = None
-    if routes is not None:
-        from .routes import check_routes, network_edges
-        from .scenario import compile_network
-
-        route_file = check_routes(routes, network_edges(compile_network()))
+    route_file = _route_file(routes)
     horizon = (duration if duration is not None else
                route_file.last_depart + 1.0 if route_file else sizes.eval_duration)
     scenario = Scenario(load_plan(plan, n_links=imap.n_links), eval_seed(seed), horizon,
@@ -263,12 +269,7 @@ def rollout_child() -> None:
         driver = make_driver(job["driver"], job["checkpoint"], sample=job["sample"],
                              seed=job["seed"], imap=imap, rules=tuple(job["rules"]),
                              replan_steps=job["replan_steps"])
-        route_file = None
-        if job.get("routes"):
-            from .routes import check_routes, network_edges
-            from .scenario import compile_network
-
-            route_file = check_routes(job["routes"], network_edges(compile_network()))
+        route_file = _route_file(job.get("routes"))
         scenario = Scenario(load_plan(job["plan"], n_links=imap.n_links), job["scenario_seed"],
                             job["duration"], routes=route_file)
         recording = simulate(scenario, driver, imap, progress=job["progress"],
@@ -372,14 +373,6 @@ def evaluate_open_loop(checkpoints: list[str | Path], data_dir: str | Path, out_
     return write_table(rows, Path(out_dir) / "open_loop.csv")
 
 
-def recipe_checkpoint_dir(recipe: str, scale: str = "paper", seed: int = 0,
-                          root: str | Path = ".") -> Path:
-    """Where a recipe run's checkpoints live: ``results/SCALE/checkpoints/RECIPE[_seedN]/``,
-    one folder per model (its last stage; earlier stages under ``MODEL/stages/STAGE``)."""
-    return Path(root) / "results" / scale / "checkpoints" / (
-        recipe if seed == 0 else f"{recipe}_seed{seed}")
-
-
 def train_recipe(name: str, scale: str = "paper", models: tuple[str, ...] | None = None,
                  seed: int = 0, out: str | Path | None = None, data_dir: str | Path = "data",
                  device: str = "auto", threads: int | None = None,
@@ -392,7 +385,8 @@ def train_recipe(name: str, scale: str = "paper", models: tuple[str, ...] | None
     ``last.pt``, so rerunning the same command after an interruption finishes the recipe.
     ``seed`` seeds every stage (its replicate runs)."""
     from .checkpoint import BEST_NAME, LAST_NAME, read_checkpoint
-    from .recipe import fine_tune_config, get_recipe, new_config, resume_config, stage_values
+    from .recipe import (checkpoint_dir, fine_tune_config, get_recipe, new_config,
+                         resume_config, stage_values)
     from .train import train
 
     recipe = get_recipe(name)
@@ -406,7 +400,7 @@ def train_recipe(name: str, scale: str = "paper", models: tuple[str, ...] | None
     if out is not None and not str(out).strip():
         raise InputError("--out is empty: pass the path of a folder (or leave --out out for "
                          "the recipe's own)")
-    out = Path(out) if out is not None else recipe_checkpoint_dir(name, scale, seed)
+    out = Path(out) if out is not None else checkpoint_dir(name, scale, seed)
     data = {}
     for spec in recipe.recordings.values():  # every recording first: no long run fails late
         folder = Path(data_dir) / scale / spec.name

@@ -112,6 +112,14 @@ def _parse(path: Path) -> Recipe:
     return recipe
 
 
+def checkpoint_dir(recipe: str, scale: str = "paper", seed: int = 0,
+                   root: str | Path = ".") -> Path:
+    """Where a recipe run's checkpoints live: ``results/SCALE/checkpoints/RECIPE[_seedN]/``,
+    one folder per model (its last stage; earlier stages under ``MODEL/stages/STAGE``)."""
+    return Path(root) / "results" / scale / "checkpoints" / (
+        recipe if seed == 0 else f"{recipe}_seed{seed}")
+
+
 def recipe_names() -> list[str]:
     return sorted(p.stem for p in RECIPE_DIR.glob("*.toml"))
 
