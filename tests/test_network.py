@@ -188,3 +188,34 @@ def test_plan_paper_wb_left_permissive_eb_left_protected(imap, paper_plan):
     # netconvert's right of way: the WB left yields to EB through and right
     response = _requests(imap.net_file)[wbl]
     assert all(response[i] == "1" for i in eb_through_right)
+
+
+def test_the_loops_fused_map_queries_give_the_plain_ones_bit_for_bit(imap):
+    """``placements`` (the loop's placement of its vehicles) and ``links.track_links`` (the
+    learned driver's link tracking) are compiled fusions of plain queries: the same numbers, to
+    the bit, on random positions over the study area and beyond (every movement, every heading,
+    previous link states of every kind, positions in and around the junction)."""
+    from inttrajsim.links import LinkRule, carry_links, observed_links, track_links
+
+    rng = np.random.default_rng(4)
+    xy = np.r_[rng.uniform(-80.0, 80.0, (3000, 2)), rng.uniform(-15.0, 15.0, (2000, 2)),
+               imap.junction_polygon]  # the polygon's own corners: on its boundary
+    n = len(xy)
+    movement = rng.integers(0, len(imap.movement_keys), n)
+    distance, along = imap.placements(xy, movement)
+    assert np.array_equal(distance, imap.nearest_lane(xy)[1])
+    assert np.array_equal(along, imap.route_position(xy, movement))
+
+    heading = rng.uniform(-np.pi, np.pi, n)
+    movement[::7] = -1
+    previous_link = rng.integers(-1, imap.n_links, n)
+    previous_exit = rng.random(n) < 0.3
+    rule = LinkRule.from_map(imap)
+    lane, _ = imap.nearest_lane(xy, heading, movement)
+    observed, on_exit = observed_links(rule, lane, imap.in_junction(xy), movement)
+    link, reached = carry_links(observed, on_exit, previous_link, previous_exit)
+    fused, fused_reached, code = track_links(rule, imap, xy, heading, movement,
+                                             2 * previous_link + previous_exit)
+    assert np.array_equal(fused, link) and np.array_equal(fused_reached, reached)
+    assert np.array_equal(code, 2 * link + reached)
+    assert on_exit.any() and (observed >= 0).any() and (observed < 0).any()

@@ -49,7 +49,7 @@ from .constants import STEP_LENGTH
 from .driver_base import WARMUP_STEPS, Driver, LiveScene
 from .errors import InputError
 from .features import HEADING_MIN_STEP
-from .intersection_map import IntersectionMap
+from .intersection_map import STUDY_HALF_WIDTH, IntersectionMap
 from .scenario import Scenario
 from .recording import Recording
 from .sumo_run import RAW_COLUMNS, SumoRun, recording_table
@@ -188,11 +188,13 @@ class _Fleet:
             self._free.append(self.slot.pop(vid))
 
     def window(self, slots: np.ndarray, step: int) -> np.ndarray:
-        """(n, steps, 2) oldest first, ending at ``step``; NaN before each vehicle's entry."""
+        """(n, steps, 2) oldest first, ending at ``step``; NaN before each vehicle's entry.
+
+        The NaN are the buffer's own: a slot is all NaN when a vehicle gets it, and a vehicle
+        in the study area is pushed at every step, so the ring's cells it has not yet written
+        are the ones before its entry."""
         order = (step + 1 + np.arange(self.steps)) % self.steps
-        out = self.buffer[slots][:, order]
-        out[np.arange(self.steps)[None] < (self.steps - self.count[slots])[:, None]] = np.nan
-        return out
+        return self.buffer[slots[:, None], order]
 
 
 class _Stopwatch:
@@ -305,10 +307,10 @@ class _Loop:
         """The step's vehicles, at the driver's positions where it drives them; appends the
         step's raw rows."""
         fleet, ids = self.fleet, list(results)
-        values = [results[v] for v in ids]
-        sumo_xy = np.array([r[_VARIABLES[0]] for r in values], dtype=np.float64).reshape(-1, 2)
-        sumo_angle = np.array([r[_VARIABLES[1]] for r in values], dtype=np.float64)
-        route_distance = np.array([r[_VARIABLES[2]] for r in values], dtype=np.float64)
+        position, angle_of, distance_of = _VARIABLES
+        sumo = np.array([(*r[position], r[angle_of], r[distance_of]) for r in results.values()],
+                        dtype=np.float64).reshape(-1, 4)  # x, y, angle, distance along route
+        sumo_xy, sumo_angle, route_distance = sumo[:, :2], sumo[:, 2], sumo[:, 3]
         slots = fleet.lookup(ids)
         driven = (slots >= 0) & fleet.driven[slots]  # the driver's vehicles: its own positions
         xy = np.where(driven[:, None], fleet.xy[slots], sumo_xy)
@@ -323,13 +325,16 @@ class _Loop:
     def retire_left(self, seen: _Observed) -> np.ndarray:
         """Remove the driver's vehicles that left the study area (``completed`` on an exit
         lane); forget the ones SUMO drives on outside it. Returns which are inside."""
-        inside = self.imap.in_study_area(seen.xy)
-        left = np.flatnonzero(~inside & seen.driven)
+        inside = np.abs(seen.xy).max(axis=1) <= STUDY_HALF_WIDTH  # imap.in_study_area
+        outside = ~inside
+        if not (outside & (seen.slots >= 0)).any():
+            return inside
+        left = np.flatnonzero(outside & seen.driven)
         if len(left):
             for k, lane in zip(left, self.imap.match(seen.xy[left]).lane_id):
                 on_exit = lane and self.imap.lanes[lane].kind == "exit"
                 self.remove(seen.ids[k], "completed" if on_exit else "left_study_area")
-        for k in np.flatnonzero(~inside & ~seen.driven & (seen.slots >= 0)):
+        for k in np.flatnonzero(outside & ~seen.driven & (seen.slots >= 0)):
             self.fleet.drop(seen.ids[k])  # SUMO drives it on; no longer in any scene
         return inside
 
@@ -345,9 +350,8 @@ class _Loop:
         taken, at = scene_slots[new], scene[new]
         fleet.driven[taken], fleet.since[taken] = True, step
         fleet.xy[taken], fleet.heading[taken] = seen.xy[at], seen.heading[at]
-        fleet.distance[taken] = self.imap.nearest_lane(seen.xy[at])[1]
-        fleet.route_offset[taken] = seen.route_distance[at] - self.imap.route_position(
-            seen.xy[at], fleet.movement[taken])
+        fleet.distance[taken], along = self.imap.placements(seen.xy[at], fleet.movement[taken])
+        fleet.route_offset[taken] = seen.route_distance[at] - along
         for k in new:  # no safe speed, no limits on acceleration, no right of way
             libsumo.vehicle.setSpeedMode(scene_ids[k], _DRIVER_SPEED_MODE)
         self.handed_over.update(scene_ids[k] for k in new)
@@ -376,8 +380,15 @@ class _Loop:
         SUMO's copies going towards them; a NaN or infinite prediction removes its vehicle."""
         fleet, imap = self.fleet, self.imap
         finite = np.isfinite(nxt).all(axis=1)
-        distance = np.full(len(nxt), np.inf)
-        distance[finite] = imap.nearest_lane(nxt[finite])[1]  # the next step's off-map check
+        every = finite.all()
+        # The next step's off-map check (the distance to the nearest lane) and the position
+        # along the route, for SUMO's copy, in one compiled pass.
+        if every:
+            distance, along = imap.placements(nxt, fleet.movement[own])
+        else:
+            distance, along = np.full(len(nxt), np.inf), np.full(len(nxt), np.nan)
+            distance[finite], along[finite] = imap.placements(nxt[finite],
+                                                              fleet.movement[own[finite]])
         moved = nxt - fleet.xy[own]
         turned = np.hypot(moved[:, 0], moved[:, 1]) > HEADING_MIN_STEP
         new_heading = np.where(turned, np.arctan2(moved[:, 1], moved[:, 0]), fleet.heading[own])
@@ -388,10 +399,13 @@ class _Loop:
             self.log.record(step, vids, nxt)
         # SUMO's copy of each vehicle goes on along its route at the speed that brings it to
         # the driver's position along the route (never backwards; see the module docstring).
-        along = np.full(len(nxt), np.nan)
-        along[finite] = imap.route_position(nxt[finite], fleet.movement[kept])
         speed = np.clip((along - (route_distance - fleet.route_offset[own])) / STEP_LENGTH,
                         0.0, None)
+        set_speed = libsumo.vehicle.setSpeed
+        if every:
+            for vid, v in zip(vids, speed.tolist()):
+                set_speed(vid, v)
+            return
         for vid, ok, v in zip(vids, finite.tolist(), speed.tolist()):
             if ok:
                 libsumo.vehicle.setSpeed(vid, v)

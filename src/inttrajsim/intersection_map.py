@@ -19,7 +19,7 @@ import pandas as pd
 import sumolib
 from matplotlib.path import Path as MplPath
 
-from .geometry import Polyline, PolylineSet, finite_points
+from .geometry import Polyline, PolylineSet, finite_points, project_point
 from .scenario import TLS_ID, compile_network
 
 #: Half-width (m) of the study area, the square around the junction centre in which vehicles are
@@ -82,6 +82,43 @@ def _nearest_lanes(xy: np.ndarray, heading: np.ndarray, use_heading: bool, codes
     return lane, distance
 
 
+@numba.njit
+def _placements(xy: np.ndarray, codes: np.ndarray, matcher: tuple, lines: tuple,
+                of_movement: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`IntersectionMap.placements`: the distance of :meth:`IntersectionMap.nearest_lane`
+    (no heading, movement unknown) and the arc length of :meth:`IntersectionMap.route_position`
+    of every row, the same arithmetic as theirs (the same kernels, first minima)."""
+    n = len(xy)
+    _, distance = _nearest_lanes(xy, np.zeros(n), False, np.full(n, -1, dtype=np.int64),
+                                 matcher)
+    along = np.empty(n)
+    for i in range(n):
+        best, s_best = np.inf, 0.0
+        for line in range(of_movement.shape[1]):
+            s, offset, _, _ = project_point(xy[i, 0], xy[i, 1], line, lines)
+            cost = abs(offset) if of_movement[codes[i], line] else np.inf
+            if line == 0 or cost < best:  # argmin: the first minimum
+                best, s_best = cost, s
+        along[i] = s_best
+    return distance, along
+
+
+@numba.njit
+def _lane_kinds(xy: np.ndarray, heading: np.ndarray, codes: np.ndarray, matcher: tuple,
+                lane_kind: np.ndarray, box: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`IntersectionMap.nearest_lane`'s lane of every row (with headings), and where its
+    lane is an approach or exit lane (kinds 0, 2 of ``lane_kind``, by lane index, off-lane
+    last) and the position lies in the junction polygon's bounding ``box`` (x0, y0, x1, y1):
+    the rows whose junction test can matter."""
+    lane, _ = _nearest_lanes(xy, heading, True, codes, matcher)
+    maybe = np.zeros(len(xy), dtype=np.bool_)
+    for i in range(len(xy)):
+        kind = lane_kind[lane[i]]
+        maybe[i] = ((kind == 0 or kind == 2) and box[0] <= xy[i, 0] <= box[2]
+                    and box[1] <= xy[i, 1] <= box[3])
+    return lane, maybe
+
+
 @dataclass(frozen=True)
 class Lane:
     """One SUMO lane. ``kind`` is approach (into the junction), exit (out of it) or internal."""
@@ -137,6 +174,9 @@ class IntersectionMap:
         self.junction_polygon = np.asarray(node.getShape(), dtype=np.float64)
         self._junction_path = MplPath(np.vstack([self.junction_polygon,
                                                  self.junction_polygon[:1]]), closed=True)
+        #: The junction polygon's bounding box (x0, y0, x1, y1): no point outside it is in it.
+        self._junction_box = np.r_[self.junction_polygon.min(axis=0),
+                                   self.junction_polygon.max(axis=0)]
 
         lanes: dict[str, Lane] = {}
         links: list[Link] = []
@@ -365,6 +405,19 @@ class IntersectionMap:
     def route_position(self, xy: np.ndarray, movement: np.ndarray) -> np.ndarray:
         """The arc length of :meth:`route_projection`."""
         return self.route_projection(xy, movement)[0]
+
+
+    def placements(self, xy: np.ndarray, movement: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The closed loop's two questions about the positions it places, in one compiled pass:
+        the distance to the nearest lane centre line (``nearest_lane(xy)[1]``) and the arc
+        length along each vehicle's own route (``route_position(xy, movement)``), the same
+        numbers as those two give."""
+        xy = finite_points(xy)
+        codes = np.asarray(movement, dtype=np.int64)
+        if codes.shape != (len(xy),) or ((codes < 0) | (codes >= len(self.movement_keys))).any():
+            raise ValueError("placements needs one known movement code per position")
+        lines, of_movement = self._movement_links
+        return _placements(xy, codes, self._matcher, lines.arrays, of_movement)
 
     @cached_property
     def _lane_id_or_off(self) -> np.ndarray:

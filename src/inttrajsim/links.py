@@ -11,12 +11,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import pandas as pd
 
-from .intersection_map import MANEUVERS, IntersectionMap
+from .intersection_map import MANEUVERS, IntersectionMap, _lane_kinds
 
 _KIND_CODES = {"approach": 0, "internal": 1, "exit": 2}
+_APPROACH, _INTERNAL, _EXIT = 0, 1, 2
 _OFF_LANE = 3
 
 
@@ -35,6 +37,56 @@ class LinkRule:
         table = np.vstack([imap.approach_link_table[:len(imap.lane_ids)],
                            np.full((1, len(MANEUVERS)), -1)])
         return cls(lane_kind=kind, link_table=table, movement_maneuver=maneuver)
+
+
+@numba.njit
+def _observe_and_carry(lane_index: np.ndarray, in_junction: np.ndarray, movement: np.ndarray,
+                       lane_kind: np.ndarray, link_table: np.ndarray,
+                       movement_maneuver: np.ndarray, previous: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`observed_links` then :func:`carry_links` of every row, element by element; the
+    previous and the new state of each vehicle as one code, ``2 * link + reached_exit``."""
+    n = len(lane_index)
+    link = np.empty(n, dtype=np.int64)
+    reached = np.empty(n, dtype=np.bool_)
+    code = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        kind = lane_kind[lane_index[i]]  # off-lane (-1): the last row
+        maneuver = movement_maneuver[movement[i]]  # unknown (-1): the last row
+        known = (kind == _INTERNAL or (kind == _APPROACH and not in_junction[i])) \
+            and maneuver >= 0
+        observed = link_table[lane_index[i], max(maneuver, 0)] if known else -1
+        link[i] = observed if observed >= 0 else previous[i] >> 1
+        reached[i] = (previous[i] & 1) == 1 or (kind == _EXIT and not in_junction[i])
+        code[i] = 2 * link[i] + (1 if reached[i] else 0)
+    return link, reached, code
+
+
+#: The link state code (:func:`track_links`) of a vehicle new to the scene: no link, exit
+#: lane not reached.
+NO_LINK_CODE = -2
+
+
+def track_links(rule: LinkRule, imap: IntersectionMap, current: np.ndarray, heading: np.ndarray,
+                movement: np.ndarray, previous: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One step of the closed loop's link tracking in two compiled passes: the map match of
+    ``imap.nearest_lane(current, heading, movement)``, :func:`observed_links` and
+    :func:`carry_links`, the same results as those three. Each vehicle's state is one code
+    ``2 * link + reached_exit`` (``previous``; :data:`NO_LINK_CODE` for a vehicle new to the
+    scene). Returns the link, whether the exit lane is reached, and the new codes. The
+    junction test runs only where it can change the answer: positions on approach or exit
+    lanes within the junction polygon's bounding box."""
+    current = np.ascontiguousarray(current, dtype=np.float64).reshape(-1, 2)
+    movement = np.ascontiguousarray(movement, dtype=np.int64)
+    lane, maybe = _lane_kinds(current, np.ascontiguousarray(heading, dtype=np.float64),
+                              movement, imap._matcher, rule.lane_kind, imap._junction_box)
+    in_junction = np.zeros(len(current), dtype=bool)
+    if maybe.any():
+        in_junction[maybe] = imap.in_junction(current[maybe])
+    return _observe_and_carry(lane, in_junction, movement, rule.lane_kind, rule.link_table,
+                              rule.movement_maneuver,
+                              np.ascontiguousarray(previous, dtype=np.int64))
 
 
 def observed_links(rule: LinkRule, lane_index: np.ndarray, in_junction: np.ndarray,

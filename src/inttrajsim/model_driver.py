@@ -50,7 +50,7 @@ from .driver_base import LiveScene
 from .errors import InputError
 from .features import WINDOW, FeatureMap, Features, Scene, build_features, feature_shapes
 from .intersection_map import IntersectionMap
-from .links import LinkRule, carry_links, observed_links
+from .links import NO_LINK_CODE, LinkRule, track_links
 from .constants import STEP_LENGTH, SUMO_DECEL
 from .models import TrajectoryModel
 from .checkpoint import load_checkpoint
@@ -62,8 +62,6 @@ _EXPORT_LOCK = threading.Lock()
 #: about twice the CPU time for the same call at every batch size from 1 to 50, and the sweep's
 #: workers each have one core (docs/benchmarks.md).
 INFERENCE_THREADS = 1
-#: The link state of a vehicle new to the scene (:func:`.links.carry_links`).
-_NO_LINK = (-1, False)
 
 
 class _Plan(torch.nn.Module):
@@ -201,7 +199,9 @@ class ModelDriver:
                          **({"rules": list(self.rules)} if self.rules else {}),
                          **({"replan_steps": replan_steps, "planning": PLANNING}
                             if replan_steps != 1 else {})}
-        self._links: dict[str, tuple[int, bool]] = {}
+        #: Each scene vehicle's link state, ``2 * link + reached_exit``
+        #: (:func:`.links.track_links`).
+        self._links: dict[str, int] = {}
         #: Each controlled vehicle's last plan: the step it was made at and its steps (N, 2).
         self._plans: dict[str, tuple[int, np.ndarray]] = {}
         #: Seconds spent building features and running the model (the closed-loop benchmark):
@@ -223,18 +223,14 @@ class ModelDriver:
         history = np.asarray(scene.history, dtype=np.float64)
         valid = np.isfinite(history).all(axis=-1)
         positions = np.where(valid[..., None], history, 0.0)
-        movement = scene.movement
-        current = positions[:, -1]
-        lane_index, _ = self.imap.nearest_lane(current, scene.heading, movement)
-        observed, on_exit = observed_links(self.link_rule, lane_index,
-                                           self.imap.in_junction(current), movement)
+        ids = scene.vehicle_ids
         get = self._links.get
-        previous = [get(v, _NO_LINK) for v in scene.vehicle_ids]
-        link, reached = carry_links(observed, on_exit,
-                                    np.fromiter((p[0] for p in previous), np.int64, len(previous)),
-                                    np.fromiter((p[1] for p in previous), bool, len(previous)))
+        # map matching, observed_links and carry_links in compiled passes (links.track_links)
+        link, reached, code = track_links(
+            self.link_rule, self.imap, positions[:, -1], scene.heading, scene.movement,
+            np.fromiter((get(v, NO_LINK_CODE) for v in ids), np.int64, len(ids)))
         # Vehicles that left the scene are forgotten: a vehicle is in every scene until it leaves.
-        self._links = dict(zip(scene.vehicle_ids, zip(link.tolist(), reached.tolist())))
+        self._links = dict(zip(ids, code.tolist()))
         return positions, valid, link, reached
 
     def features(self, scene: LiveScene, replanned: np.ndarray | None = None
