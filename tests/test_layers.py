@@ -41,13 +41,13 @@ def test_no_import_cycle():
 #: docs/DESIGN.md section 11, bottom first: a module may import from its own layer and below.
 LAYERS = (
     ("__init__", "errors", "constants", "provenance", "scales", "registry", "fileio", "geometry"),
-    ("scenario", "intersection_map", "links", "routes"),
+    ("scenario", "intersection_map", "links", "routes", "footprints"),
     ("features", "recording"),
     ("sumo_run", "groundtruth", "dataset"),
     ("models", "options", "checkpoint", "penalties", "perturbation", "open_loop", "recipe",
      "train"),
-    ("driver_base", "model_driver", "drivers", "closed_loop"),
-    ("metrics", "footprints", "outcomes", "macro", "ssm", "realism", "tables", "evaluation",
+    ("driver_base", "safety", "model_driver", "drivers", "closed_loop"),
+    ("metrics", "outcomes", "macro", "ssm", "realism", "tables", "evaluation",
      "exam"),
     ("intervals", "what_if", "figures"),
     ("pipeline", "sweep", "notebook", "api", "cli"),

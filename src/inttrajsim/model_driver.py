@@ -54,6 +54,7 @@ from .links import NO_LINK_CODE, LinkRule, track_links
 from .constants import STEP_LENGTH, SUMO_DECEL
 from .models import TrajectoryModel
 from .checkpoint import load_checkpoint
+from .safety import KeepClear
 
 
 _EXPORT_LOCK = threading.Lock()
@@ -139,8 +140,9 @@ def _actor_signal(link: np.ndarray, reached_exit: np.ndarray, state: str) -> np.
 #: step may not be slower than the vehicle's last one by more than
 #: :data:`.constants.SUMO_DECEL` per second (a shorter step is lengthened to that speed along
 #: its own direction, along the route where it has none): the braking capability SUMO gives
-#: the same cars.
-RULES = ("decel_limit", "hold_at_red", "no_reverse")
+#: the same cars. ``keep_clear``: the safety layer of :mod:`.safety`, applied after the others:
+#: a step that would put the vehicle's footprint into another's is shortened.
+RULES = ("decel_limit", "hold_at_red", "keep_clear", "no_reverse")
 #: Speed (m/s) below which ``hold_at_red`` holds a car still.
 HOLD_SPEED = 1.0
 #: Most steps of a plan a learned driver may drive before it plans again: the horizon.
@@ -185,6 +187,7 @@ class ModelDriver:
         check_replan_steps(replan_steps)
         self.replan_steps = replan_steps
         self.rules = tuple(sorted(set(rules)))
+        self.keep_clear = KeepClear() if "keep_clear" in self.rules else None
         self.checkpoint = str(checkpoint)
         self.name = name
         self.checkpoint_sha256 = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()
@@ -300,6 +303,8 @@ class ModelDriver:
                                                    scene.signal_state)
             step = self._apply_rules(step, current, np.asarray(scene.history)[
                 scene.controlled, -2], scene.movement[scene.controlled])
+            if self.keep_clear is not None:
+                step = self.keep_clear(scene, step)
         self.timing_s["model"] += time.perf_counter() - built
         self.cpu_s["model"] += time.process_time() - built_cpu
         return current + step
