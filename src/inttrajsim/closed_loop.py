@@ -42,6 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import libsumo
+import numba
 import numpy as np
 import pandas as pd
 
@@ -213,6 +214,52 @@ class _Stopwatch:
         self._last, self._last_cpu = now, cpu
 
 
+@numba.njit
+def _merge(slots: np.ndarray, driven_of: np.ndarray, xy_of: np.ndarray, heading_of: np.ndarray,
+           sumo: np.ndarray) -> tuple[np.ndarray, ...]:
+    """:meth:`_Loop.observe`'s arrays in one pass (numpy's arithmetic, element by element):
+    per vehicle on the network, whether the driver drives it (its slot, -1 for none, is
+    driven), its position and heading (the driver's where it drives it, else SUMO's: ``sumo``
+    rows x, y, angle in degrees), its angle in SUMO's convention, and whether it is inside the
+    study area (:meth:`.IntersectionMap.in_study_area`); and whether any vehicle with a slot
+    is outside it."""
+    n = len(slots)
+    driven = np.zeros(n, dtype=np.bool_)
+    xy, heading, angle = np.empty((n, 2)), np.empty(n), np.empty(n)
+    inside = np.empty(n, dtype=np.bool_)
+    any_left = False
+    for i in range(n):
+        slot = slots[i]
+        if slot >= 0 and driven_of[slot]:
+            driven[i] = True
+            xy[i, 0], xy[i, 1] = xy_of[slot, 0], xy_of[slot, 1]
+            heading[i] = heading_of[slot]
+            angle[i] = 90.0 - np.degrees(heading_of[slot])
+        else:
+            xy[i, 0], xy[i, 1] = sumo[i, 0], sumo[i, 1]
+            heading[i] = np.radians(90.0 - sumo[i, 2])
+            angle[i] = sumo[i, 2]
+        inside[i] = max(abs(xy[i, 0]), abs(xy[i, 1])) <= STUDY_HALF_WIDTH
+        any_left |= slot >= 0 and not inside[i]
+    return driven, xy, heading, angle, inside, any_left
+
+
+@numba.njit
+def _stalled(slots: np.ndarray, driven_of: np.ndarray, distance_of: np.ndarray,
+             since_of: np.ndarray, step: int, lifetime_steps: int) -> np.ndarray:
+    """:meth:`_Loop.retire_stalled`'s verdict per scene vehicle: 0 stays, 1 off the map, 2 past
+    the lifetime cap."""
+    verdict = np.zeros(len(slots), dtype=np.int64)
+    for i in range(len(slots)):
+        slot = slots[i]
+        if driven_of[slot]:
+            if distance_of[slot] > OFF_MAP_DISTANCE_M:
+                verdict[i] = 1
+            elif step - since_of[slot] >= lifetime_steps:
+                verdict[i] = 2
+    return verdict
+
+
 def _raw_frame(steps: list[tuple[np.ndarray, ...]]) -> pd.DataFrame:
     """The raw rows (:data:`.sumo_run.RAW_COLUMNS`) of the loop's steps, each step given as
     its column arrays."""
@@ -241,6 +288,8 @@ class _Observed:
     xy: np.ndarray
     heading: np.ndarray
     route_distance: np.ndarray
+    inside: np.ndarray  # in the study area
+    any_left: bool  # a vehicle with a slot is outside the study area
 
 
 class _Loop:
@@ -310,25 +359,23 @@ class _Loop:
         position, angle_of, distance_of = _VARIABLES
         sumo = np.array([(*r[position], r[angle_of], r[distance_of]) for r in results.values()],
                         dtype=np.float64).reshape(-1, 4)  # x, y, angle, distance along route
-        sumo_xy, sumo_angle, route_distance = sumo[:, :2], sumo[:, 2], sumo[:, 3]
         slots = fleet.lookup(ids)
-        driven = (slots >= 0) & fleet.driven[slots]  # the driver's vehicles: its own positions
-        xy = np.where(driven[:, None], fleet.xy[slots], sumo_xy)
-        heading = np.where(driven, fleet.heading[slots], np.radians(90.0 - sumo_angle))
-        angle = np.where(driven, 90.0 - np.degrees(fleet.heading[slots]), sumo_angle)
+        # the driver's vehicles are where it put them, the others where SUMO has them
+        driven, xy, heading, angle, inside, any_left = _merge(slots, fleet.driven, fleet.xy,
+                                                              fleet.heading, sumo)
         index = self.run.vehicle_index
         self.raw.append((np.fromiter((index[v] for v in ids), np.int64, len(ids)),
                          np.full(len(ids), step), xy[:, 0], xy[:, 1], angle,
                          driven.astype(np.int64)))
-        return _Observed(ids, slots, driven, xy, heading, route_distance)
+        return _Observed(ids, slots, driven, xy, heading, sumo[:, 3], inside, any_left)
 
     def retire_left(self, seen: _Observed) -> np.ndarray:
         """Remove the driver's vehicles that left the study area (``completed`` on an exit
         lane); forget the ones SUMO drives on outside it. Returns which are inside."""
-        inside = np.abs(seen.xy).max(axis=1) <= STUDY_HALF_WIDTH  # imap.in_study_area
-        outside = ~inside
-        if not (outside & (seen.slots >= 0)).any():
+        inside = seen.inside
+        if not seen.any_left:
             return inside
+        outside = ~inside
         left = np.flatnonzero(outside & seen.driven)
         if len(left):
             for k, lane in zip(left, self.imap.match(seen.xy[left]).lane_id):
@@ -361,17 +408,14 @@ class _Loop:
         """Remove the driver's vehicles off the map or past the lifetime cap; the scene
         without them."""
         fleet = self.fleet
-        controlled = fleet.driven[scene_slots]
-        if not controlled.any():
-            return scene, scene_ids, scene_slots
-        off = controlled & (fleet.distance[scene_slots] > OFF_MAP_DISTANCE_M)
-        capped = controlled & ~off & (step - fleet.since[scene_slots] >= self.lifetime_steps)
-        gone = np.flatnonzero(off | capped)
-        for k in gone:
-            self.remove(scene_ids[k], "off_map" if off[k] else "lifetime_cap")
+        verdict = _stalled(scene_slots, fleet.driven, fleet.distance, fleet.since, step,
+                           self.lifetime_steps)
+        gone = np.flatnonzero(verdict)
         if not len(gone):
             return scene, scene_ids, scene_slots
-        stay = np.flatnonzero(~(off | capped))
+        for k in gone:
+            self.remove(scene_ids[k], "off_map" if verdict[k] == 1 else "lifetime_cap")
+        stay = np.flatnonzero(verdict == 0)
         return scene[stay], [scene_ids[k] for k in stay], scene_slots[stay]
 
     def place(self, step: int, nxt: np.ndarray, vids: list[str], own: np.ndarray,
@@ -392,9 +436,12 @@ class _Loop:
         moved = nxt - fleet.xy[own]
         turned = np.hypot(moved[:, 0], moved[:, 1]) > HEADING_MIN_STEP
         new_heading = np.where(turned, np.arctan2(moved[:, 1], moved[:, 0]), fleet.heading[own])
-        kept = own[finite]
-        fleet.xy[kept], fleet.heading[kept] = nxt[finite], new_heading[finite]
-        fleet.distance[kept] = distance[finite]
+        if every:
+            fleet.xy[own], fleet.heading[own], fleet.distance[own] = nxt, new_heading, distance
+        else:
+            kept = own[finite]
+            fleet.xy[kept], fleet.heading[kept] = nxt[finite], new_heading[finite]
+            fleet.distance[kept] = distance[finite]
         if self.log is not None:
             self.log.record(step, vids, nxt)
         # SUMO's copy of each vehicle goes on along its route at the speed that brings it to

@@ -66,7 +66,9 @@ def _nearest_lanes(xy: np.ndarray, heading: np.ndarray, use_heading: bool, codes
                 dist_junction = dist_leg = d  # argmin's answer when nothing is allowed
             if leg_allowed[code, k] and d < leg_best:
                 leg_best, j_leg, dist_leg = d, k, d
-            cost = d if junction_allowed[code, k] else np.inf
+            if not junction_allowed[code, k]:
+                continue  # its cost would be infinite (with any heading penalty): never nearest
+            cost = d
             if use_heading:  # np.remainder's arithmetic: fmod, then into [0, 2 pi)
                 turn = np.fmod(heading[i] - seg_heading[k] + np.pi, 2.0 * np.pi)
                 if turn < 0.0:
@@ -88,17 +90,28 @@ def _placements(xy: np.ndarray, codes: np.ndarray, matcher: tuple, lines: tuple,
     """:meth:`IntersectionMap.placements`: the distance of :meth:`IntersectionMap.nearest_lane`
     (no heading, movement unknown) and the arc length of :meth:`IntersectionMap.route_position`
     of every row, the same arithmetic as theirs (the same kernels, first minima)."""
+    seg_a, seg_d, seg_len2 = matcher[:3]
     n = len(xy)
-    _, distance = _nearest_lanes(xy, np.zeros(n), False, np.full(n, -1, dtype=np.int64),
-                                 matcher)
-    along = np.empty(n)
+    distance, along = np.empty(n), np.empty(n)
     for i in range(n):
+        # With no heading and every lane allowed, nearest_lane's distance is the smallest
+        # distance to any segment: the square root of the smallest square (sqrt is monotonic
+        # and correctly rounded), the squares computed as there.
+        nearest = np.inf
+        for k in range(len(seg_a)):
+            dx, dy = seg_d[k, 0], seg_d[k, 1]
+            rel_x, rel_y = xy[i, 0] - seg_a[k, 0], xy[i, 1] - seg_a[k, 1]
+            t = min(max((rel_x * dx + rel_y * dy) / seg_len2[k], 0.0), 1.0)
+            nearest = min(nearest, (rel_x - t * dx)**2 + (rel_y - t * dy)**2)
+        distance[i] = np.sqrt(nearest)
+        # The route position: the first of the movement's own links with the smallest
+        # offset (the others are infinitely far in route_projection's argmin).
         best, s_best = np.inf, 0.0
         for line in range(of_movement.shape[1]):
-            s, offset, _, _ = project_point(xy[i, 0], xy[i, 1], line, lines)
-            cost = abs(offset) if of_movement[codes[i], line] else np.inf
-            if line == 0 or cost < best:  # argmin: the first minimum
-                best, s_best = cost, s
+            if of_movement[codes[i], line]:
+                s, offset, _, _ = project_point(xy[i, 0], xy[i, 1], line, lines)
+                if abs(offset) < best:
+                    best, s_best = abs(offset), s
         along[i] = s_best
     return distance, along
 

@@ -206,7 +206,7 @@ class ModelDriver:
         #: (:func:`.links.track_links`).
         self._links: dict[str, int] = {}
         #: Each controlled vehicle's last plan: the step it was made at and its steps (N, 2).
-        self._plans: dict[str, tuple[int, np.ndarray]] = {}
+        self._plans: dict[str, tuple[int, list[list[float]]]] = {}
         #: Seconds spent building features and running the model (the closed-loop benchmark):
         #: wall time, and this process's CPU time.
         self.timing_s = {"features": 0.0, "model": 0.0}
@@ -263,12 +263,14 @@ class ModelDriver:
         start, start_cpu = time.perf_counter(), time.process_time()
         ids = [v for v, c in zip(scene.vehicle_ids, scene.controlled) if c]
         t, n = scene.step, self.replan_steps
-        plans = self._plans
+        get = self._plans.get
+        held = [get(v) for v in ids]  # each vehicle's plan: (step made, its steps), or None
         # Every plan ends at the next replanning step (a multiple of N): there every driven
         # vehicle plans, in one batch; a vehicle taken over in between plans at once and drives
         # its plan's first steps up to that replanning step.
-        replanned = np.fromiter((v not in plans or plans[v][0] // n != t // n for v in ids),
-                                bool, len(ids))
+        interval = t // n
+        replanned = np.fromiter((p is None or p[0] // n != interval for p in held), bool,
+                                len(ids))
         positions, valid, link, reached = self._track_links(scene)
         actors = np.flatnonzero(scene.controlled)
         current = positions[actors, -1]
@@ -289,14 +291,17 @@ class ModelDriver:
                 arrays["uniform"] = self.rng.random(len(planners), dtype=np.float32)
                 arrays["normal"] = self.rng.standard_normal((len(planners), n, 2),
                                                             dtype=np.float32)
-            # Planned positions relative to now -> the step each vehicle drives, one by one.
-            steps = np.diff(self.plan(arrays).astype(np.float64), axis=1, prepend=0.0)
-            for k, v in zip(planners.tolist(), steps):
-                plans[ids[k]] = (t, v)
+            # Planned positions relative to now -> the step each vehicle drives, one by one
+            # (np.diff with a leading 0, in place), held as lists of (x, y).
+            planned = self.plan(arrays).astype(np.float64)
+            steps = planned.copy()
+            steps[:, 1:] -= planned[:, :-1]
+            for k, v in zip(planners.tolist(), steps.tolist()):
+                held[k] = (t, v)
         # Vehicles no longer driven are forgotten: a driven vehicle is in every scene until it
         # leaves.
-        self._plans = {v: plans[v] for v in ids}
-        step = np.array([plans[v][1][t - plans[v][0]] for v in ids])
+        self._plans = dict(zip(ids, held))
+        step = np.array([p[1][t - p[0]] for p in held], dtype=np.float64)
         if self.rules:
             if "hold_at_red" in self.rules:
                 self._actor_signal = _actor_signal(link[actors], reached[actors],
