@@ -219,3 +219,40 @@ def test_the_loops_fused_map_queries_give_the_plain_ones_bit_for_bit(imap):
     assert np.array_equal(fused, link) and np.array_equal(fused_reached, reached)
     assert np.array_equal(code, 2 * link + reached)
     assert on_exit.any() and (observed >= 0).any() and (observed < 0).any()
+
+
+def test_link_tracking_over_consecutive_scenes_is_tracking_them_one_by_one(imap):
+    """``links.track_links_over`` (the learned driver tracks the scenes between its replanning
+    steps in one pass) gives, row for row, what ``track_links`` gives scene after scene, with
+    vehicles entering, leaving and coming back (forgotten while away)."""
+    from inttrajsim.links import NO_LINK_CODE, LinkRule, track_links, track_links_over
+
+    rng = np.random.default_rng(5)
+    rule, names = LinkRule.from_map(imap), [f"v{k}" for k in range(12)]
+    movement_of = rng.integers(-1, len(imap.movement_keys), len(names))
+    scenes = []
+    for _ in range(9):
+        ids = [v for v in names if rng.random() < 0.7]
+        k = np.array([names.index(v) for v in ids], dtype=np.int64)
+        scenes.append((ids, rng.uniform(-25.0, 25.0, (len(ids), 2)),
+                       rng.uniform(-np.pi, np.pi, len(ids)), movement_of[k]))
+    before = {v: int(c) for v, c in zip(names[:6], rng.integers(-2, 2 * imap.n_links, 6))}
+    state, expected = dict(before), []
+    for ids, xy, heading, movement in scenes:
+        link, reached, code = track_links(rule, imap, xy, heading, movement,
+                                          np.array([state.get(v, NO_LINK_CODE) for v in ids]))
+        expected.append((link, reached, code))
+        state = dict(zip(ids, code.tolist()))
+    index = {v: k for k, v in enumerate(names)}
+    vehicle = np.array([index[v] for ids, *_ in scenes for v in ids])
+    bounds = np.cumsum([0, *(len(ids) for ids, *_ in scenes)])
+    link, reached, code = track_links_over(
+        rule, imap, np.concatenate([s[1] for s in scenes]), np.concatenate([s[2] for s in scenes]),
+        np.concatenate([s[3] for s in scenes]), vehicle, bounds,
+        np.array([before.get(v, NO_LINK_CODE) for v in names]), np.ones(len(names), bool))
+    for j, (want_link, want_reached, want_code) in enumerate(expected):
+        rows = slice(bounds[j], bounds[j + 1])
+        assert np.array_equal(link[rows], want_link)
+        assert np.array_equal(reached[rows], want_reached)
+        assert np.array_equal(code[rows], want_code)
+    assert (link >= 0).any() and reached.any()

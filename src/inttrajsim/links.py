@@ -39,32 +39,43 @@ class LinkRule:
         return cls(lane_kind=kind, link_table=table, movement_maneuver=maneuver)
 
 
+#: The link state code (:func:`track_links`) of a vehicle new to the scene: no link, exit
+#: lane not reached.
+NO_LINK_CODE = -2
+
+
 @numba.njit
 def _observe_and_carry(lane_index: np.ndarray, in_junction: np.ndarray, movement: np.ndarray,
                        lane_kind: np.ndarray, link_table: np.ndarray,
-                       movement_maneuver: np.ndarray, previous: np.ndarray
+                       movement_maneuver: np.ndarray, vehicle: np.ndarray, bounds: np.ndarray,
+                       state: np.ndarray, known: np.ndarray
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`observed_links` then :func:`carry_links` of every row, element by element; the
-    previous and the new state of each vehicle as one code, ``2 * link + reached_exit``."""
+    """:func:`observed_links` then :func:`carry_links` of every row, element by element, over
+    consecutive scenes: the rows of scene j are ``bounds[j]:bounds[j + 1]``, row r is vehicle
+    ``vehicle[r]``, whose state before the first scene is ``state[vehicle]`` where ``known``
+    (else :data:`NO_LINK_CODE`); a vehicle missing from a scene is forgotten (it starts anew).
+    States are one code per vehicle, ``2 * link + reached_exit``; returns the link, whether the
+    exit lane is reached and the code of every row."""
     n = len(lane_index)
     link = np.empty(n, dtype=np.int64)
     reached = np.empty(n, dtype=np.bool_)
     code = np.empty(n, dtype=np.int64)
-    for i in range(n):
-        kind = lane_kind[lane_index[i]]  # off-lane (-1): the last row
-        maneuver = movement_maneuver[movement[i]]  # unknown (-1): the last row
-        known = (kind == _INTERNAL or (kind == _APPROACH and not in_junction[i])) \
-            and maneuver >= 0
-        observed = link_table[lane_index[i], max(maneuver, 0)] if known else -1
-        link[i] = observed if observed >= 0 else previous[i] >> 1
-        reached[i] = (previous[i] & 1) == 1 or (kind == _EXIT and not in_junction[i])
-        code[i] = 2 * link[i] + (1 if reached[i] else 0)
+    state = state.copy()
+    last = np.where(known, -1, -2)  # the scene each vehicle was last in (-1: before the first)
+    for j in range(len(bounds) - 1):
+        for i in range(bounds[j], bounds[j + 1]):
+            v = vehicle[i]
+            previous = state[v] if last[v] == j - 1 else NO_LINK_CODE
+            kind = lane_kind[lane_index[i]]  # off-lane (-1): the last row
+            maneuver = movement_maneuver[movement[i]]  # unknown (-1): the last row
+            told = (kind == _INTERNAL or (kind == _APPROACH and not in_junction[i])) \
+                and maneuver >= 0
+            observed = link_table[lane_index[i], max(maneuver, 0)] if told else -1
+            link[i] = observed if observed >= 0 else previous >> 1
+            reached[i] = (previous & 1) == 1 or (kind == _EXIT and not in_junction[i])
+            code[i] = 2 * link[i] + (1 if reached[i] else 0)
+            state[v], last[v] = code[i], j
     return link, reached, code
-
-
-#: The link state code (:func:`track_links`) of a vehicle new to the scene: no link, exit
-#: lane not reached.
-NO_LINK_CODE = -2
 
 
 def track_links(rule: LinkRule, imap: IntersectionMap, current: np.ndarray, heading: np.ndarray,
@@ -77,6 +88,21 @@ def track_links(rule: LinkRule, imap: IntersectionMap, current: np.ndarray, head
     scene). Returns the link, whether the exit lane is reached, and the new codes. The
     junction test runs only where it can change the answer: positions on approach or exit
     lanes within the junction polygon's bounding box."""
+    n = len(current)
+    return track_links_over(rule, imap, current, heading, movement, np.arange(n),
+                            np.array([0, n]), np.asarray(previous, dtype=np.int64),
+                            np.ones(n, dtype=bool))
+
+
+def track_links_over(rule: LinkRule, imap: IntersectionMap, current: np.ndarray,
+                     heading: np.ndarray, movement: np.ndarray, vehicle: np.ndarray,
+                     bounds: np.ndarray, state: np.ndarray, known: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`track_links` over consecutive scenes at once (the rows of scene j are
+    ``bounds[j]:bounds[j + 1]``, row r is vehicle ``vehicle[r]``, an index into ``state``, its
+    link state code before the first scene where ``known``), with one map match for all of
+    them; a vehicle missing from a scene is forgotten, as a scene of its own forgets it. The
+    same results, row by row, as :func:`track_links` scene after scene."""
     current = np.ascontiguousarray(current, dtype=np.float64).reshape(-1, 2)
     movement = np.ascontiguousarray(movement, dtype=np.int64)
     lane, maybe = _lane_kinds(current, np.ascontiguousarray(heading, dtype=np.float64),
@@ -85,8 +111,9 @@ def track_links(rule: LinkRule, imap: IntersectionMap, current: np.ndarray, head
     if maybe.any():
         in_junction[maybe] = imap.in_junction(current[maybe])
     return _observe_and_carry(lane, in_junction, movement, rule.lane_kind, rule.link_table,
-                              rule.movement_maneuver,
-                              np.ascontiguousarray(previous, dtype=np.int64))
+                              rule.movement_maneuver, np.asarray(vehicle, dtype=np.int64),
+                              np.asarray(bounds, dtype=np.int64),
+                              np.asarray(state, dtype=np.int64), np.asarray(known, dtype=bool))
 
 
 def observed_links(rule: LinkRule, lane_index: np.ndarray, in_junction: np.ndarray,

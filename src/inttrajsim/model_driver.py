@@ -50,7 +50,7 @@ from .driver_base import LiveScene
 from .errors import InputError
 from .features import WINDOW, FeatureMap, Features, Scene, build_features, feature_shapes
 from .intersection_map import IntersectionMap
-from .links import NO_LINK_CODE, LinkRule, track_links
+from .links import NO_LINK_CODE, LinkRule, track_links_over
 from .constants import STEP_LENGTH, SUMO_DECEL
 from .models import TrajectoryModel
 from .checkpoint import load_checkpoint
@@ -63,6 +63,9 @@ _EXPORT_LOCK = threading.Lock()
 #: about twice the CPU time for the same call at every batch size from 1 to 50, and the sweep's
 #: workers each have one core (docs/benchmarks.md).
 INFERENCE_THREADS = 1
+#: Most scenes whose link tracking waits for the next step that needs the links (a replanning
+#: step): they are then tracked in one pass (:meth:`ModelDriver._track_links`).
+_PENDING_SCENES = 20
 
 
 class _Plan(torch.nn.Module):
@@ -203,8 +206,10 @@ class ModelDriver:
                          **({"replan_steps": replan_steps, "planning": PLANNING}
                             if replan_steps != 1 else {})}
         #: Each scene vehicle's link state, ``2 * link + reached_exit``
-        #: (:func:`.links.track_links`).
+        #: (:func:`.links.track_links`), as of the last scene tracked; the scenes since then,
+        #: not yet tracked: ids, current positions, headings, movements.
         self._links: dict[str, int] = {}
+        self._pending: list[tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]] = []
         #: Each controlled vehicle's last plan: the step it was made at and its steps (N, 2).
         self._plans: dict[str, tuple[int, list[list[float]]]] = {}
         #: Seconds spent building features and running the model (the closed-loop benchmark):
@@ -219,22 +224,49 @@ class ModelDriver:
         return OnnxPlan(self.model, self.sample, threads=INFERENCE_THREADS,
                         steps=self.replan_steps)
 
-    def _track_links(self, scene: LiveScene) -> tuple[np.ndarray, ...]:
-        """Track the links of every scene vehicle one step on. Returns the positions (NaN as
-        0), their validity, each vehicle's link and whether it has reached its exit lane: the
-        scene's arrays as the feature builder takes them (:class:`.features.Scene`)."""
+    @staticmethod
+    def _positions(scene: LiveScene) -> tuple[np.ndarray, np.ndarray]:
+        """The scene's positions (NaN as 0) and their validity, as the feature builder takes
+        them (:class:`.features.Scene`)."""
         history = np.asarray(scene.history, dtype=np.float64)
         valid = np.isfinite(history).all(axis=-1)
-        positions = np.where(valid[..., None], history, 0.0)
-        ids = scene.vehicle_ids
+        return np.where(valid[..., None], history, 0.0), valid
+
+    def _remember(self, scene: LiveScene) -> np.ndarray:
+        """Queue the scene for link tracking (copies: a caller may change its arrays in place
+        after the step, the exam does); its current positions (NaN as 0, as
+        :meth:`_positions` has them)."""
+        last = np.asarray(scene.history, dtype=np.float64)[:, -1]
+        current = np.where(np.isfinite(last).all(axis=-1)[:, None], last, 0.0)
+        self._pending.append((tuple(scene.vehicle_ids), current,
+                              np.array(scene.heading, dtype=np.float64),
+                              np.array(scene.movement, dtype=np.int64)))
+        return current
+
+    def _track_links(self, scene: LiveScene | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Track the links of the vehicles of every queued scene (and of ``scene``), scene
+        after scene, as if each had been tracked at its own step: each vehicle's link and
+        whether it has reached its exit lane, of the last scene's vehicles. The links are
+        needed only where a vehicle plans (and by ``hold_at_red``), so the scenes in between
+        wait and are matched in one pass (:func:`.links.track_links_over`)."""
+        if scene is not None:
+            self._remember(scene)
+        pending, self._pending = self._pending, []
+        index: dict[str, int] = {}
+        add = index.setdefault
+        vehicle = np.fromiter((add(v, len(index)) for ids, *_ in pending for v in ids), np.int64)
+        bounds = np.cumsum([0, *(len(ids) for ids, *_ in pending)])
         get = self._links.get
-        # map matching, observed_links and carry_links in compiled passes (links.track_links)
-        link, reached, code = track_links(
-            self.link_rule, self.imap, positions[:, -1], scene.heading, scene.movement,
-            np.fromiter((get(v, NO_LINK_CODE) for v in ids), np.int64, len(ids)))
+        state = np.fromiter((get(v, NO_LINK_CODE) for v in index), np.int64, len(index))
+        # (a vehicle not in the last scene tracked starts from NO_LINK_CODE: it is new there)
+        link, reached, code = track_links_over(
+            self.link_rule, self.imap, np.concatenate([p[1] for p in pending]),
+            np.concatenate([p[2] for p in pending]), np.concatenate([p[3] for p in pending]),
+            vehicle, bounds, state, np.ones(len(index), dtype=bool))
         # Vehicles that left the scene are forgotten: a vehicle is in every scene until it leaves.
-        self._links = dict(zip(ids, code.tolist()))
-        return positions, valid, link, reached
+        last = bounds[-2]
+        self._links = dict(zip(pending[-1][0], code[last:].tolist()))
+        return link[last:], reached[last:]
 
     def features(self, scene: LiveScene, replanned: np.ndarray | None = None
                  ) -> tuple[Features, np.ndarray]:
@@ -245,7 +277,8 @@ class ModelDriver:
         Returns the features and the current positions (n_controlled, 2) of the controlled
         vehicles, in the scene's order.
         """
-        positions, valid, link, reached = self._track_links(scene)
+        link, reached = self._track_links(scene)
+        positions, valid = self._positions(scene)
         live = Scene.single(positions, valid, scene.movement, link, reached, scene.signal_state)
         actors = np.flatnonzero(scene.controlled)
         chosen = actors if replanned is None else actors[replanned]
@@ -271,11 +304,14 @@ class ModelDriver:
         interval = t // n
         replanned = np.fromiter((p is None or p[0] // n != interval for p in held), bool,
                                 len(ids))
-        positions, valid, link, reached = self._track_links(scene)
         actors = np.flatnonzero(scene.controlled)
-        current = positions[actors, -1]
+        current = self._remember(scene)[actors]
         planners = np.flatnonzero(replanned)
+        if (len(planners) or "hold_at_red" in self.rules
+                or len(self._pending) >= _PENDING_SCENES):
+            link, reached = self._track_links()
         if len(planners):
+            positions, valid = self._positions(scene)
             live = Scene.single(positions, valid, scene.movement, link, reached,
                                 scene.signal_state)
             feats = build_features(self.fmap, live, actors[planners])
