@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from inttrajsim.constants import VEHICLE_LENGTH
+from inttrajsim.constants import STEP_LENGTH, SUMO_DECEL, VEHICLE_LENGTH
 from inttrajsim.driver_base import LiveScene
 from inttrajsim.footprints import centres, penetration
-from inttrajsim.safety import MARGIN_M, KeepClear
+from inttrajsim.safety import MARGIN_M, MIN_GAP_M, TAU_S, KeepClear
 
 
 def scene(fronts, headings, controlled, last_steps=None) -> LiveScene:
@@ -29,19 +29,38 @@ def depth(front_a, heading_a, front_b, heading_b) -> float:
     return float(penetration(ca, np.array([heading_a]), cb, np.array([heading_b]))[0])
 
 
-def test_follower_stops_short_of_a_standing_leader():
-    # Leader's rear at x = 0; follower's front at -0.5 m, planning 1 m: it would end 0.5 m in.
+def test_follower_at_the_leaders_bumper_stands():
+    # Leader's rear at x = 0; the follower's front 0.5 m behind it, planning 1 m: closer than
+    # SUMO's minimum gap, the safe speed is 0 (and the footprints would touch).
     live = scene([[VEHICLE_LENGTH, 0.0], [-0.5, 0.0]], [0.0, 0.0], [False, True])
     layer = KeepClear()
-    step = layer(live, np.array([[1.0, 0.0]]))
-    end = -0.5 + step[0, 0]
-    assert 0.0 < step[0, 0] < 1.0
-    assert end <= -2 * MARGIN_M + 1e-9  # clear of the leader's grown footprint
-    assert layer.interventions == 1
+    np.testing.assert_array_equal(layer(live, np.array([[1.0, 0.0]])), [[0.0, 0.0]])
+    assert layer.shortened["safe_speed"] == 1
+
+
+@pytest.mark.parametrize("gap, speed", [(8.0, 5.0), (20.0, 10.0), (4.0, 2.0)])
+def test_follower_is_capped_at_sumos_safe_speed(gap, speed):
+    """Known answer: Krauss's safe speed behind a standing leader, ``(g - minGap) / (v / (2 b)
+    + tau)``, the gap to the leader's footprint grown by the margins, no harder than SUMO's
+    deceleration from the follower's speed ``v``."""
+    live = scene([[VEHICLE_LENGTH, 0.0], [-gap, 0.0]], [0.0, 0.0], [False, True],
+                 last_steps=[[0.0, 0.0], [speed * STEP_LENGTH, 0.0]])
+    planned = np.array([[speed * STEP_LENGTH * 1.5, 0.0]])
+    step = KeepClear()(live, planned)
+    safe = (gap - 2 * MARGIN_M - MIN_GAP_M) / (speed / (2 * SUMO_DECEL) + TAU_S)
+    expected = min(planned[0, 0], max(safe, speed - SUMO_DECEL * STEP_LENGTH) * STEP_LENGTH)
+    assert step[0, 0] == pytest.approx(expected)
 
 
 def test_a_clear_step_is_left_alone():
-    live = scene([[VEHICLE_LENGTH, 0.0], [-5.0, 0.0]], [0.0, 0.0], [False, True])
+    live = scene([[VEHICLE_LENGTH, 0.0], [-30.0, 0.0]], [0.0, 0.0], [False, True],
+                 last_steps=[[0.0, 0.0], [1.0, 0.0]])
+    np.testing.assert_array_equal(KeepClear()(live, np.array([[1.0, 0.0]])), [[1.0, 0.0]])
+
+
+def test_a_car_in_the_next_lane_is_no_leader():
+    live = scene([[VEHICLE_LENGTH, 3.2], [-1.0, 0.0]], [0.0, 0.0], [False, True],
+                 last_steps=[[0.0, 0.0], [1.0, 0.0]])
     np.testing.assert_array_equal(KeepClear()(live, np.array([[1.0, 0.0]])), [[1.0, 0.0]])
 
 
@@ -66,8 +85,11 @@ def test_no_cut_in_onto_a_followers_nose():
 
 
 def test_crossing_traffic_is_left_to_the_model():
-    live = scene([[0.0, -3.0], [-3.0, 0.0]], [np.pi / 2, 0.0], [True, False])
-    planned = np.array([[0.0, 2.0]])
+    # i drives north into the path of j, which drives east (SUMO's, at its last speed): the
+    # layer acts on vehicles going the same way only (safety.py says why).
+    live = scene([[0.0, -3.0], [1.0, 0.0]], [np.pi / 2, 0.0], [True, False],
+                 last_steps=[[0.0, 0.0], [1.0, 0.0]])
+    planned = np.array([[0.0, 2.5]])
     np.testing.assert_array_equal(KeepClear()(live, planned), planned)
 
 

@@ -1,27 +1,39 @@
-"""``keep_clear``: a safety layer that keeps a learned driver's cars off the cars ahead of them.
+"""``keep_clear``: a safety layer that keeps a learned driver's cars off the cars they follow.
 
 A named driver rule (:data:`.model_driver.RULES`), reported in the rollout's sidecar and always
 shown beside the same model without it (issue 26). Every step, after the model (and the other
-rules) gave each controlled vehicle its step, the layer shortens a step that would put the
-vehicle's footprint (:mod:`.footprints`: the 5 m x 1.8 m rectangle behind the front bumper,
-grown by :data:`MARGIN_M` on every side) into the footprint of a vehicle that goes the same
-way: a leader in its lane, a car it merges behind or cuts in ahead of. It only ever shortens a step
-along its own direction, to the longest of :data:`FRACTIONS` that keeps clear; standing still is
-always allowed, and a vehicle already in contact with one ahead may move as long as that contact
-does not get deeper. It never steers and never moves a vehicle farther than its plan.
+rules) gave each controlled vehicle its step, the layer may shorten the step along its own
+direction; it never steers and never moves a vehicle farther than its plan. It acts between
+vehicles going the same way (headings less than :data:`SAME_WAY_RAD` apart): a leader in the
+lane, a car merging into the same lane. Of two such vehicles the one behind is the one whose
+front is behind along the sum of their headings (of any two, exactly one).
 
-Of two vehicles whose headings differ by less than :data:`SAME_WAY_RAD`, the one behind (its
-front behind the other's along the sum of their headings: of any two, exactly one is behind)
-keeps clear of the other's footprint where it is now and where its step would take it (a
-controlled vehicle's step as planned, before this layer: the layer only shortens a step along
-its direction, so the final footprint lies between the two; a vehicle SUMO drives is taken on
-at its last step's speed). The one ahead keeps clear of the other's footprint where it is now:
-it does not cut in onto a follower's nose, and the follower can always stand.
+In three stages, each on the steps the last one left:
 
-Crossing and oncoming vehicles are left to the model: an earlier version also held a vehicle
-back from every crossing or oncoming footprint, in an order of priority, and on a ci-scale
-demand (seed 7) the cars it held inside the junction blocked each other until the lifetime
-cap (docs/recipes.md, "A safety layer").
+1. **SUMO's safe speed.** A follower's step is capped at Krauss's safe speed behind the nearest
+   vehicle ahead that its swept width meets (:func:`_safe_steps`; SUMO's passenger car:
+   :data:`MIN_GAP_M`, :data:`TAU_S`, :data:`.constants.SUMO_DECEL`), no harder than that
+   deceleration, as in SUMO.
+2. **Braking ahead of a contact.** A follower whose footprint would touch the other's within
+   :data:`LOOKAHEAD_STEPS` at constant velocities brakes this step at SUMO's deceleration.
+3. **The backstop.** The step is shortened to the longest of :data:`FRACTIONS` whose footprint
+   (:mod:`.footprints`, grown by :data:`MARGIN_M` on every side) stays clear of every vehicle
+   going the same way where it is now (the other can always stand there: no cut-in onto a
+   follower's nose) and, ahead, where it goes next. Standing still is always allowed, and a
+   vehicle already in contact may move as long as the contact does not get deeper.
+
+Where another vehicle goes next: a controlled vehicle's step as planned (the layer only
+shortens a step along its direction, so its final footprint lies between the present and the
+planned one); a vehicle SUMO drives at its last step's speed.
+
+Crossing and oncoming traffic is left to the model. Broader versions gridlocked or made more
+contacts than they removed (docs/recipes.md, "A safety layer"): holding every vehicle back
+from every footprint in an order of priority (the vehicle taken over first went first),
+keeping every vehicle clear of every other's present footprint whatever its heading, and
+making a crossing car yield where its nose would end in the other's footprint.
+
+The three stages run in one compiled kernel (:func:`_kernel`): a pass over the pairs of a
+controlled vehicle and any other, about ten thousand a step at paper scale.
 
 Headings: a footprint lies along the step that reaches it when the step is longer than
 :data:`.features.HEADING_MIN_STEP`, else along the vehicle's present heading, as the loop
@@ -31,81 +43,225 @@ lane (:func:`.footprints.footprint_headings`); the margin covers that difference
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
-from .constants import VEHICLE_LENGTH, VEHICLE_WIDTH
+from .constants import STEP_LENGTH, SUMO_DECEL, VEHICLE_LENGTH, VEHICLE_WIDTH
 from .driver_base import LiveScene
 from .features import HEADING_MIN_STEP
-from .footprints import centres, penetration
 
-#: The fractions of a step the layer tries, longest first (0: stand still, always allowed).
+#: The layer's stages, in order (the module's docstring).
+STAGES = ("safe_speed", "braking", "backstop")
+#: The fractions of a step the backstop tries, longest first (0: stand still, always allowed).
 FRACTIONS = np.array([1.0, 0.8, 0.6, 0.4, 0.2, 0.0])
 #: Metres added to every side of every footprint the layer compares.
 MARGIN_M = 0.15
-#: Two vehicles whose headings differ by less than this go the same way.
-SAME_WAY_RAD = np.pi / 4
-#: Farthest two footprints' centres can be apart and touch (m), with the margin.
-_REACH = 2 * np.hypot(VEHICLE_LENGTH / 2 + MARGIN_M, VEHICLE_WIDTH / 2 + MARGIN_M)
+#: Two vehicles whose headings differ by less than this (rad) go the same way.
+SAME_WAY_RAD = math.pi / 4
+#: SUMO's passenger car: the gap (m) it keeps to its leader standing, and its reaction time (s)
+#: in the safe speed (Krauss) that caps a follower's step.
+MIN_GAP_M = 2.5
+TAU_S = 1.0
+#: Steps (0.1 s) ahead that a follower looks for a contact at constant velocities (1 s).
+LOOKAHEAD_STEPS = 10
+#: Farthest (m) a leader's front may be from its follower's for the safe speed.
+FOLLOW_REACH_M = 40.0
+_HALF_LENGTH, _HALF_WIDTH = VEHICLE_LENGTH / 2 + MARGIN_M, VEHICLE_WIDTH / 2 + MARGIN_M
+#: Farthest two grown footprints' centres can be apart and touch (m).
+_REACH = 2 * math.hypot(_HALF_LENGTH, _HALF_WIDTH)
 
 
-def _headings(step: np.ndarray, heading: np.ndarray) -> np.ndarray:
-    moving = np.hypot(step[:, 0], step[:, 1]) > HEADING_MIN_STEP
-    return np.where(moving, np.arctan2(step[:, 1], step[:, 0]), heading)
+@numba.njit(cache=True)
+def _depth(ax: float, ay: float, ha: float, bx: float, by: float, hb: float) -> float:
+    """Penetration depth of two grown footprints given by their centres and headings (the
+    separating-axis test of :func:`.footprints.penetration`)."""
+    uax, uay, ubx, uby = math.cos(ha), math.sin(ha), math.cos(hb), math.sin(hb)
+    dx, dy = bx - ax, by - ay
+    c = abs(uax * ubx + uay * uby)
+    s = abs(-uax * uby + uay * ubx)
+    long_reach = _HALF_LENGTH + _HALF_LENGTH * c + _HALF_WIDTH * s
+    wide_reach = _HALF_WIDTH + _HALF_LENGTH * s + _HALF_WIDTH * c
+    return min(long_reach - abs(dx * uax + dy * uay), wide_reach - abs(-dx * uay + dy * uax),
+               long_reach - abs(dx * ubx + dy * uby), wide_reach - abs(-dx * uby + dy * ubx))
+
+
+@numba.njit(cache=True)
+def _heading_of(dx: float, dy: float, heading: float) -> float:
+    return math.atan2(dy, dx) if math.hypot(dx, dy) > HEADING_MIN_STEP else heading
+
+
+@numba.njit(cache=True)
+def _depth_at(ax: float, ay: float, ha: float, bx: float, by: float, hb: float) -> float:
+    """:func:`_depth` of footprints given by front points and headings."""
+    half = VEHICLE_LENGTH / 2
+    return _depth(ax - half * math.cos(ha), ay - half * math.sin(ha), ha,
+                  bx - half * math.cos(hb), by - half * math.sin(hb), hb)
+
+
+@numba.njit(cache=True)
+def _ray_gap(nx: float, ny: float, ux: float, uy: float, fx: float, fy: float, h: float
+             ) -> float:
+    """Distance (m) from a nose along unit (ux, uy) to the footprint with front (fx, fy) and
+    heading h, grown by a vehicle width (the follower's own width swept along) and the
+    margins; inf where the sweep misses it (slabs in the footprint's frame)."""
+    c, s = math.cos(h), math.sin(h)
+    dx = nx - (fx - VEHICLE_LENGTH / 2 * c)
+    dy = ny - (fy - VEHICLE_LENGTH / 2 * s)
+    p = (c * dx + s * dy, -s * dx + c * dy)
+    v = (c * ux + s * uy, -s * ux + c * uy)
+    half = (VEHICLE_LENGTH / 2 + 2 * MARGIN_M, VEHICLE_WIDTH + 2 * MARGIN_M)
+    enter, leave = -math.inf, math.inf
+    for k in range(2):
+        if v[k] == 0.0:
+            if abs(p[k]) > half[k]:
+                return math.inf
+            continue
+        t1, t2 = (-half[k] - p[k]) / v[k], (half[k] - p[k]) / v[k]
+        enter, leave = max(enter, min(t1, t2)), min(leave, max(t1, t2))
+    return max(enter, 0.0) if leave >= max(enter, 0.0) else math.inf
+
+
+@numba.njit(cache=True)
+def _follows(now: np.ndarray, u: np.ndarray, a: int, j: int) -> int:
+    """1 if j goes a's way ahead of it, -1 if a's way behind it, 0 if not a's way."""
+    if u[a, 0] * u[j, 0] + u[a, 1] * u[j, 1] <= math.cos(SAME_WAY_RAD):
+        return 0
+    ahead = ((now[j, 0] - now[a, 0]) * (u[a, 0] + u[j, 0])
+             + (now[j, 1] - now[a, 1]) * (u[a, 1] + u[j, 1]))
+    return 1 if ahead > 0.0 else -1
+
+
+@numba.njit(cache=True)
+def _scale_to(step: np.ndarray, k: int, longest: float) -> bool:
+    length = math.hypot(step[k, 0], step[k, 1])
+    if length <= longest + 1e-12:
+        return False
+    f = longest / length
+    step[k, 0], step[k, 1] = step[k, 0] * f, step[k, 1] * f
+    return True
+
+
+@numba.njit(cache=True)
+def _kernel(now: np.ndarray, heading: np.ndarray, last: np.ndarray, actors: np.ndarray,
+            planned: np.ndarray, fractions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The three stages; returns the steps and how many each stage shortened."""
+    n, m = len(now), len(actors)
+    dt, b = STEP_LENGTH, SUMO_DECEL
+    u = np.empty((n, 2))
+    move = np.empty((n, 2))
+    for j in range(n):
+        u[j, 0], u[j, 1] = math.cos(heading[j]), math.sin(heading[j])
+        finite = math.isfinite(last[j, 0]) and math.isfinite(last[j, 1])
+        move[j, 0], move[j, 1] = (last[j, 0], last[j, 1]) if finite else (0.0, 0.0)
+    v_own = np.empty(m)
+    for k in range(m):
+        v_own[k] = math.hypot(move[actors[k], 0], move[actors[k], 1]) / dt
+        move[actors[k], 0], move[actors[k], 1] = planned[k, 0], planned[k, 1]
+    step = planned.copy()
+    counts = np.zeros(3, np.int64)
+    # 1. The safe speed behind the nearest leader the follower's swept width meets.
+    for k in range(m):
+        a = actors[k]
+        longest = math.inf
+        for j in range(n):
+            if j == a or math.hypot(now[j, 0] - now[a, 0], now[j, 1] - now[a, 1]) > \
+                    FOLLOW_REACH_M or _follows(now, u, a, j) != 1:
+                continue
+            gap = _ray_gap(now[a, 0], now[a, 1], u[a, 0], u[a, 1], now[j, 0], now[j, 1],
+                           heading[j])
+            if gap == math.inf:
+                continue
+            v_lead = max(move[j, 0] * u[a, 0] + move[j, 1] * u[a, 1], 0.0) / dt
+            safe = v_lead + (gap - MIN_GAP_M - v_lead * TAU_S) / (
+                (v_lead + v_own[k]) / (2 * b) + TAU_S)
+            longest = min(longest, max(max(safe, v_own[k] - b * dt), 0.0) * dt)
+        counts[0] += _scale_to(step, k, longest)
+    for k in range(m):
+        move[actors[k], 0], move[actors[k], 1] = step[k, 0], step[k, 1]
+    # 2. Braking at SUMO's deceleration where a contact is due within the lookahead.
+    for k in range(m):
+        a = actors[k]
+        ha = _heading_of(move[a, 0], move[a, 1], heading[a])
+        speed_a = math.hypot(move[a, 0], move[a, 1])
+        for j in range(n):
+            if j == a or _follows(now, u, a, j) != 1:
+                continue
+            reach = _REACH + LOOKAHEAD_STEPS * (speed_a + math.hypot(move[j, 0], move[j, 1]))
+            if math.hypot(now[j, 0] - now[a, 0], now[j, 1] - now[a, 1]) > reach:
+                continue
+            hj = _heading_of(move[j, 0], move[j, 1], heading[j])
+            touching = max(_depth_at(now[a, 0], now[a, 1], heading[a], now[j, 0], now[j, 1],
+                                     heading[j]), 0.0) + 1e-9
+            due = False
+            for t in range(1, LOOKAHEAD_STEPS + 1):
+                if _depth_at(now[a, 0] + t * move[a, 0], now[a, 1] + t * move[a, 1], ha,
+                             now[j, 0] + t * move[j, 0], now[j, 1] + t * move[j, 1],
+                             hj) > touching:
+                    due = True
+                    break
+            if due:
+                counts[1] += _scale_to(step, k, max(v_own[k] - b * dt, 0.0) * dt)
+                break
+    for k in range(m):
+        move[actors[k], 0], move[actors[k], 1] = step[k, 0], step[k, 1]
+    # 3. The backstop: the longest fraction of the step clear of every footprint going its
+    # way where it is now and, ahead, where it goes next.
+    for k in range(m):
+        a = actors[k]
+        shift_a = math.hypot(move[a, 0], move[a, 1]) + VEHICLE_LENGTH
+        boxes = np.empty((0, 4))  # front x, y, heading; its depth standing where it is
+        for j in range(n):
+            if j == a:
+                continue
+            way = _follows(now, u, a, j)
+            if way == 0 or math.hypot(now[j, 0] - now[a, 0], now[j, 1] - now[a, 1]) > \
+                    _REACH + shift_a + math.hypot(move[j, 0], move[j, 1]) + VEHICLE_LENGTH:
+                continue
+            hj = _heading_of(move[j, 0], move[j, 1], heading[j])
+            for box in range(2 if way == 1 else 1):
+                fx = now[j, 0] + (move[j, 0] if box else 0.0)
+                fy = now[j, 1] + (move[j, 1] if box else 0.0)
+                fh = hj if box else heading[j]
+                standing = max(_depth_at(now[a, 0], now[a, 1], heading[a], fx, fy, fh), 0.0)
+                boxes = np.concatenate((boxes, np.array([[fx, fy, fh, standing]])))
+        chosen = 0
+        while chosen < len(fractions) - 1:
+            sx, sy = fractions[chosen] * step[k, 0], fractions[chosen] * step[k, 1]
+            hs = _heading_of(sx, sy, heading[a])
+            clear = True
+            for q in range(len(boxes)):
+                if _depth_at(now[a, 0] + sx, now[a, 1] + sy, hs, boxes[q, 0], boxes[q, 1],
+                             boxes[q, 2]) > boxes[q, 3] + 1e-9:
+                    clear = False
+                    break
+            if clear:
+                break
+            chosen += 1
+        if chosen:
+            counts[2] += 1
+            step[k, 0], step[k, 1] = fractions[chosen] * step[k, 0], fractions[chosen] * step[k, 1]
+    return step, counts
 
 
 class KeepClear:
-    """The layer, counting the steps it shortened over a rollout."""
+    """The layer, counting the vehicle steps each stage shortened over a rollout."""
 
     def __init__(self) -> None:
-        self.interventions = 0
+        #: Per stage (:data:`STAGES`), the vehicle steps it shortened (the sidecar reports them).
+        self.shortened = dict.fromkeys(STAGES, 0)
 
     def __call__(self, scene: LiveScene, step: np.ndarray) -> np.ndarray:
         """The steps (n_controlled, 2) of the controlled vehicles, shortened where they would
-        run into a vehicle going the same way; ``step``: the steps as planned, in the scene's order."""
+        run into another vehicle (the module's docstring says which); ``step``: the steps as
+        planned, in the scene's order."""
         history = np.asarray(scene.history, dtype=np.float64)
-        now, heading = history[:, -1], np.asarray(scene.heading, dtype=np.float64)
         actors = np.flatnonzero(np.asarray(scene.controlled, dtype=bool))
-        # Where every vehicle goes: a controlled one by its plan, one SUMO drives at its last
-        # step's speed (standing where it has none).
-        last = history[:, -1] - history[:, -2]
-        move = np.where(np.isfinite(last), last, 0.0)
-        move[actors] = step
-        moved = now + move
-        moved_heading = _headings(move, heading)
-        centre = centres(now[:, 0], now[:, 1], heading)
-        centre_moved = centres(moved[:, 0], moved[:, 1], moved_heading)
-        shift = np.hypot(*(centre_moved - centre).T)
-        # Pairs (controlled i, any j) that may touch next step and go the same way.
-        i, j = np.nonzero(np.hypot(*(centre[actors, None] - centre[None]).transpose(2, 0, 1))
-                          <= _REACH + shift[actors, None] + shift[None])
-        a = actors[i]
-        keep = a != j
-        i, a, j = i[keep], a[keep], j[keep]
-        u = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
-        same_way = np.einsum("ij,ij->i", u[a], u[j]) > np.cos(SAME_WAY_RAD)
-        ahead = np.einsum("ij,ij->i", now[j] - now[a], u[a] + u[j]) > 0.0
-        i, a, j, ahead = i[same_way], a[same_way], j[same_way], ahead[same_way]
-        out = step.copy()
-        if not len(i):
-            return out
-        # The footprints i keeps clear of: one ahead where it is and where it goes, one behind
-        # where it is.
-        ahead_j = j[ahead]
-        other = np.concatenate([centre[j], centre_moved[ahead_j]])
-        other_heading = np.concatenate([heading[j], moved_heading[ahead_j]])
-        mine_i = np.concatenate([i, i[ahead]])
-        trial = FRACTIONS[:, None, None] * step[mine_i][None]  # (fractions, pairs, 2)
-        front = now[actors[mine_i]][None] + trial
-        n_f, n_p = trial.shape[:2]
-        mine_heading = _headings(trial.reshape(-1, 2),
-                                 np.tile(heading[actors[mine_i]], n_f))
-        mine = centres(front[..., 0].ravel(), front[..., 1].ravel(), mine_heading)
-        depth = penetration(mine, mine_heading, np.tile(other, (n_f, 1)),
-                            np.tile(other_heading, n_f), shrink=-MARGIN_M).reshape(n_f, n_p)
-        # Clear, or no deeper into a footprint it already touches standing where it is.
-        clear = depth <= np.maximum(depth[-1], 0.0) + 1e-9
-        # Per vehicle, the longest fraction clear of every such footprint (the last: stand).
-        shortest = np.zeros(len(actors), np.int64)
-        np.maximum.at(shortest, mine_i, np.argmax(clear, axis=0))
-        self.interventions += int((shortest > 0).sum())
-        return FRACTIONS[shortest, None] * step
+        out, counts = _kernel(np.ascontiguousarray(history[:, -1]),
+                              np.asarray(scene.heading, dtype=np.float64),
+                              np.ascontiguousarray(history[:, -1] - history[:, -2]), actors,
+                              np.asarray(step, dtype=np.float64).reshape(-1, 2), FRACTIONS)
+        for stage, count in zip(STAGES, counts.tolist()):
+            self.shortened[stage] += count
+        return out
