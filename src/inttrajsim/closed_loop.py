@@ -129,6 +129,22 @@ class PlacementLog:
             "x": kept["x"], "y": kept["y"]})
 
 
+@numba.njit
+def _append(buffer: np.ndarray, count: np.ndarray, slots: np.ndarray, column: int,
+            xy: np.ndarray) -> None:
+    """``buffer[slots, column] = xy; count[slots] += 1`` (slots distinct)."""
+    for i in range(len(slots)):
+        buffer[slots[i], column, 0], buffer[slots[i], column, 1] = xy[i, 0], xy[i, 1]
+        count[slots[i]] += 1
+
+
+@numba.njit
+def _due(slots: np.ndarray, driven: np.ndarray, count: np.ndarray, warmup: int) -> np.ndarray:
+    """Where a vehicle not yet driven has been in the study area for ``warmup`` steps."""
+    return np.array([i for i in range(len(slots))
+                     if not driven[slots[i]] and count[slots[i]] >= warmup], dtype=np.int64)
+
+
 class _Fleet:
     """The loop's per-vehicle state in arrays, one slot per vehicle inside the study area.
 
@@ -151,6 +167,8 @@ class _Fleet:
         self.distance = np.empty(0)
         self.since = np.empty(0, dtype=np.int64)
         self.route_offset = np.empty(0)
+        #: The ring's columns oldest first, for a window ending at a step of each residue.
+        self._orders = [(r + 1 + np.arange(steps)) % steps for r in range(steps)]
         self._grow(64)
 
     def _grow(self, extra: int) -> None:
@@ -172,7 +190,7 @@ class _Fleet:
         """Append each vehicle's position at ``step``; a vehicle without a slot (-1) gets a
         fresh one. Returns the slots."""
         slots = slots.copy()
-        for k in np.flatnonzero(slots < 0):  # the vehicles entering the study area this step
+        for k in (slots < 0).nonzero()[0]:  # the vehicles entering the study area this step
             if not self._free:
                 self._grow(len(self.count))
             slot = self._free.pop()
@@ -180,8 +198,8 @@ class _Fleet:
             self.buffer[slot], self.count[slot], self.driven[slot] = np.nan, 0, False
             self.movement[slot] = movement_of(vids[k])
             slots[k] = slot
-        self.buffer[slots, step % self.steps] = xy
-        self.count[slots] += 1
+        _append(self.buffer, self.count, slots, step % self.steps,
+                np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2))
         return slots
 
     def drop(self, vid: str) -> None:
@@ -194,8 +212,7 @@ class _Fleet:
         The NaN are the buffer's own: a slot is all NaN when a vehicle gets it, and a vehicle
         in the study area is pushed at every step, so the ring's cells it has not yet written
         are the ones before its entry."""
-        order = (step + 1 + np.arange(self.steps)) % self.steps
-        return self.buffer[slots[:, None], order]
+        return self.buffer[slots[:, None], self._orders[step % self.steps]]
 
 
 class _Stopwatch:
@@ -260,11 +277,17 @@ def _stalled(slots: np.ndarray, driven_of: np.ndarray, distance_of: np.ndarray,
     return verdict
 
 
-def _raw_frame(steps: list[tuple[np.ndarray, ...]]) -> pd.DataFrame:
+def _raw_frame(steps: list[tuple]) -> pd.DataFrame:
     """The raw rows (:data:`.sumo_run.RAW_COLUMNS`) of the loop's steps, each step given as
-    its column arrays."""
-    columns = zip(*steps) if steps else [[np.empty(0)]] * len(RAW_COLUMNS)
-    return pd.DataFrame({name: np.concatenate(parts) for name, parts in zip(RAW_COLUMNS, columns)})
+    (step, vehicle indices, positions (n, 2), SUMO angles, driven by the driver)."""
+    if not steps:
+        return pd.DataFrame({name: np.empty(0) for name in RAW_COLUMNS})
+    step, vidx, xy, angle, driven = zip(*steps)
+    xy = np.concatenate(xy)
+    steps_of = np.repeat(np.array(step, dtype=np.int64), [len(v) for v in vidx])
+    columns = (np.concatenate(vidx), steps_of, xy[:, 0], xy[:, 1], np.concatenate(angle),
+               np.concatenate(driven).astype(np.int64))
+    return pd.DataFrame(dict(zip(RAW_COLUMNS, columns)))
 
 
 def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = None,
@@ -277,7 +300,7 @@ def simulate(scenario: Scenario, driver: Driver, imap: IntersectionMap | None = 
     return loop.recording()
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class _Observed:
     """One step's vehicles on the network: ids, slots (-1: none), where each is (the driver's
     own position for the vehicles it drives, else SUMO's), heading, distance along its route."""
@@ -303,7 +326,7 @@ class _Loop:
         self.fleet = _Fleet(max(driver.history_steps, 2))
         self.handed_over: set[str] = set()  # every vehicle the driver ever controlled
         self.outcome: dict[str, str] = {}
-        self.raw: list[tuple[np.ndarray, ...]] = []  # per step, the columns of its raw rows
+        self.raw: list[tuple] = []  # per step, its raw rows (:func:`_raw_frame`)
         self.lifetime_steps = int(round(LIFETIME_CAP_S / STEP_LENGTH))
         self.watch = _Stopwatch("sumo", "driver", "bookkeeping")
 
@@ -322,7 +345,7 @@ class _Loop:
         self.watch.lap("sumo")
         seen = self.observe(step, results)
         inside = self.retire_left(seen)
-        scene = np.flatnonzero(inside)
+        scene = inside.nonzero()[0]
         scene_ids = [seen.ids[k] for k in scene]
         scene_slots = self.fleet.push(scene_ids, seen.slots[scene], step, seen.xy[scene],
                                       self.movement_of)
@@ -340,7 +363,7 @@ class _Loop:
         self.watch.lap("bookkeeping")
         nxt = np.asarray(self.driver.predict(live), dtype=np.float64).reshape(-1, 2)
         self.watch.lap("driver")
-        mine = np.flatnonzero(controlled)
+        mine = controlled.nonzero()[0]
         if len(nxt) != len(mine):
             raise ValueError(f"driver {self.driver.name} returned {len(nxt)} positions for "
                              f"{len(mine)} controlled vehicles at step {step}")
@@ -364,9 +387,8 @@ class _Loop:
         driven, xy, heading, angle, inside, any_left = _merge(slots, fleet.driven, fleet.xy,
                                                               fleet.heading, sumo)
         index = self.run.vehicle_index
-        self.raw.append((np.fromiter((index[v] for v in ids), np.int64, len(ids)),
-                         np.full(len(ids), step), xy[:, 0], xy[:, 1], angle,
-                         driven.astype(np.int64)))
+        self.raw.append((step, np.fromiter((index[v] for v in ids), np.int64, len(ids)), xy,
+                         angle, driven))
         return _Observed(ids, slots, driven, xy, heading, sumo[:, 3], inside, any_left)
 
     def retire_left(self, seen: _Observed) -> np.ndarray:
@@ -390,8 +412,7 @@ class _Loop:
         """The driver takes over every vehicle past its warm-up: from now on it is at the
         position the driver gives it."""
         fleet = self.fleet
-        new = np.flatnonzero(~fleet.driven[scene_slots]
-                             & (fleet.count[scene_slots] >= WARMUP_STEPS))
+        new = _due(scene_slots, fleet.driven, fleet.count, WARMUP_STEPS)
         if not len(new):
             return
         taken, at = scene_slots[new], scene[new]
@@ -410,7 +431,7 @@ class _Loop:
         fleet = self.fleet
         verdict = _stalled(scene_slots, fleet.driven, fleet.distance, fleet.since, step,
                            self.lifetime_steps)
-        gone = np.flatnonzero(verdict)
+        gone = verdict.nonzero()[0]
         if not len(gone):
             return scene, scene_ids, scene_slots
         for k in gone:
@@ -465,7 +486,7 @@ class _Loop:
         frame = recording_table(_raw_frame(self.raw), list(run.vehicle_index), run.movements,
                                 self.imap, run.timeline, ("sumo", driver.name))
         reasons = sorted(set(outcome.values()) - {"completed"})
-        recorded = set(frame["vehicle_id"])
+        recorded = set(frame["vehicle_id"].unique())
         accounting = {
             "completed": sorted(v for v, r in outcome.items() if r == "completed"),
             "completed_by_sumo": sorted(recorded - self.handed_over - set(run.still_running)),

@@ -304,9 +304,9 @@ class ModelDriver:
         interval = t // n
         replanned = np.fromiter((p is None or p[0] // n != interval for p in held), bool,
                                 len(ids))
-        actors = np.flatnonzero(scene.controlled)
+        actors = np.asarray(scene.controlled).nonzero()[0]
         current = self._remember(scene)[actors]
-        planners = np.flatnonzero(replanned)
+        planners = replanned.nonzero()[0]
         if (len(planners) or "hold_at_red" in self.rules
                 or len(self._pending) >= _PENDING_SCENES):
             link, reached = self._track_links()
