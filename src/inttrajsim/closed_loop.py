@@ -444,8 +444,8 @@ class _Loop:
         """Keep the driver's next positions of its vehicles ``vids`` (slots ``own``) and set
         SUMO's copies going towards them; a NaN or infinite prediction removes its vehicle."""
         fleet, imap = self.fleet, self.imap
-        finite = np.isfinite(nxt).all(axis=1)
-        every = finite.all()
+        every = bool(np.isfinite(nxt).all())  # else: which are finite
+        finite = None if every else np.isfinite(nxt).all(axis=1)
         # The next step's off-map check (the distance to the nearest lane) and the position
         # along the route, for SUMO's copy, in one compiled pass.
         if every:
@@ -467,8 +467,8 @@ class _Loop:
             self.log.record(step, vids, nxt)
         # SUMO's copy of each vehicle goes on along its route at the speed that brings it to
         # the driver's position along the route (never backwards; see the module docstring).
-        speed = np.clip((along - (route_distance - fleet.route_offset[own])) / STEP_LENGTH,
-                        0.0, None)
+        speed = np.maximum((along - (route_distance - fleet.route_offset[own])) / STEP_LENGTH,
+                           0.0)  # np.clip(..., 0.0, None), the ufunc it calls
         set_speed = libsumo.vehicle.setSpeed
         if every:
             for vid, v in zip(vids, speed.tolist()):

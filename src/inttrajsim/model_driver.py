@@ -237,7 +237,8 @@ class ModelDriver:
         after the step, the exam does); its current positions (NaN as 0, as
         :meth:`_positions` has them)."""
         last = np.asarray(scene.history, dtype=np.float64)[:, -1]
-        current = np.where(np.isfinite(last).all(axis=-1)[:, None], last, 0.0)
+        current = (last.copy() if np.isfinite(last).all()
+                   else np.where(np.isfinite(last).all(axis=-1)[:, None], last, 0.0))
         self._pending.append((tuple(scene.vehicle_ids), current,
                               np.array(scene.heading, dtype=np.float64),
                               np.array(scene.movement, dtype=np.int64)))
