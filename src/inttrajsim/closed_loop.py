@@ -499,6 +499,9 @@ class _Loop:
                 "placement": "speed along the route, speed mode 0",
                 "timing_s": {k: round(v, 3) for k, v in self.watch.totals.items()},
                 "cpu_s": {k: round(v, 3) for k, v in self.watch.cpu_totals.items()}}
+        layer = getattr(driver, "keep_clear", None)
+        if layer is not None:  # how often the safety layer acted (model_driver.RULES)
+            loop["keep_clear_shortened"] = dict(layer.shortened)
         meta = run.metadata("rollout" if driver.moves_vehicles else "ground_truth", driver.name,
                             frame, checkpoint_sha256=getattr(driver, "checkpoint_sha256", None),
                             driver_settings=getattr(driver, "settings", None),
