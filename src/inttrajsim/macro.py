@@ -5,7 +5,8 @@ approach the longest queue of each signal cycle; the bumper-to-bumper gaps of st
 the lags and gaps in the oncoming stream that permissive left turners accept and reject
 (:func:`permissive_gaps`); the distance of every row to the nearest other vehicle
 (:func:`nearest_vehicle`); fixed-bin histograms of speed, longitudinal acceleration and
-travel time, and the KL and Jensen-Shannon divergences that compare a rollout's histograms with the ground truth's.
+travel time, and the KL and Jensen-Shannon divergences that compare a rollout's histograms
+with the ground truth's.
 """
 
 from __future__ import annotations
