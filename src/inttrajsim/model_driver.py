@@ -18,7 +18,8 @@ is never driven. The replanning steps are the multiples of N, shared by every ve
 all driven vehicles plan in one batch, and a vehicle taken over in between plans at once and
 drives the first steps of that plan up to the next replanning step (its first plan is 1 to N
 steps long, every later one N). Features are built only for the vehicles that plan, at the
-steps where one does; the links of every scene vehicle are tracked every step.
+steps where one does; the links of every scene vehicle are tracked for every step, the steps
+between two replanning steps in one pass at the second (the same links as step by step).
 
 The whole inference step (scene encoder, prior, mode choice, N GRU steps) runs in ONNX Runtime
 (:class:`OnnxPlan`): the checkpoint's own PyTorch methods, exported once, at the driver's
@@ -291,8 +292,9 @@ class ModelDriver:
         The model plans the next :attr:`replan_steps` steps of every controlled vehicle that
         has no step of its last plan left, all of them in one batch; each vehicle drives the
         next step of its plan (one step: the paper's loop, replanning every step). The scene's
-        links are tracked every step; features are built only for the vehicles that plan, and
-        only at the steps where one does.
+        links are tracked for every step (the steps since the last tracking in one pass, where
+        they are needed); features are built only for the vehicles that plan, and only at the
+        steps where one does.
         """
         start, start_cpu = time.perf_counter(), time.process_time()
         ids = [v for v, c in zip(scene.vehicle_ids, scene.controlled) if c]
