@@ -182,8 +182,7 @@ class _Fleet:
 
     def lookup(self, vids: list[str]) -> np.ndarray:
         """The slot of each vehicle, -1 where it has none."""
-        get = self.slot.get
-        return np.fromiter((get(v, -1) for v in vids), np.int64, len(vids))
+        return np.fromiter(map(self.slot.get, vids, [-1] * len(vids)), np.int64, len(vids))
 
     def push(self, vids: list[str], slots: np.ndarray, step: int, xy: np.ndarray,
              movement_of: Callable[[str], int]) -> np.ndarray:
@@ -380,14 +379,14 @@ class _Loop:
         step's raw rows."""
         fleet, ids = self.fleet, list(results)
         position, angle_of, distance_of = _VARIABLES
-        sumo = np.array([(*r[position], r[angle_of], r[distance_of]) for r in results.values()],
+        sumo = np.array([[*r[position], r[angle_of], r[distance_of]] for r in results.values()],
                         dtype=np.float64).reshape(-1, 4)  # x, y, angle, distance along route
         slots = fleet.lookup(ids)
         # the driver's vehicles are where it put them, the others where SUMO has them
         driven, xy, heading, angle, inside, any_left = _merge(slots, fleet.driven, fleet.xy,
                                                               fleet.heading, sumo)
         index = self.run.vehicle_index
-        self.raw.append((step, np.fromiter((index[v] for v in ids), np.int64, len(ids)), xy,
+        self.raw.append((step, np.fromiter(map(index.__getitem__, ids), np.int64, len(ids)), xy,
                          angle, driven))
         return _Observed(ids, slots, driven, xy, heading, sumo[:, 3], inside, any_left)
 
