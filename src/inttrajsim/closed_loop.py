@@ -447,8 +447,9 @@ class _Loop:
         finite = None if every else np.isfinite(nxt).all(axis=1)
         # The next step's off-map check (the distance to the nearest lane) and the position
         # along the route, for SUMO's copy, in one compiled pass.
-        if every:
-            distance, along = imap.placements(nxt, fleet.movement[own])
+        if every:  # finite, float64 and (from the driver's output) contiguous; codes known
+            distance, along = imap.placements(np.ascontiguousarray(nxt), fleet.movement[own],
+                                              checked=True)
         else:
             distance, along = np.full(len(nxt), np.inf), np.full(len(nxt), np.nan)
             distance[finite], along[finite] = imap.placements(nxt[finite],

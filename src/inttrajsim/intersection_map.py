@@ -420,17 +420,22 @@ class IntersectionMap:
         return self.route_projection(xy, movement)[0]
 
 
-    def placements(self, xy: np.ndarray, movement: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def placements(self, xy: np.ndarray, movement: np.ndarray, checked: bool = False
+                   ) -> tuple[np.ndarray, np.ndarray]:
         """The closed loop's two questions about the positions it places, in one compiled pass:
         the distance to the nearest lane centre line (``nearest_lane(xy)[1]``) and the arc
         length along each vehicle's own route (``route_position(xy, movement)``), the same
-        numbers as those two give."""
-        xy = finite_points(xy)
-        codes = np.asarray(movement, dtype=np.int64)
-        if codes.shape != (len(xy),) or ((codes < 0) | (codes >= len(self.movement_keys))).any():
-            raise ValueError("placements needs one known movement code per position")
+        numbers as those two give. ``checked``: the caller vouches for its input (finite
+        float64 positions (n, 2), contiguous, one known int64 movement code each), which is then
+        not checked again (the loop's every step)."""
+        if not checked:
+            xy = finite_points(xy)
+            movement = np.asarray(movement, dtype=np.int64)
+            if movement.shape != (len(xy),) or ((movement < 0)
+                                                | (movement >= len(self.movement_keys))).any():
+                raise ValueError("placements needs one known movement code per position")
         lines, of_movement = self._movement_links
-        return _placements(xy, codes, self._matcher, lines.arrays, of_movement)
+        return _placements(xy, movement, self._matcher, lines.arrays, of_movement)
 
     @cached_property
     def _lane_id_or_off(self) -> np.ndarray:
