@@ -1,7 +1,7 @@
 """Gap acceptance of permissive lefts and the nearest-vehicle distance, SUMO against a driver.
 
     python benchmarks/gaps.py [--rollouts results/paper/sweep/rollouts]
-        [--labels sumo inttrajsim-rest] [--plans paper permissive_lefts]
+        [--labels sumo inttrajsim-rest inttrajsim-rest-keep-clear] [--plans paper permissive_lefts]
         [--seeds 42 43 44 45 46] [--out results/paper/gaps.csv]
 
 Reads the sweep's rollouts ``ROLLOUTS/LABEL/PLAN/seedN-rep0`` (issue 26, item 1; definitions in
@@ -53,7 +53,8 @@ def measure(folder: Path, imap: IntersectionMap) -> list[dict]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rollouts", type=Path, default=Path("results/paper/sweep/rollouts"))
-    parser.add_argument("--labels", nargs="+", default=["sumo", "inttrajsim-rest"])
+    parser.add_argument("--labels", nargs="+",
+                        default=["sumo", "inttrajsim-rest", "inttrajsim-rest-keep-clear"])
     parser.add_argument("--plans", nargs="+", default=["paper", "permissive_lefts"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[42, 43, 44, 45, 46])
     parser.add_argument("--out", type=Path, default=Path("results/paper/gaps.csv"))
