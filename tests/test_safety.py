@@ -123,3 +123,19 @@ def test_random_queues_never_end_deeper_in_contact(seed):
             before = depth(fronts[a], headings[a], fronts[b], headings[b])
             after = depth(moved[a], new_heading[a], moved[b], new_heading[b])
             assert after <= max(before, 0.0) + 1e-9
+
+
+def test_the_kernels_footprint_test_is_the_evaluations():
+    """The compiled kernel's scalar separating-axis test (safety._depth_at) is the footprint
+    test of the evaluation (footprints.penetration) on footprints grown by the margin."""
+    from inttrajsim.safety import _depth_at
+
+    rng = np.random.default_rng(3)
+    front = rng.uniform(-8.0, 8.0, (500, 2, 2))
+    heading = rng.uniform(-np.pi, np.pi, (500, 2))
+    expected = penetration(centres(*front[:, 0].T, heading[:, 0]), heading[:, 0],
+                           centres(*front[:, 1].T, heading[:, 1]), heading[:, 1],
+                           shrink=-MARGIN_M)
+    got = [_depth_at(*front[k, 0], heading[k, 0], *front[k, 1], heading[k, 1])
+           for k in range(500)]
+    np.testing.assert_allclose(got, expected, atol=1e-9)

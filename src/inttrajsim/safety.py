@@ -211,7 +211,8 @@ def _kernel(now: np.ndarray, heading: np.ndarray, last: np.ndarray, actors: np.n
     for k in range(m):
         a = actors[k]
         shift_a = math.hypot(move[a, 0], move[a, 1]) + VEHICLE_LENGTH
-        boxes = np.empty((0, 4))  # front x, y, heading; its depth standing where it is
+        boxes = np.empty((2 * n, 4))  # front x, y, heading; its depth standing where it is
+        n_boxes = 0
         for j in range(n):
             if j == a:
                 continue
@@ -225,13 +226,15 @@ def _kernel(now: np.ndarray, heading: np.ndarray, last: np.ndarray, actors: np.n
                 fy = now[j, 1] + (move[j, 1] if box else 0.0)
                 fh = hj if box else heading[j]
                 standing = max(_depth_at(now[a, 0], now[a, 1], heading[a], fx, fy, fh), 0.0)
-                boxes = np.concatenate((boxes, np.array([[fx, fy, fh, standing]])))
+                boxes[n_boxes, 0], boxes[n_boxes, 1], boxes[n_boxes, 2] = fx, fy, fh
+                boxes[n_boxes, 3] = standing
+                n_boxes += 1
         chosen = 0
         while chosen < len(fractions) - 1:
             sx, sy = fractions[chosen] * step[k, 0], fractions[chosen] * step[k, 1]
             hs = _heading_of(sx, sy, heading[a])
             clear = True
-            for q in range(len(boxes)):
+            for q in range(n_boxes):
                 if _depth_at(now[a, 0] + sx, now[a, 1] + sy, hs, boxes[q, 0], boxes[q, 1],
                              boxes[q, 2]) > boxes[q, 3] + 1e-9:
                     clear = False
