@@ -23,8 +23,8 @@ DRIVERS = tuple(ALL_DRIVERS)
 #: specified and the recommended pair; ``replicates``, where a scale has it: the recommended
 #: recipe's other training runs) and 06_what_if (``what_if``: the signal plans with the
 #: recommended driver), per scale; at paper scale each learned IntTrajSim also with the
-#: ``keep_clear`` safety layer (issue 26), always beside the same model without it: `inttrajsim sweep` driver specs (checkpoints relative to
-#: the repository), plans and seeds. All sweep into results/SCALE/sweep and share its finished
+#: ``keep_clear`` safety layer (issue 26), always beside the same model without it:
+#: `inttrajsim sweep` driver specs (checkpoints relative to the repository), plans and seeds. All sweep into results/SCALE/sweep and share its finished
 #: rollouts. The evaluation seeds are not the validation seeds (7, 8) that chose the recipe.
 _SEEDS = [42, 43, 44, 45, 46]
 _AS_SPECIFIED = ["inttrajsim:results/paper/checkpoints/as_specified/inttrajsim/best.pt",
