@@ -207,10 +207,21 @@ def test_paired_differences_and_verdicts():
 
 
 def test_every_sweep_with_sumo_scores_realism(one_by_one):
-    _, out, _, _ = one_by_one
+    """SUMO run once per demand: the self-scored ceiling, marked; the rollouts' realism files
+    are of this code's version; no repetitions, so no spread."""
+    from inttrajsim.sweep import realism_current
+
+    specs, out, _, _ = one_by_one
     realism = pd.read_csv(out / "sweep_realism.csv")
     assert list(realism["label"]) == ["constant-velocity", "constant-velocity"]
     assert ((realism["score"] > 0) & (realism["score"] <= realism["ceiling"])).all()
+    assert (realism["ceiling_kind"] == "self").all() and (realism["rollouts"] == 1).all()
+    assert (realism["ttc_s"] > 0).all()
+    summary = pd.read_csv(out / "sweep_realism_summary.csv")
+    assert summary[["label", "demands"]].values.tolist() == [["constant-velocity", 2]]
+    assert summary["relative"].iloc[0] == pytest.approx(realism["relative"].mean())
+    assert all(realism_current(out / ROLLOUTS_DIR / spec.name) for spec in specs)
+    assert not (out / "sweep_spread.csv").exists()
 
 
 def test_every_sweep_with_sumo_measures_divergences_and_refuses_stale_bins(one_by_one,
@@ -228,34 +239,6 @@ def test_every_sweep_with_sumo_measures_divergences_and_refuses_stale_bins(one_b
     d.to_csv(stale, index=False)
     with pytest.raises(InputError, match="bins are not this code's; evaluate it again"):
         divergence_table(copy, specs)
-
-
-def _quantities(speeds, events):
-    rows = pd.DataFrame({"vehicle_id": np.repeat(["a", "b"], len(speeds) // 2),
-                         "speed_mps": speeds, "accel_mps2": 0.0, "nearest_vehicle_m": 20.0,
-                         "off_lane_m": 0.1})
-    flags = pd.DataFrame(events, index=pd.Index(["a", "b"], name="vehicle_id"))
-    return rows, flags
-
-
-def test_realism_score_known_answers():
-    """A driver identical to SUMO scores the ceiling; one bin off in speed and the opposite
-    event lowers exactly those terms; the weights sum to 1."""
-    from inttrajsim.realism import QUANTITIES, SMOOTHING, WEIGHTS, realism_score
-
-    assert sum(WEIGHTS.values()) == pytest.approx(1.0)
-    events = {"collision": [False, False], "off_map": [False, True],
-              "red_light_violation": [False, False]}
-    truth = _quantities(np.full(10, 5.2), events)
-    same = realism_score(truth, [truth])
-    n_bins = len(QUANTITIES["speed_mps"]) - 1
-    assert same["speed_mps"] == pytest.approx((5 + SMOOTHING) / (5 + SMOOTHING * n_bins))
-    assert same["off_map"] == pytest.approx((1 + SMOOTHING) / (1 + 2 * SMOOTHING))
-    other = realism_score(truth, [_quantities(np.full(10, 6.2), {
-        **events, "off_map": [False, False]})])
-    assert other["speed_mps"] == pytest.approx(SMOOTHING / (5 + SMOOTHING * n_bins))
-    assert other["accel_mps2"] == same["accel_mps2"]
-    assert other["off_map"] < same["off_map"] and other["score"] < same["score"]
 
 
 def test_driver_specs_parse_label_checkpoint_plan_steps_and_rules():

@@ -30,7 +30,7 @@ import re
 import socket
 import time
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 from pathlib import Path
 
 import numpy as np
@@ -39,13 +39,21 @@ import pandas as pd
 from .errors import InputError
 from .scales import get_scale
 
+if TYPE_CHECKING:  # annotations only: the map is loaded where a task needs it
+    from .intersection_map import IntersectionMap
+
 #: The rollout folders of a sweep, under its output folder.
 ROLLOUTS_DIR = "rollouts"
 #: In each rollout folder, written last: its rows of the tidy table.
 ROWS_NAME = "sweep_rows.parquet"
-#: The rollout's per-step quantities and per-vehicle events of the realism score.
+#: The rollout's per-step quantities and per-vehicle events of the realism score, each with
+#: the :data:`.realism.QUANTITIES_VERSION` they were computed by in its parquet metadata
+#: (:data:`REALISM_KEY`).
 QUANTITIES_NAME = "realism_quantities.parquet"
 EVENTS_NAME = "realism_events.parquet"
+REALISM_KEY = b"inttrajsim_realism_version"
+#: The rollout's per-vehicle table, in its evaluation folder.
+VEHICLES_PATH = Path("evaluation") / "vehicles.parquet"
 #: The rollout's histograms (:func:`.macro.distributions`), in its evaluation folder.
 DISTRIBUTIONS_PATH = Path("evaluation") / "distributions.csv"
 #: The quantities whose distributions :func:`divergence_table` compares with the reference's.
@@ -79,6 +87,14 @@ REPETITION_SEED_STRIDE = 2**32
 KEY_COLUMNS = ("label", "plan", "seed", "repetition")
 TIDY_COLUMNS = (*KEY_COLUMNS, "driver", "checkpoint_sha256", "source", "cluster", "metric",
                 "value", "wall_s")
+#: The macro values whose spread over repetitions :func:`spread_table` measures: name ->
+#: (cluster, metric) of the tidy table's ``macro`` rows; a cluster ending in ``*`` is the
+#: largest value over the clusters it begins (the longest queue of any approach).
+SPREAD_METRICS = {"control_delay_mean_s": ("movement all", "control_delay_mean_s"),
+                  "travel_time_p95_s": ("movement all", "travel_time_p95_s"),
+                  "queue_max_veh": ("approach *", "queue_max_veh")}
+#: The measure :func:`ranking_agreement` ranks the plans by.
+RANKING_METRIC = "control_delay_mean_s"
 
 
 @dataclass(frozen=True)
@@ -317,7 +333,7 @@ def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> 
     import torch
 
     from .evaluation import evaluate, write_evaluation
-    from .fileio import atomic_write, atomic_write_text
+    from .fileio import atomic_write_text
     from .intersection_map import IntersectionMap
     from .pipeline import run_rollout
     from .realism import step_quantities
@@ -366,12 +382,67 @@ def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> 
     result = evaluate(recording, imap)
     write_evaluation(result, recording.meta, folder, folder / "evaluation")
     per_row, flags = step_quantities(result.rows, result.vehicles, imap)
-    atomic_write(folder / QUANTITIES_NAME, lambda p: per_row.to_parquet(p, index=False))
-    atomic_write(folder / EVENTS_NAME, lambda p: flags.to_parquet(p))
+    write_realism(folder, per_row, flags)
     wall = time.perf_counter() - start
     rows = tidy_rows(result, recording.meta, spec).assign(wall_s=wall)
     _write_rows(rows_path, rows, key)
     return {**_line(spec), "status": "finished", "wall_s": wall, "error": "", "note": note}
+
+
+def write_realism(folder: Path, per_row: pd.DataFrame, flags: pd.DataFrame) -> None:
+    """The rollout's :func:`.realism.step_quantities` into its folder, each file atomically
+    and marked with the :data:`.realism.QUANTITIES_VERSION` that computed it."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from .fileio import atomic_write
+    from .realism import QUANTITIES_VERSION
+
+    for name, frame, index in ((QUANTITIES_NAME, per_row, False), (EVENTS_NAME, flags, True)):
+        table = pa.Table.from_pandas(frame, preserve_index=index)
+        table = table.replace_schema_metadata({**(table.schema.metadata or {}),
+                                               REALISM_KEY: str(QUANTITIES_VERSION).encode()})
+        atomic_write(folder / name, lambda p, t=table: pq.write_table(t, p))
+
+
+def realism_current(folder: Path) -> bool:
+    """Whether the rollout folder's realism files are there and of this code's
+    :data:`.realism.QUANTITIES_VERSION`."""
+    import pyarrow.parquet as pq
+
+    from .realism import QUANTITIES_VERSION
+
+    for name in (QUANTITIES_NAME, EVENTS_NAME):
+        path = folder / name
+        if not path.exists() or ((pq.read_schema(path).metadata or {}).get(REALISM_KEY)
+                                 != str(QUANTITIES_VERSION).encode()):
+            return False
+    return True
+
+
+def realism_inputs(folder: Path, imap: IntersectionMap | None = None
+                   ) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """A finished rollout's :func:`.realism.step_quantities` as stored in its folder; where
+    they are missing or of an older :data:`.realism.QUANTITIES_VERSION` (a rollout finished by
+    an older version of the code), computed again from its recording and evaluation and
+    written back (:func:`write_realism`), so the rollout itself is kept. ``imap``: the
+    intersection map, loaded here if needed and not given."""
+    from .intersection_map import IntersectionMap
+    from .metrics import rows_of
+    from .realism import step_quantities
+    from .recording import read_recording
+
+    if realism_current(folder):
+        return pd.read_parquet(folder / QUANTITIES_NAME), pd.read_parquet(folder / EVENTS_NAME)
+    vehicles = pd.read_parquet(folder / VEHICLES_PATH)
+    if "footprint_contact" not in vehicles:
+        raise InputError(f"{folder / VEHICLES_PATH} has no footprint_contact (an older "
+                         f"evaluation); evaluate it again: `inttrajsim evaluate {folder} --out "
+                         f"{folder / VEHICLES_PATH.parent}`, then rerun the sweep")
+    imap = imap or IntersectionMap()
+    per_row, flags = step_quantities(rows_of(read_recording(folder), imap), vehicles, imap)
+    write_realism(folder, per_row, flags)
+    return per_row, flags
 
 
 def _line(spec: RolloutSpec) -> dict:
@@ -471,7 +542,13 @@ def run_sweep(specs: list[RolloutSpec], out: str | Path, scale: str = "paper",
         atomic_write(root / f"{name}_rollouts.csv", lambda p: summary.to_csv(p, index=False))
         realism = realism_table(root, specs)
         if len(realism):
+            summary_of_realism = realism_summary(realism)
             atomic_write(root / f"{name}_realism.csv", lambda p: realism.to_csv(p, index=False))
+            atomic_write(root / f"{name}_realism_summary.csv",
+                         lambda p: summary_of_realism.to_csv(p, index=False))
+        spread = spread_table(table)
+        if len(spread):
+            atomic_write(root / f"{name}_spread.csv", lambda p: spread.to_csv(p, index=False))
         divergence = divergence_table(root, specs)
         if len(divergence):
             atomic_write(root / f"{name}_divergence.csv",
@@ -559,35 +636,155 @@ def gather_table(root: Path, specs: list[RolloutSpec]) -> pd.DataFrame:
 def realism_table(root: Path, specs: list[RolloutSpec], reference: str = "sumo"
                   ) -> pd.DataFrame:
     """The realism score (:mod:`.realism`) of every label on every plan and seed against the
-    ``reference`` label's rollout of the same demand, all of a label's repetitions together;
-    ``ceiling``: the reference scored against itself with as many rollouts (the best score
-    that many rollouts can reach), ``relative``: score / ceiling. Empty without the
-    reference."""
+    ``reference`` label's repetition 0 of the same demand (the truth), with a ceiling: the
+    reference's own repetitions 1.. (SUMO with other seeds) scored as rollouts against the
+    truth, ``ceiling_kind`` "sumo seeds". The label is scored with as many of its
+    repetitions as the ceiling has rollouts (its first ones), and the ceiling with as many as
+    the label has where it has fewer, so both use one K (``rollouts``). Where the reference
+    has repetition 0 only, the ceiling is the truth scored against itself K times
+    (``ceiling_kind`` "self": the best score that many rollouts can reach, higher than SUMO's
+    own spread allows). One row per label, plan and seed: ``vehicles``, ``rollouts``, every
+    term, ``score``, ``ceiling``, ``ceiling_kind`` and ``relative`` = score / ceiling. Empty
+    without the reference. Stored quantities of an older version are computed again
+    (:func:`realism_inputs`)."""
+    from .intersection_map import IntersectionMap
     from .realism import realism_score
 
-    def load(spec: RolloutSpec):
-        folder = root / ROLLOUTS_DIR / spec.name
-        if not (folder / ROWS_NAME).exists():
-            return None
-        return (pd.read_parquet(folder / QUANTITIES_NAME),
-                pd.read_parquet(folder / EVENTS_NAME))
+    imap: IntersectionMap | None = None  # loaded once, only if a rollout's files are stale
+    loaded: dict[str, tuple[pd.DataFrame, pd.DataFrame]] = {}
+
+    def load(spec: RolloutSpec) -> tuple[pd.DataFrame, pd.DataFrame]:
+        nonlocal imap
+        if spec.name not in loaded:
+            folder = root / ROLLOUTS_DIR / spec.name
+            if imap is None and not realism_current(folder):
+                imap = IntersectionMap()
+            loaded[spec.name] = realism_inputs(folder, imap)
+        return loaded[spec.name]
 
     groups: dict[tuple[str, str, int], list[RolloutSpec]] = {}
-    for spec in specs:
-        groups.setdefault((spec.label, spec.plan, spec.seed), []).append(spec)
+    for spec in sorted(specs, key=lambda s: s.repetition):
+        if (root / ROLLOUTS_DIR / spec.name / ROWS_NAME).exists():
+            groups.setdefault((spec.label, spec.plan, spec.seed), []).append(spec)
+    ceilings: dict[tuple[str, int, int], float] = {}
     records = []
     for (label, plan, seed), members in groups.items():
-        truth_spec = groups.get((reference, plan, seed))
-        if label == reference or truth_spec is None:
+        references = groups.get((reference, plan, seed), [])
+        if label == reference or not references or references[0].repetition != 0:
             continue
-        truth = load(truth_spec[0])
-        rollouts = [r for r in map(load, members) if r is not None]
-        if truth is None or not rollouts:
-            continue
-        score = realism_score(truth, rollouts)
-        ceiling = realism_score(truth, [truth] * len(rollouts))["score"]
+        truth = load(references[0])
+        others = references[1:]
+        k = min(len(others), len(members)) if others else len(members)
+        if (plan, seed, k) not in ceilings:
+            ceiling_rollouts = [load(s) for s in others[:k]] if others else [truth] * k
+            ceilings[plan, seed, k] = realism_score(truth, ceiling_rollouts)["score"]
+        score = realism_score(truth, [load(s) for s in members[:k]])
+        ceiling = ceilings[plan, seed, k]
         records.append({"label": label, "plan": plan, "seed": seed, **score,
-                        "ceiling": ceiling, "relative": score["score"] / ceiling})
+                        "ceiling": ceiling, "ceiling_kind": "sumo seeds" if others else "self",
+                        "relative": score["score"] / ceiling})
+    return pd.DataFrame.from_records(records)
+
+
+def realism_summary(realism: pd.DataFrame) -> pd.DataFrame:
+    """Per label and plan of a :func:`realism_table`: ``demands`` (seeds), the kinds of
+    ceiling used, the mean ``score`` and ``ceiling`` over demands, and the mean ``relative``
+    score with its 95 % t interval over demands (``relative_low``, ``relative_high``:
+    :func:`.intervals.t_interval`; NaN with one demand)."""
+    from .intervals import t_interval
+
+    records = []
+    for (label, plan), group in realism.groupby(["label", "plan"], sort=True):
+        mean, low, high = t_interval(group["relative"].to_numpy())
+        records.append({"label": label, "plan": plan, "demands": len(group),
+                        "ceiling_kind": "+".join(sorted(set(group["ceiling_kind"]))),
+                        "rollouts": int(group["rollouts"].min()),
+                        "score": float(group["score"].mean()),
+                        "ceiling": float(group["ceiling"].mean()), "relative": mean,
+                        "relative_low": low, "relative_high": high})
+    return pd.DataFrame.from_records(records)
+
+
+def rollout_values(table: pd.DataFrame) -> pd.DataFrame:
+    """One row per rollout (``label, plan, seed, repetition``) of a tidy table, one column per
+    :data:`SPREAD_METRICS` value (NaN where the rollout has none)."""
+    keys = list(KEY_COLUMNS)
+    macro = table[table["source"] == "macro"]
+    columns = {}
+    for name, (cluster, metric) in SPREAD_METRICS.items():
+        rows = macro[macro["metric"] == metric]
+        if cluster.endswith("*"):
+            rows = rows[rows["cluster"].str.startswith(cluster[:-1])]
+        else:
+            rows = rows[rows["cluster"] == cluster]
+        columns[name] = rows.groupby(keys)["value"].max()
+    rollouts = table[keys].drop_duplicates().set_index(keys)
+    return rollouts.join(pd.DataFrame(columns)).reset_index()
+
+
+def spread_table(table: pd.DataFrame, reference: str = "sumo") -> pd.DataFrame:
+    """The spread over repetitions of one demand, from a sweep's tidy table: per label, plan,
+    seed and :data:`SPREAD_METRICS` value, where the label has at least 2 repetitions of the
+    demand: ``repetitions``, ``mean``, ``std`` (sample standard deviation over them), the
+    ``reference`` label's on the same demand (``reference_repetitions``, ``reference_std``:
+    SUMO's own spread with seeds of its own, NaN with fewer than 2) and ``ratio`` = std /
+    reference_std (NaN where the reference's is NaN or 0)."""
+    values = rollout_values(table)
+    records = []
+    for (label, plan, seed), group in values.groupby(["label", "plan", "seed"], sort=True):
+        if len(group) < 2:
+            continue
+        ref = values[(values["label"] == reference) & (values["plan"] == plan)
+                     & (values["seed"] == seed)]
+        for name in SPREAD_METRICS:
+            std = float(group[name].std(ddof=1))
+            ref_std = float(ref[name].std(ddof=1)) if len(ref) >= 2 else float("nan")
+            records.append({"label": label, "plan": plan, "seed": seed, "metric": name,
+                            "repetitions": len(group), "mean": float(group[name].mean()),
+                            "std": std, "reference_repetitions": len(ref),
+                            "reference_std": ref_std,
+                            "ratio": std / ref_std if ref_std > 0 else float("nan")})
+    return pd.DataFrame.from_records(records)
+
+
+def ranking_agreement(table: pd.DataFrame, reference: str = "sumo", resamples: int = 1000,
+                      seed: int = 0) -> pd.DataFrame:
+    """How often a driver ranks a sweep's plans as the ``reference`` does, under its own
+    sampling noise. For each label other than the reference: the plans both ran, on the demand
+    seeds both ran on every one of them; ``resamples`` seeded bootstrap resamples each draw
+    one repetition of the label per plan and demand, rank the plans by the mean
+    :data:`RANKING_METRIC` over demands, and compare with the reference's ranking (by its mean
+    over all its repetitions and those demands) by Kendall's tau (tau-b; a resample whose
+    plans all tie counts 0). One row per label with at least 2 such plans: ``plans``,
+    ``demands``, ``resamples``, ``identical_share`` (share of resamples with tau 1: the same
+    ranking) and ``mean_tau``."""
+    from scipy.stats import kendalltau
+
+    values = rollout_values(table).dropna(subset=[RANKING_METRIC])
+    ref = values[values["label"] == reference]
+    records = []
+    for label, own in values[values["label"] != reference].groupby("label", sort=True):
+        rng = np.random.default_rng(seed)  # each label's draws, whatever the others
+        plans = sorted(set(own["plan"]) & set(ref["plan"]))
+        seeds = sorted(set.intersection(*(set(who.loc[who["plan"] == p, "seed"])
+                                          for who in (own, ref) for p in plans))
+                       if plans else set())
+        if len(plans) < 2 or not seeds:
+            continue
+        ref_mean = [ref.loc[(ref["plan"] == p) & ref["seed"].isin(seeds), RANKING_METRIC].mean()
+                    for p in plans]
+        draws = np.zeros((resamples, len(plans)))
+        for i, plan in enumerate(plans):
+            for s in seeds:
+                reps = own.loc[(own["plan"] == plan) & (own["seed"] == s),
+                               RANKING_METRIC].to_numpy()
+                draws[:, i] += reps[rng.integers(0, len(reps), resamples)]
+        taus = np.array([kendalltau(d, ref_mean).statistic for d in draws / len(seeds)])
+        taus = np.nan_to_num(taus, nan=0.0)
+        records.append({"label": label, "plans": len(plans), "demands": len(seeds),
+                        "resamples": resamples,
+                        "identical_share": float(np.mean(np.isclose(taus, 1.0))),
+                        "mean_tau": float(taus.mean())})
     return pd.DataFrame.from_records(records)
 
 
