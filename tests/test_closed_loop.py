@@ -9,6 +9,7 @@ import pytest
 from inttrajsim.closed_loop import _Fleet, simulate
 from inttrajsim.driver_base import WARMUP_STEPS, ConstantVelocityDriver, SumoDriver
 from inttrajsim.drivers import make_driver
+from inttrajsim.model_driver import SAMPLING
 from inttrajsim.errors import InputError
 from inttrajsim.evaluation import evaluate
 from inttrajsim.scenario import Scenario
@@ -171,6 +172,12 @@ def test_a_learned_driver_in_the_loop_is_accounted_for_and_seeded(sample, imap, 
     assert accounted(first.meta) == first.vehicles["inserted"]
     assert first.meta["driver_settings"]["sample"] is sample
     pd.testing.assert_frame_equal(first.frame, again.frame)
+    other = simulate(short, make_driver("inttrajsim", tiny_checkpoint, sample=sample, seed=6,
+                                        imap=imap), imap, progress=False)
+    # another seed: another rollout where the driver samples, the same one where it does not
+    assert other.frame.equals(first.frame) is not sample
+    if sample:
+        assert first.meta["driver_settings"]["sampling"] == SAMPLING.to_json()
 
 
 def test_a_rollout_is_kept_only_for_the_same_driver_settings(tiny_checkpoint, tmp_path, capsys):
@@ -279,8 +286,6 @@ class ReferenceDriver:
             arrays = {name: a[planners] for name, a in feats.arrays().items()}
             if driver.sample:
                 arrays["uniform"] = driver.rng.random(len(planners), dtype=np.float32)
-                arrays["normal"] = driver.rng.standard_normal((len(planners), n, 2),
-                                                              dtype=np.float32)
             plan = driver.plan(arrays).astype(np.float64)
             self.calls.append((scene.step, len(planners)))
             for k, steps in zip(planners, np.diff(plan, axis=1, prepend=0.0)):

@@ -128,3 +128,16 @@ def test_an_empty_out_is_refused(capsys):
     code, _, err = run(capsys, "generate", "--scale", "ci", "--duration", "20", "--out", "",
                        "--quiet")
     assert code == 2 and "--out is empty" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--sample-seed", "3"], "--sample-seed without --sample"),
+    (["--sample", "--sample-seed", "-1"], "--sample-seed -1 is out of range"),
+])
+def test_a_sample_seed_needs_sampling_and_a_seed_sumo_can_take(tmp_path, capsys, argv,
+                                                               message):
+    out = tmp_path / "out"
+    code, _, err = run(capsys, "simulate", "--driver", "inttrajsim", "--scale", "ci",
+                       "--duration", "20", "--out", str(out), "--quiet", *argv)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and message in err
+    assert not out.exists()

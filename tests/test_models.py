@@ -67,7 +67,7 @@ def test_forward_shapes_and_mixture_weights(name, batch):
         most = model.most_likely(batch)
         assert most.shape == (b, 20, 2)
         torch.testing.assert_close(most, mix.most_likely(), atol=1e-5, rtol=0)
-        assert model.sample(batch, torch.Generator().manual_seed(0)).shape == (b, 20, 2)
+        assert model.sample_mode(batch, torch.rand(b)).shape == (b, 20, 2)
     loss, stats = model.train().loss(batch, beta=0.5, generator=torch.Generator().manual_seed(0))
     assert loss.shape == () and torch.isfinite(loss) and stats["kl"] >= 0
 
@@ -279,7 +279,8 @@ def test_decoding_one_step_is_the_first_step_of_the_full_future(name, batch):
     model = make(name)
     with torch.no_grad():
         full, first = model.most_likely(batch), model.most_likely(batch, steps=1)
-        sampled = model.sample(batch, torch.Generator().manual_seed(3), steps=1)
+        sampled = model.sample_mode(batch, torch.rand(len(full), generator=torch.Generator()
+                                                      .manual_seed(3)), steps=1)
     assert first.shape == sampled.shape == (len(full), 1, 2)
     torch.testing.assert_close(first[:, 0], full[:, 0])
     assert torch.isfinite(sampled).all()
@@ -294,10 +295,10 @@ def test_the_loops_onnx_graph_computes_what_the_pytorch_model_does(name, sample,
     """The closed loop runs the model's plan (its first step, or the first ``steps``) in ONNX
     Runtime: the same numbers as the PyTorch methods, for every batch size, with or without any
     neighbour in the batch."""
-    from inttrajsim.model_driver import OnnxPlan
+    from inttrajsim.model_driver import SAMPLING, OnnxPlan
 
     model = make(name, frame=frame)
-    graph = OnnxPlan(model, sample, threads=1, steps=steps)
+    graph = OnnxPlan(model, SAMPLING if sample else None, threads=1, steps=steps)
     rng = np.random.default_rng(0)
     no_neighbours = np.flatnonzero(~batch["neighbour_mask"].any(1).numpy())
     assert len(no_neighbours) >= 2
@@ -307,9 +308,8 @@ def test_the_loops_onnx_graph_computes_what_the_pytorch_model_does(name, sample,
         with torch.no_grad():
             if sample:
                 arrays["uniform"] = rng.random(len(rows), dtype=np.float32)
-                arrays["normal"] = rng.standard_normal((len(rows), steps, 2), dtype=np.float32)
-                expected = model.sample_from_noise(
-                    part, torch.from_numpy(arrays["uniform"]), torch.from_numpy(arrays["normal"]))
+                expected = model.sample_mode(part, torch.from_numpy(arrays["uniform"]), steps,
+                                             SAMPLING.temperature, SAMPLING.top_k)
             else:
                 expected = model.most_likely(part, steps=steps)
         assert graph(arrays).shape == (len(rows), steps, 2)
@@ -357,23 +357,40 @@ def test_a_driver_with_plans_drives_each_plan_then_plans_again(imap, tmp_path):
         make_driver("sumo", replan_steps=5)
 
 
-def test_sampled_modes_follow_the_prior(batch):
+@pytest.mark.parametrize("temperature, top_k", [(1.0, None), (0.5, None), (1.0, 3),
+                                                (2.0, 5)])
+def test_sampled_modes_follow_the_tempered_prior(batch, temperature, top_k):
     """Inverse-CDF mode choice: over evenly spread uniforms, each mode is drawn as often as
-    p(z|x) says; with zero Gaussian noise a sample is its mode's mean."""
+    p(z|x)^(1/T), renormalised over the top K modes, says, and a draw is its mode's mean."""
     model = make("inttrajsim")
     with torch.no_grad():
         h_enc = model.h_enc(batch)[:3]
-        prior = model.latent.prior_log_probs(h_enc).exp()
+        logits = model.latent.prior_log_probs(h_enc).double() / temperature
+        if top_k is not None:
+            kth = logits.sort(-1, descending=True).values[:, top_k - 1:top_k]
+            logits = logits.masked_fill(logits < kth, -np.inf)
+        expected = torch.softmax(logits, -1)
         means = model.mixture(batch).mean[:3, :, :1]  # (3, K, 1, 2) the modes' first steps
         draws = 4000
         uniform = (torch.arange(draws) + 0.5) / draws
         rows = h_enc.repeat_interleave(draws, 0)
-        got = model.latent.sample_from_noise(rows, uniform.repeat(3), torch.zeros(3 * draws, 1, 2))
+        got = model.latent.sample_mode(rows, uniform.repeat(3), 1, temperature, top_k)
     got = got.view(3, draws, 1, 2)
     mode = (got[:, :, None] - means[:, None]).abs().sum((-1, -2)).argmin(-1)  # (3, draws)
-    assert ((got - means[torch.arange(3)[:, None], mode]).abs() < 1e-6).all()
+    assert ((got - means[torch.arange(3)[:, None], mode]).abs() < 1e-5).all()
     freq = torch.stack([torch.bincount(m, minlength=25) for m in mode]).double() / draws
-    torch.testing.assert_close(freq, prior.double(), atol=1.0 / draws + 1e-6, rtol=0)
+    torch.testing.assert_close(freq, expected, atol=1.0 / draws + 1e-6, rtol=0)
+    if top_k is not None:
+        assert ((freq > 0).sum(-1) <= top_k).all()
+
+
+def test_sampling_settings_are_checked():
+    from inttrajsim.errors import InputError
+    from inttrajsim.model_driver import Sampling
+
+    for bad in ({"temperature": 0.0}, {"temperature": float("nan")}, {"top_k": 0}):
+        with pytest.raises(InputError, match="sampling"):
+            Sampling(**bad)
 
 
 def test_training_on_two_recordings_validates_on_the_first(recordings, tmp_path, monkeypatch):

@@ -96,7 +96,6 @@ def test_a_failing_rollout_is_reported_and_the_others_finish(tmp_path):
     (["--driver", "inttrajsim:x.pt+no_reverse+no_reverse", "--seeds", "1"], "repeats a +RULE"),
     (["--driver", "sumo", "--plan", "paper", "--plan", "paper", "--seeds", "1"],
      "names a plan twice"),
-    (["--driver", "sumo", "--seeds", "1", "--repetitions", "5"], "without --sample"),
     (["--driver", "sumo", "--seeds", "1", "--scheduler", "bogus://x"], "unknown scheme 'bogus'"),
 ])
 def test_bad_sweeps_are_refused_before_anything_runs(argv, message, tmp_path, capsys):
@@ -222,6 +221,27 @@ def test_every_sweep_with_sumo_scores_realism(one_by_one):
     assert summary["relative"].iloc[0] == pytest.approx(realism["relative"].mean())
     assert all(realism_current(out / ROLLOUTS_DIR / spec.name) for spec in specs)
     assert not (out / "sweep_spread.csv").exists()
+
+
+def test_sumos_repetitions_give_the_ceiling_and_the_spread(one_by_one, tmp_path):
+    """With SUMO's repetition 1 of a demand, the ceiling is SUMO against its other seed, lower
+    than the truth against itself; both labels' spread over their two repetitions is written
+    beside SUMO's (the repetitions 0 are the finished ones, kept)."""
+    _, out, _, _ = one_by_one
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    specs = plan_sweep(["sumo", "constant-velocity"], ["paper"], [3], repetitions=2)
+    _, lines = run_sweep(specs, copy, scale="ci", duration=DURATION, workers=0, progress=False)
+    assert sorted(lines["status"]) == ["finished", "finished", "kept", "kept"]
+    realism = pd.read_csv(copy / "sweep_realism.csv")
+    assert realism[["label", "seed", "rollouts", "ceiling_kind"]].values.tolist() == [
+        ["constant-velocity", 3, 1, "sumo seeds"]]
+    self_scored = pd.read_csv(out / "sweep_realism.csv").set_index("seed").loc[3, "ceiling"]
+    assert 0 < realism["ceiling"].iloc[0] < self_scored
+    spread = pd.read_csv(copy / "sweep_spread.csv")
+    assert sorted(set(spread["label"])) == ["constant-velocity", "sumo"] and len(spread) == 6
+    assert (spread["repetitions"] == 2).all() and (spread["reference_repetitions"] == 2).all()
+    assert (spread["reference_std"] > 0).any()
 
 
 def test_every_sweep_with_sumo_measures_divergences_and_refuses_stale_bins(one_by_one,
@@ -438,3 +458,32 @@ def test_the_same_label_with_another_rule_replaces_its_rollout(tiny_checkpoint, 
         assert list(lines["status"]) == ["finished"], lines["error"].tolist()
     assert list(lines["note"]) == ["made from other inputs; run again"]
     assert set(table["label"]) == {"m"} and len(table)
+
+
+def test_repetitions_of_a_demand_run_sumo_with_seeds_of_their_own(one_by_one, tmp_path):
+    """``--repetitions 2``: repetition 0 is the demand's own run (the same rows as without
+    repetitions), repetition 1 runs SUMO with another seed, recorded in its sidecar and key,
+    and its vehicles drive otherwise; the demand (who enters, where to) stays."""
+    from inttrajsim.recording import read_recording
+    from inttrajsim.scenario import repetition_seed
+    from inttrajsim.sweep import rollout_key
+
+    specs = plan_sweep(["sumo"], ["paper"], [3], repetitions=2)
+    assert [s.repetition for s in specs] == [0, 1]
+    assert specs[0].sumo_seed is None and specs[1].sumo_seed == repetition_seed(1003, 1)
+    assert repetition_seed(1003, 1) != repetition_seed(1004, 1) != repetition_seed(1003, 2)
+    assert "sumo_seed" in rollout_key(specs[1], "ci", DURATION)
+    assert "sumo_seed" not in rollout_key(specs[0], "ci", DURATION)
+    table, lines = run_sweep(specs, tmp_path, scale="ci", duration=DURATION, workers=0,
+                             progress=False)
+    assert (lines["status"] == "finished").all()
+    _, _, serial, _ = one_by_one
+    first = _values(serial[(serial["label"] == "sumo") & (serial["seed"] == 3)])
+    pd.testing.assert_frame_equal(_values(table[table["repetition"] == 0]).reset_index(drop=True),
+                                  first.reset_index(drop=True))
+    runs = [read_recording(tmp_path / ROLLOUTS_DIR / s.name) for s in specs]
+    assert runs[1].scenario["sumo_seed"] == specs[1].sumo_seed
+    assert "sumo_seed" not in runs[0].scenario
+    assert set(runs[0].frame["vehicle_id"]) == set(runs[1].frame["vehicle_id"])
+    merged = runs[0].frame.merge(runs[1].frame, on=["vehicle_id", "step"])
+    assert len(merged) and (merged["x_x"] - merged["x_y"]).abs().max() > 0.1

@@ -25,12 +25,18 @@ def _generate(args: argparse.Namespace) -> int:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from .pipeline import run_rollout
+    from .pipeline import check_seed, run_rollout
 
+    if args.sample_seed is not None:
+        if not args.sample:
+            raise InputError("--sample-seed without --sample: only a sampling driver draws; "
+                             "add --sample or drop --sample-seed")
+        check_seed(args.sample_seed, "--sample-seed")
     run_rollout(args.out, args.driver, args.checkpoint, args.scale, args.seed, args.duration,
                 args.plan, args.sample, args.force, progress=not args.quiet,
                 rules=None if args.rule is None else tuple(args.rule),
-                replan_steps=args.replan_steps, routes=args.routes)
+                replan_steps=args.replan_steps, routes=args.routes,
+                driver_seed=args.sample_seed)
     return 0
 
 
@@ -230,7 +236,10 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--checkpoint", help="model checkpoint of driver inttrajsim or earlier "
                      "(default: the recommended recipe's, results/paper/checkpoints/rest/)")
     sim.add_argument("--sample", action="store_true",
-                     help="sample the next position instead of the most likely mode's mean")
+                     help="drive a mode drawn from the model's prior at each plan instead of "
+                     "the most likely one (docs/loop.md, \"Sampled rollouts\")")
+    sim.add_argument("--sample-seed", type=int, metavar="N", help="seed of --sample's draws "
+                     "(default: --seed); the same seed gives the same rollout")
     sim.add_argument("--rule", action="append",
                      help="a named rule on a learned driver's output (repeatable): hold_at_red "
                      "holds a car slower than 1 m/s still at a red or yellow, no_reverse drops "
@@ -295,8 +304,10 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--seeds", type=int, nargs="+", required=True,
                     help="demand seeds (each evaluation demand is seed + 1000)")
     sw.add_argument("--repetitions", type=int, default=1, help="rollouts per demand of each "
-                    "sampled learned driver (needs --sample; default 1)")
-    sw.add_argument("--sample", action="store_true", help="learned drivers sample their steps")
+                    "driver (default 1): repetition r > 0 runs SUMO with a seed of its own, and "
+                    "a sampling driver draws with one of its own")
+    sw.add_argument("--sample", action="store_true", help="learned drivers sample their modes "
+                    "(simulate --sample)")
     sw.add_argument("--scale", default="paper", help=f"one of {', '.join(SCALES)}")
     sw.add_argument("--duration", type=float, help="seconds of demand instead of the scale's")
     sw.add_argument("--workers", type=int, help="local worker processes (default: one per "

@@ -8,7 +8,7 @@ map-matches the current positions (as the Recording's annotation does), tracks e
 signal link from step to step (:func:`.links.carry_links`: the loop shows it every step of
 every scene, from each vehicle's entry), builds the features of the controlled vehicles with the
 same builder as training, and returns the first step of the predicted future: the most likely
-mode's mean, or with ``sample`` a draw from the mixture. With ``replan_steps`` N > 1 a vehicle
+mode's mean, or with ``sample`` the mean of a mode drawn from the prior (:class:`Sampling`). With ``replan_steps`` N > 1 a vehicle
 drives the steps of each plan up to the next replanning step before the model plans for it
 again (docs/DESIGN.md section 7, "Executing a plan"): replanning every step, the paper's loop,
 drives the first step of each plan only, and the first step of a plan never brakes or
@@ -29,17 +29,19 @@ of vehicles; at such batch sizes PyTorch's per-call costs (oneDNN LSTM set-up, m
 outweigh the arithmetic, and ONNX Runtime runs the same graph about twice as fast. Its fixed
 cost per call (about 0.7 ms for the graph's ~470 nodes) is why the vehicles plan together. No
 GPU provider is wired in: a CUDA path is untested on hardware. Sampling takes its random
-numbers as inputs (:meth:`.models.LatentDecoder.sample_from_noise`), drawn from the driver's
-seeded generator.
+numbers as inputs (one uniform per planning vehicle, :meth:`.models.LatentDecoder.sample_mode`),
+drawn from the driver's seeded generator in the order of the scene's vehicles.
 """
 
 from __future__ import annotations
 
 import hashlib
 import io
+import math
 import threading
 import time
 import warnings
+from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
@@ -69,33 +71,61 @@ INFERENCE_THREADS = 1
 _PENDING_SCENES = 20
 
 
-class _Plan(torch.nn.Module):
-    """Features (and, to sample, the noise) -> the first ``steps`` predicted positions
-    (B, steps, 2), for the export."""
+@dataclass(frozen=True)
+class Sampling:
+    """How a sampling driver draws: each vehicle's mode, at each of its plans, from
+    p(z|x)^(1/temperature) over the ``top_k`` most likely modes (None: all 25), and it drives
+    that mode's mean (:meth:`.models.LatentDecoder.sample_mode`)."""
 
-    def __init__(self, model: TrajectoryModel, sample: bool, steps: int) -> None:
+    temperature: float = 1.0
+    top_k: int | None = None
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.temperature) and self.temperature > 0):
+            raise InputError(f"sampling temperature {self.temperature!r} is not a positive "
+                             f"number: pass one > 0 (1: the model's own prior)")
+        if self.top_k is not None and (isinstance(self.top_k, bool) or self.top_k < 1):
+            raise InputError(f"sampling top_k {self.top_k!r} is not a positive whole number "
+                             f"(or None: every mode)")
+
+    def to_json(self) -> dict:
+        return {"draw": "mode per vehicle per plan", "temperature": self.temperature,
+                "top_k": self.top_k}
+
+
+#: The sampling of ``--sample``: the model's own prior over its 3 most likely modes. Chosen on
+#: the validation demands (seeds 7, 8; benchmarks/sampling.py, docs/loop.md "Sampled
+#: rollouts") among the whole prior, its top 3 and temperature 0.5: all three drove every
+#: vehicle through an exit lane; the whole prior ran the most reds (1.0 % against 0.7 %).
+SAMPLING = Sampling(temperature=1.0, top_k=3)
+
+
+class _Plan(torch.nn.Module):
+    """Features (and, to sample, the uniform draw of each mode) -> the first ``steps``
+    predicted positions (B, steps, 2), for the export."""
+
+    def __init__(self, model: TrajectoryModel, sampling: Sampling | None, steps: int) -> None:
         super().__init__()
-        self.model, self.sample, self.steps = model, sample, steps
+        self.model, self.sampling, self.steps = model, sampling, steps
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         n = len(Features.names())
         batch = dict(zip(Features.names(), inputs[:n]))
-        if self.sample:
-            uniform, normal = inputs[n:]
-            return self.model.sample_from_noise(batch, uniform, normal)
+        if self.sampling is not None:
+            return self.model.sample_mode(batch, inputs[n], self.steps,
+                                          self.sampling.temperature, self.sampling.top_k)
         return self.model.most_likely(batch, steps=self.steps)
 
 
 class OnnxPlan:
-    """A model's first ``steps`` predicted positions, most likely mode or sampled, exported to
-    ONNX and run by ONNX Runtime with ``threads`` intra-op threads (float32, the batch
-    dimension dynamic)."""
+    """A model's first ``steps`` predicted positions, most likely mode or a sampled mode's
+    (``sampling``), exported to ONNX and run by ONNX Runtime with ``threads`` intra-op threads
+    (float32, the batch dimension dynamic)."""
 
-    def __init__(self, model: TrajectoryModel, sample: bool, threads: int, steps: int = 1
-                 ) -> None:
-        names = [*Features.names(), *(("uniform", "normal") if sample else ())]
-        shapes = [*feature_shapes().values(), *((((), np.float32), ((steps, 2), np.float32))
-                                                 if sample else ())]
+    def __init__(self, model: TrajectoryModel, sampling: Sampling | None, threads: int,
+                 steps: int = 1) -> None:
+        names = [*Features.names(), *(("uniform",) if sampling else ())]
+        shapes = [*feature_shapes().values(), *((((), np.float32),) if sampling else ())]
         example = tuple(torch.from_numpy(np.zeros((2, *shape), dtype)) for shape, dtype in shapes)
         graph = io.BytesIO()
         was_training = model.training
@@ -104,7 +134,7 @@ class OnnxPlan:
         # callers such as the benchmark scripts make drivers side by side).
         with _EXPORT_LOCK, torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
-            torch.onnx.export(_Plan(model, sample, steps), example, graph, dynamo=False,
+            torch.onnx.export(_Plan(model, sampling, steps), example, graph, dynamo=False,
                               input_names=names, output_names=["plan"],
                               dynamic_axes={name: {0: "batch"} for name in names})
         model.train(was_training)
@@ -124,7 +154,7 @@ class OnnxPlan:
 
     def __call__(self, arrays: dict[str, np.ndarray]) -> np.ndarray:
         """The planned positions (B, steps, 2) float32 relative to each actor's position, from
-        the feature arrays (and ``uniform`` (B,), ``normal`` (B, steps, 2) to sample)."""
+        the feature arrays (and ``uniform`` (B,) in [0, 1) to sample)."""
         feed = {name: np.ascontiguousarray(arrays[name]) for name in self.inputs}
         return self.session.run(None, feed)[0]
 
@@ -172,9 +202,11 @@ class ModelDriver:
 
     def __init__(self, checkpoint: str | Path, imap: IntersectionMap, name: str,
                  sample: bool = False, seed: int = 0, rules: tuple[str, ...] | None = None,
-                 replan_steps: int | None = None) -> None:
+                 replan_steps: int | None = None, sampling: Sampling = SAMPLING) -> None:
         """``rules`` and ``replan_steps``: None drives the checkpoint as its recipe records
-        (:meth:`.recipe.Recipe.record`; a checkpoint without a record plans every step)."""
+        (:meth:`.recipe.Recipe.record`; a checkpoint without a record plans every step).
+        ``sample``: draw each plan's mode as ``sampling`` says, with the generator of
+        ``seed``."""
         self.model, ckpt = load_checkpoint(checkpoint, expected_model=name)
         #: How the checkpoint's recipe drives it, as recorded at training.
         self.recipe = ckpt.get("recipe") or {}
@@ -198,10 +230,12 @@ class ModelDriver:
         self.imap, self.fmap = imap, FeatureMap.from_map(imap)
         self.link_rule = LinkRule.from_map(imap)
         self.sample = sample
+        self.sampling = sampling if sample else None
         self.rng = np.random.default_rng(seed)
         #: What, besides the checkpoint, decides this driver's predictions (in the sidecar: a
         #: rollout made otherwise is not kept for this one).
         self.settings = {"sample": sample, "seed": seed,
+                         **({"sampling": sampling.to_json()} if sample else {}),
                          "inference": f"onnxruntime {onnxruntime.__version__} float32",
                          **({"rules": list(self.rules)} if self.rules else {}),
                          **({"replan_steps": replan_steps, "planning": PLANNING}
@@ -222,7 +256,7 @@ class ModelDriver:
     def plan(self) -> OnnxPlan:
         """The exported inference graph, made at the first prediction: a driver made only to
         check its checkpoint and settings (the parent of a watched rollout) exports nothing."""
-        return OnnxPlan(self.model, self.sample, threads=INFERENCE_THREADS,
+        return OnnxPlan(self.model, self.sampling, threads=INFERENCE_THREADS,
                         steps=self.replan_steps)
 
     @staticmethod
@@ -328,8 +362,6 @@ class ModelDriver:
             arrays = feats.arrays()
             if self.sample:
                 arrays["uniform"] = self.rng.random(len(planners), dtype=np.float32)
-                arrays["normal"] = self.rng.standard_normal((len(planners), n, 2),
-                                                            dtype=np.float32)
             # Planned positions relative to now -> the step each vehicle drives, one by one
             # (np.diff with a leading 0, in place), held as lists of (x, y).
             planned = self.plan(arrays).astype(np.float64)

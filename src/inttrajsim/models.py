@@ -26,7 +26,7 @@ Objective (:meth:`TrajectoryModel.loss`): -(E_q[log p(y|x,z)] - beta KL(q||p)). 
 expectation uses ONE z drawn from q with the straight-through Gumbel-softmax estimator (hard
 one-hot forward, soft gradient into q), not the exact sum over all 25 modes: decoding every mode
 for every exemplar costs 25 times the decoder, far beyond 2 CPU cores. Inference decodes all
-modes (:meth:`mixture`) or just the one needed (:meth:`most_likely`, :meth:`sample`).
+modes (:meth:`mixture`) or just the one needed (:meth:`most_likely`, :meth:`sample_mode`).
 
 A training run may add a penalty on the trained mode's mean (:mod:`.penalties`: the traffic
 rules), passed to :meth:`TrajectoryModel.loss`.
@@ -443,29 +443,20 @@ class LatentDecoder(nn.Module):
         stats = {"nll_q": float(-log_lik.detach().mean()), "kl": float(kl.detach().mean())}
         return loss, stats, mean
 
-    def sample(self, h_enc: torch.Tensor, generator: torch.Generator | None = None,
-               steps: int | None = None) -> torch.Tensor:
-        """One future per row: z ~ p(z|x), then every step ~ its Gaussian (independently)."""
-        n = self.horizon if steps is None else steps
-        uniform = torch.rand(len(h_enc), generator=generator, device=h_enc.device,
-                             dtype=h_enc.dtype)
-        normal = torch.randn((len(h_enc), n, 2), generator=generator, device=h_enc.device,
-                             dtype=h_enc.dtype)
-        return self.sample_from_noise(h_enc, uniform, normal)
-
-    def sample_from_noise(self, h_enc: torch.Tensor, uniform: torch.Tensor,
-                          normal: torch.Tensor) -> torch.Tensor:
-        """:meth:`sample` given its random numbers: ``uniform`` (B,) in [0, 1) picks z by the
-        inverse of p(z|x)'s cumulative distribution, ``normal`` (B, T, 2) are standard normal
-        draws of the first T steps, the steps decoded."""
-        cdf = self.prior_log_probs(h_enc).exp().cumsum(-1)
+    def sample_mode(self, h_enc: torch.Tensor, uniform: torch.Tensor, steps: int | None = None,
+                    temperature: float = 1.0, top_k: int | None = None) -> torch.Tensor:
+        """The mean (B, T, 2) of one mode per row drawn from p(z|x): ``uniform`` (B,) in [0, 1)
+        picks it by the inverse of the cumulative distribution of p(z|x)^(1/temperature) over
+        the ``top_k`` most likely modes (None: all), renormalised. The mode's mean, not a draw
+        of every step's Gaussian: independent draws per step jitter the velocity by sigma / 0.1
+        s, and the next plan reads that jitter as history (docs/loop.md, "Sampled rollouts")."""
+        logits = self.prior_log_probs(h_enc) / temperature
+        if top_k is not None and top_k < self.modes:
+            kth = torch.topk(logits, top_k, dim=-1).values[:, -1:]
+            logits = torch.where(logits >= kth, logits, torch.full_like(logits, -torch.inf))
+        cdf = torch.softmax(logits, dim=-1).cumsum(-1)
         k = (cdf < uniform[:, None] * cdf[:, -1:]).sum(-1).clamp(max=self.modes - 1)
-        mean, log_sigma, rho = self.decode(h_enc, F.one_hot(k, self.modes).to(h_enc.dtype),
-                                           normal.shape[1])
-        sigma = log_sigma.exp()
-        dx = sigma[..., 0] * normal[..., 0]
-        dy = sigma[..., 1] * (rho * normal[..., 0] + torch.sqrt(1.0 - rho**2) * normal[..., 1])
-        return mean + torch.stack([dx, dy], dim=-1)
+        return self.decode(h_enc, F.one_hot(k, self.modes).to(h_enc.dtype), steps)[0]
 
     def most_likely(self, h_enc: torch.Tensor, steps: int | None = None) -> torch.Tensor:
         """Mean (B, T, 2) of the most likely mode, decoding that mode only."""
@@ -549,20 +540,13 @@ class TrajectoryModel(nn.Module):
         framed, rotation = self.in_frame(batch)
         return self._to_world(self.latent.most_likely(self.h_enc(framed), steps), rotation)
 
-    def sample(self, batch: Batch, generator: torch.Generator | None = None,
-               steps: int | None = None) -> torch.Tensor:
-        """One sampled future (B, steps or 20, 2) per actor."""
+    def sample_mode(self, batch: Batch, uniform: torch.Tensor, steps: int | None = None,
+                    temperature: float = 1.0, top_k: int | None = None) -> torch.Tensor:
+        """:meth:`LatentDecoder.sample_mode` of each actor, relative to its current position in
+        world axes."""
         framed, rotation = self.in_frame(batch)
-        return self._to_world(self.latent.sample(self.h_enc(framed), generator, steps),
-                              rotation)
-
-    def sample_from_noise(self, batch: Batch, uniform: torch.Tensor, normal: torch.Tensor
-                          ) -> torch.Tensor:
-        """:meth:`LatentDecoder.sample_from_noise` of each actor, in world axes (the noise is
-        drawn in the model's frame)."""
-        framed, rotation = self.in_frame(batch)
-        return self._to_world(self.latent.sample_from_noise(self.h_enc(framed), uniform, normal),
-                              rotation)
+        return self._to_world(self.latent.sample_mode(self.h_enc(framed), uniform, steps,
+                                                      temperature, top_k), rotation)
 
 
 class IntTrajSim(TrajectoryModel):

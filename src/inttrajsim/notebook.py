@@ -33,6 +33,9 @@ _AS_SPECIFIED = ["inttrajsim:results/paper/checkpoints/as_specified/inttrajsim/b
 _REST = ["inttrajsim-rest=inttrajsim:results/paper/checkpoints/rest/inttrajsim/best.pt",
          "earlier-rest=earlier:results/paper/checkpoints/rest/earlier/best.pt"]
 _KEEP_CLEAR = "-keep-clear"
+# The recommended IntTrajSim sampling (a label of its own: its rollouts are not the most likely
+# mode's, which share the rollout folders).
+_SAMPLED = _REST[0].replace("inttrajsim-rest=", "inttrajsim-rest-sampled=")
 # The recommended recipe's two other training runs (seeds 1, 2 of its last stage).
 _REPLICATES = [f"inttrajsim-rest-seed{k}=inttrajsim:results/paper/checkpoints/rest_seed{k}/"
                f"inttrajsim/best.pt" for k in (1, 2)]
@@ -55,6 +58,11 @@ SWEEPS: dict[str, dict[str, dict]] = {
         # The recommended recipe's other training runs, on the same demands.
         "replicates": {"drivers": ["sumo", *(s for r in _REPLICATES for s in _with_keep_clear(r))],
                        "plans": ["paper"], "seeds": _SEEDS},
+        # Sampled rollouts (issue 27): the recommended driver drawing its modes, 8 repetitions
+        # per demand (SUMO's own seed and the draws' differ), against SUMO's 8 seeds.
+        "sampled": {"drivers": ["sumo", _SAMPLED],
+                    "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
+                    "seeds": _SEEDS, "repetitions": 8, "sample": True},
     },
     "ci": {
         "paper": {"drivers": ["sumo", *(d.replace("/paper/", "/ci/") for d in _AS_SPECIFIED),
@@ -82,7 +90,8 @@ def study(scale: str, name: str, results_dir: str | Path = "results", run: bool 
     out = Path(results_dir) / scale / "sweep"
     config = SWEEPS[scale][name]
     if run:
-        specs = plan_sweep(config["drivers"], config["plans"], config["seeds"])
+        specs = plan_sweep(config["drivers"], config["plans"], config["seeds"],
+                           config.get("repetitions", 1), config.get("sample", False))
         return run_sweep(specs, out, scale=scale, workers=workers, progress=progress, name=name)
     table = out / f"{name}.parquet"
     if not table.is_file():

@@ -142,8 +142,10 @@ def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
                 plan: str = "paper", sample: bool = False, force: bool = False,
                 progress: bool = True, rules: tuple[str, ...] | None = None,
                 driver_seed: int | None = None, replan_steps: int | None = None,
-                routes: str | Path | None = None) -> Path:
+                routes: str | Path | None = None, sumo_seed: int | None = None) -> Path:
     """Simulation-in-the-loop on the scale's evaluation demand (seed + 1000), into ``out``;
+    ``sumo_seed``: SUMO's own seed where it is not the demand's (a repetition of the demand,
+    :func:`.scenario.repetition_seed`);
     ``rules``: named rules of a learned driver (:data:`.model_driver.RULES`);
     ``replan_steps``: steps a learned driver drives of each plan (both None: as its checkpoint
     records; a learned driver without ``checkpoint`` is the recommended one); ``routes``: a
@@ -173,8 +175,11 @@ def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
     route_file = _route_file(routes)
     horizon = (duration if duration is not None else
                route_file.last_depart + 1.0 if route_file else sizes.eval_duration)
+    if sumo_seed is not None and (isinstance(sumo_seed, bool) or not isinstance(sumo_seed, int)
+                                  or not 0 <= sumo_seed < 2**31):
+        raise InputError(f"SUMO seed {sumo_seed!r} is not a whole number from 0 to 2^31 - 1")
     scenario = Scenario(load_plan(plan, n_links=imap.n_links), eval_seed(seed), horizon,
-                        routes=route_file)
+                        routes=route_file, sumo_seed=sumo_seed)
     expected = {"scenario": scenario.to_json(), "driver": the_driver.name,
                 "checkpoint_sha256": getattr(the_driver, "checkpoint_sha256", None),
                 "driver_settings": getattr(the_driver, "settings", None)}
@@ -186,6 +191,7 @@ def run_rollout(out: str | Path, driver: str, checkpoint: str | None = None,
         job = {"out": str(folder), "driver": driver,
                "checkpoint": getattr(the_driver, "checkpoint", None), "sample": sample,
                "seed": driver_seed, "plan": str(plan), "scenario_seed": scenario.seed,
+               "sumo_seed": sumo_seed,
                "duration": scenario.duration, "scale": sizes.name, "progress": progress,
                "rules": list(getattr(the_driver, "rules", ())),
                "replan_steps": getattr(the_driver, "replan_steps", 1),
@@ -271,7 +277,7 @@ def rollout_child() -> None:
                              replan_steps=job["replan_steps"])
         route_file = _route_file(job.get("routes"))
         scenario = Scenario(load_plan(job["plan"], n_links=imap.n_links), job["scenario_seed"],
-                            job["duration"], routes=route_file)
+                            job["duration"], routes=route_file, sumo_seed=job["sumo_seed"])
         recording = simulate(scenario, driver, imap, progress=job["progress"],
                              log=PlacementLog(folder / _PLACEMENT_LOG))
         path = write_recording(recording.with_meta(scale=job["scale"]), folder)

@@ -298,12 +298,15 @@ def generate_demand(seed: int, duration: float) -> Path:
 @dataclass(frozen=True)
 class Scenario:
     """What one SUMO run simulates: the signal plan, the demand seed and its horizon (s);
-    ``routes``: a user's route file instead of the randomTrips.py demand (:mod:`.routes`)."""
+    ``routes``: a user's route file instead of the randomTrips.py demand (:mod:`.routes`);
+    ``sumo_seed``: SUMO's own ``--seed`` (its drivers' speed factors, dawdling and other draws)
+    where it is not the demand's seed: a repetition of one demand (:func:`repetition_seed`)."""
 
     plan: SignalPlan
     seed: int
     duration: float
     routes: RouteFile | None = None
+    sumo_seed: int | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration) and 0 < self.duration <= MAX_DURATION_S):
@@ -317,7 +320,8 @@ class Scenario:
                 "--route-files", (self.routes.path if self.routes else
                                   str(generate_demand(self.seed, self.duration))),
                 "--additional-files", str(self.plan.path),
-                "--seed", str(self.seed), *SUMO_OPTIONS]
+                "--seed", str(self.seed if self.sumo_seed is None else self.sumo_seed),
+                *SUMO_OPTIONS]
 
     def to_json(self) -> dict:
         return {"network": "W University Ave @ NW 17th St (inttrajsim/network)",
@@ -326,7 +330,8 @@ class Scenario:
                 "demand": (self.routes.to_json() if self.routes else
                            {"tool": "randomTrips.py",
                             "options": demand_options(self.seed, self.duration)}),
-                "sumo_options": list(SUMO_OPTIONS)}
+                "sumo_options": list(SUMO_OPTIONS),
+                **({"sumo_seed": self.sumo_seed} if self.sumo_seed is not None else {})}
 
 
 def scenario_from_metadata(meta: dict) -> Scenario:
@@ -341,4 +346,15 @@ def scenario_from_metadata(meta: dict) -> Scenario:
     if plan.sha256 != info["sha256"]:
         raise InputError(f"signal plan {candidate!r} has changed since the recording was made "
                          f"(checksum differs): regenerate the recording")
-    return Scenario(plan, int(meta["scenario"]["seed"]), float(meta["scenario"]["duration_s"]))
+    return Scenario(plan, int(meta["scenario"]["seed"]), float(meta["scenario"]["duration_s"]),
+                    sumo_seed=meta["scenario"].get("sumo_seed"))
+
+
+def repetition_seed(seed: int, repetition: int) -> int | None:
+    """SUMO's ``--seed`` for repetition ``repetition`` of the demand of ``seed``: None (the
+    demand's own seed) for repetition 0, else a 31-bit number from the sha256 of both, so that
+    no repetition shares SUMO's draws with another demand's run."""
+    if repetition == 0:
+        return None
+    digest = hashlib.sha256(f"inttrajsim sumo seed {seed} repetition {repetition}".encode())
+    return int.from_bytes(digest.digest()[:4], "big") & 0x7FFFFFFF

@@ -81,7 +81,10 @@ DRIVER_SPEC_CHARS = "=+@"
 #: OUT/NAME_rollouts.csv (one line per rollout: status, error, wall time). Sweeps of other
 #: names may share OUT and so its finished rollouts.
 DEFAULT_NAME = "sweep"
-#: Driver seed of repetition r > 0 of a sampled driver: the demand stays the seed's.
+#: Driver seed of repetition r > 0 of a sampled driver: the demand stays the seed's. Every
+#: driver's repetition r > 0 also runs SUMO with another seed of its own (SUMO's drivers outside
+#: the driver's control, their speed factors and dawdling: :attr:`RolloutSpec.sumo_seed`), so
+#: that SUMO's repetitions are the spread a sampled driver's are measured against (issue 27).
 REPETITION_SEED_STRIDE = 2**32
 #: Columns that tell the rollouts apart, in the tidy table's sort order.
 KEY_COLUMNS = ("label", "plan", "seed", "repetition")
@@ -120,6 +123,15 @@ class RolloutSpec:
     @property
     def driver_seed(self) -> int:
         return self.seed + REPETITION_SEED_STRIDE * self.repetition
+
+    @property
+    def sumo_seed(self) -> int | None:
+        """SUMO's own seed of the rollout: the demand's for repetition 0 (None), another for
+        each later one (:func:`.scenario.repetition_seed`), whatever the driver."""
+        from .scales import eval_seed
+        from .scenario import repetition_seed
+
+        return repetition_seed(eval_seed(self.seed), self.repetition)
 
 
 class DriverSpec(NamedTuple):
@@ -187,17 +199,12 @@ def plan_sweep(drivers: list[str], plans: list[str], seeds: list[int], repetitio
     from .drivers import make_driver
     from .intersection_map import IntersectionMap
     from .pipeline import check_seed
-    from .registry import LEARNED_DRIVERS
     from .scenario import load_plan
 
     if not drivers or not plans or not seeds:
         raise InputError("a sweep needs at least one --driver, one --plan and one --seeds value")
     if repetitions < 1:
         raise InputError(f"--repetitions {repetitions} is not positive: pass at least 1")
-    if repetitions > 1 and not sample:
-        raise InputError(f"--repetitions {repetitions} without --sample: a driver that does not "
-                         f"sample drives a demand the same way every time, so its repetitions "
-                         f"are identical; pass --sample or drop --repetitions")
     if len(set(seeds)) != len(seeds):
         raise InputError(f"--seeds {' '.join(map(str, seeds))} repeats a seed: list each once")
     for seed in seeds:
@@ -229,7 +236,7 @@ def plan_sweep(drivers: list[str], plans: list[str], seeds: list[int], repetitio
     return [RolloutSpec(label, driver, checkpoint, plan, seed, r, sample, replan, rules)
             for label, driver, checkpoint, replan, rules in resolved for plan in plans
             for seed in seeds
-            for r in range(repetitions if sample and driver in LEARNED_DRIVERS else 1)]
+            for r in range(repetitions)]
 
 
 def tidy_rows(evaluation, meta: dict, spec: RolloutSpec) -> pd.DataFrame:
@@ -261,10 +268,10 @@ def _file_sha256(path: str | Path, what: str) -> str:
 
 def rollout_key(spec: RolloutSpec, scale: str, duration: float | None) -> dict:
     """What a rollout is made from, by content: the checkpoint's and the plan's sha256 (not
-    their paths), the driver and its settings (label, plan steps, rules, sampling and its
-    seed) and the scenario (scale, demand seed, duration). A rollout folder whose key differs
+    their paths), the driver and its settings (label, plan steps, rules, sampling: how and with
+    which seed) and the scenario (scale, demand seed, duration, SUMO's seed of a repetition). A rollout folder whose key differs
     is run again."""
-    from .model_driver import PLANNING
+    from .model_driver import PLANNING, SAMPLING
     from .registry import LEARNED_DRIVERS
     from .scenario import load_plan
 
@@ -276,8 +283,10 @@ def rollout_key(spec: RolloutSpec, scale: str, duration: float | None) -> dict:
             "plan": plan.name, "plan_sha256": plan.sha256, "replan_steps": spec.replan_steps,
             "planning": PLANNING if spec.replan_steps > 1 else None,
             "rules": list(spec.rules), "sample": sampled,
+            **({"sampling": SAMPLING.to_json()} if sampled else {}),
             "driver_seed": spec.driver_seed if sampled else None,
             "scale": scale, "seed": spec.seed, "repetition": spec.repetition,
+            **({"sumo_seed": spec.sumo_seed} if spec.sumo_seed is not None else {}),
             "duration_s": duration if duration is not None else get_scale(scale).eval_duration}
 
 
@@ -366,7 +375,7 @@ def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> 
             run_rollout(folder, spec.driver, spec.checkpoint, scale=scale, seed=spec.seed,
                         duration=duration, plan=spec.plan, sample=spec.sample, progress=False,
                         driver_seed=spec.driver_seed, replan_steps=spec.replan_steps,
-                        rules=spec.rules, force=overwrite)
+                        rules=spec.rules, sumo_seed=spec.sumo_seed, force=overwrite)
             break
         except InputError:  # e.g. a recording of this key made from a plan path since moved
             if overwrite:
