@@ -468,8 +468,8 @@ def test_repetitions_of_a_demand_run_sumo_with_seeds_of_their_own(one_by_one, tm
     from inttrajsim.scenario import repetition_seed
     from inttrajsim.sweep import rollout_key
 
-    specs = plan_sweep(["sumo"], ["paper"], [3], repetitions=2)
-    assert [s.repetition for s in specs] == [0, 1]
+    specs = plan_sweep(["sumo"], ["paper"], [3], repetitions=2, sample=True)  # SUMO ignores it
+    assert [s.repetition for s in specs] == [0, 1] and not any(s.sample for s in specs)
     assert specs[0].sumo_seed is None and specs[1].sumo_seed == repetition_seed(1003, 1)
     assert repetition_seed(1003, 1) != repetition_seed(1004, 1) != repetition_seed(1003, 2)
     assert "sumo_seed" in rollout_key(specs[1], "ci", DURATION)

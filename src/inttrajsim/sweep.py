@@ -199,6 +199,7 @@ def plan_sweep(drivers: list[str], plans: list[str], seeds: list[int], repetitio
     from .drivers import make_driver
     from .intersection_map import IntersectionMap
     from .pipeline import check_seed
+    from .registry import LEARNED_DRIVERS
     from .scenario import load_plan
 
     if not drivers or not plans or not seeds:
@@ -229,11 +230,13 @@ def plan_sweep(drivers: list[str], plans: list[str], seeds: list[int], repetitio
                              f"'-' and '_'")
         # A learned driver's checkpoint (the recommended one if none), plan steps and rules as
         # it will drive: "PATH" and "PATH@N" with the N it records are the same rollouts.
-        made = make_driver(driver, checkpoint, sample=sample, imap=imap, replan_steps=replan,
-                           rules=rules or None)
+        # --sample is for the learned drivers; SUMO and constant velocity ignore it.
+        made = make_driver(driver, checkpoint, sample=sample and driver in LEARNED_DRIVERS,
+                           imap=imap, replan_steps=replan, rules=rules or None)
         resolved.append((label, driver, getattr(made, "checkpoint", None),
                          getattr(made, "replan_steps", 1), tuple(getattr(made, "rules", ()))))
-    return [RolloutSpec(label, driver, checkpoint, plan, seed, r, sample, replan, rules)
+    return [RolloutSpec(label, driver, checkpoint, plan, seed, r,
+                        sample and driver in LEARNED_DRIVERS, replan, rules)
             for label, driver, checkpoint, replan, rules in resolved for plan in plans
             for seed in seeds
             for r in range(repetitions)]
