@@ -216,3 +216,6 @@ def reproduce(scale: str = "paper", seed: int = 42, from_scratch: bool = False,
     run_notebook("05_sweep", {**shown, "run_sweep": sweep or scratch}, root, scale)
     run_notebook("06_what_if", {**shown, "run_sweep": sweep or scratch, "sweep": "what_if"},
                  root, scale)
+    if "sampled" in SWEEPS[scale]:  # the sampled rollouts (issue 27): paper scale only
+        run_notebook("06_what_if", {**shown, "run_sweep": sweep, "sweep": "sampled"}, root,
+                     scale, label="06_what_if_sampled")
