@@ -30,8 +30,8 @@ The exam has 79 situations: 39 items of one situation each (27 starts from rest,
 red, 6 yellows, one leader that brakes, stops and goes, two permissive lefts) and 40 variants
 of the interaction items (12 braking leaders, 3 queues to join, 3 to start from, 8 oncoming
 gaps, 5 on the shared lane, 9 what-if plan greens: 5 protected, 4 permissive). A learned
-driver that plans every 5 steps takes 15-20 s of one core for all of it (docs/recipes.md,
-"The exam with variants").
+driver that plans every 5 steps takes 5-6 s of one core for all of it, 17-18 s for the first
+driver of a process (docs/recipes.md, "The exam with variants").
 
 :func:`run_exam` scores each situation pass or fail with the distance travelled forward along
 the examinee's link, the largest backward travel, the final position relative to the stop
