@@ -151,6 +151,13 @@ def test_goal_table_known_answers():
     gap = goal_table(pd.DataFrame(rows + gaps), "m").set_index("goal").loc[
         "median standstill gap (m)"]
     assert gap["measured"].startswith("1.80 [") and gap["met"] == "no"  # 0.7 m closer
+    accepted = [{**rows[0], "label": who, "seed": seed, "source": "macro", "cluster": "gaps all",
+                 "metric": "accepted_median_s", "value": value}
+                for who, values in (("m", (5.0, 5.6)), ("sumo", (5.5, 5.5)))
+                for seed, value in enumerate(values)]
+    lefts = goal_table(pd.DataFrame(rows + accepted), "m").set_index("goal").loc[
+        "median accepted interval of permissive lefts (s)"]
+    assert lefts["measured"].startswith("5.3 [") and lefts["met"] == "yes"  # 0.2 s off
     divergence = pd.DataFrame({"label": "m", "plan": "paper", "seed": [0, 1], "repetition": 0,
                                "speed_mps": [0.01, 0.03], "accel_mps2": [0.05, 0.07]})
     goals = goal_table(pd.DataFrame(rows), "m", divergence=divergence, divergence_bounds={
@@ -487,3 +494,34 @@ def test_repetitions_of_a_demand_run_sumo_with_seeds_of_their_own(one_by_one, tm
     assert set(runs[0].frame["vehicle_id"]) == set(runs[1].frame["vehicle_id"])
     merged = runs[0].frame.merge(runs[1].frame, on=["vehicle_id", "step"])
     assert len(merged) and (merged["x_x"] - merged["x_y"]).abs().max() > 0.1
+
+
+def test_a_rollout_evaluated_by_an_older_version_is_evaluated_again_not_run_again(one_by_one,
+                                                                                  tmp_path):
+    """Rows without this code's evaluation version (a sweep finished before the evaluation
+    changed): the rerun evaluates that rollout again from its kept recording (status
+    "evaluated again", the recording's bytes and the wall time unchanged), keeps the others, and
+    its rows now include the permissive-gap statistics of every evaluation."""
+    import pyarrow.parquet as pq
+
+    from inttrajsim.evaluation import EVALUATION_VERSION
+    from inttrajsim.sweep import ROWS_EVALUATION
+
+    specs, out, serial, _ = one_by_one
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    folder = copy / ROLLOUTS_DIR / specs[0].name
+    rows_path = folder / ROWS_NAME
+    table = pq.read_table(rows_path)
+    meta = {k: v for k, v in table.schema.metadata.items() if k != ROWS_EVALUATION}
+    pq.write_table(table.replace_schema_metadata(meta), rows_path)
+    recording = (folder / "recording.parquet").read_bytes()
+    again, lines = run_sweep(specs, copy, scale="ci", duration=DURATION, workers=0,
+                             progress=False)
+    status = dict(zip(lines["rollout"], lines["status"]))
+    assert status.pop(specs[0].name) == "evaluated again"
+    assert set(status.values()) == {"kept"}
+    assert (folder / "recording.parquet").read_bytes() == recording
+    assert pq.read_schema(rows_path).metadata[ROWS_EVALUATION] == str(EVALUATION_VERSION).encode()
+    pd.testing.assert_frame_equal(again, serial)
+    assert (serial["cluster"] == "gaps all").any()

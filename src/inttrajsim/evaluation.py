@@ -20,6 +20,10 @@ from .tables import PAPER_TABLES, paper_table, side_by_side, side_by_side_markdo
 
 #: Written last by :func:`write_evaluation`: which recording the folder's tables are of.
 EVALUATION_INFO = "evaluation.json"
+#: Version of what :func:`evaluate` computes, bumped when its tables change: a sweep evaluates
+#: its finished rollouts of an older version again (without running them again). 2: the
+#: permissive lefts' gaps among the macro rows (issue 26).
+EVALUATION_VERSION = 2
 #: Written only for a driver the paper reports (:data:`.tables.PAPER_TABLES`).
 PAPER_COMPARISON = ("table_vs_paper.csv", "table_vs_paper.md")
 

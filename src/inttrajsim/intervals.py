@@ -167,6 +167,9 @@ FOOTPRINT_CONTACT_MARGIN = 0.2
 #: The median bumper-to-bumper gap of standing followers (:func:`.macro.standstill_gaps`):
 #: within this many metres of the reference's.
 MAX_STANDSTILL_GAP_OFF_M = 0.5
+#: The median interval of the oncoming stream that permissive lefts accept
+#: (:func:`.macro.gap_summary`): within this many seconds of the reference's.
+MAX_ACCEPTED_GAP_OFF_S = 0.5
 MAX_TRAVEL_TIME_OFF = 0.10
 
 
@@ -177,7 +180,8 @@ def goal_table(table: pd.DataFrame, label: str, reference: str = "sumo", plan: s
     and met or not (by the mean; "no backward exit" in every seed): no vehicle back across its
     entry, exit-lane share, the :data:`SHARE_BOUNDS` and :data:`SHARE_MULTIPLES` of the Total
     row's shares, footprint contact within :data:`FOOTPRINT_CONTACT_MARGIN` of the reference's
-    and the median standstill gap within :data:`MAX_STANDSTILL_GAP_OFF_M` of its (where the
+    the median standstill gap within :data:`MAX_STANDSTILL_GAP_OFF_M` of its and the median
+    interval permissive lefts accept within :data:`MAX_ACCEPTED_GAP_OFF_S` of its (where the
     table has them), the mean travel time of every movement within
     :data:`MAX_TRAVEL_TIME_OFF` of the reference's on the same demands (the worst movement's
     mean relative difference over seeds) and, given the ``divergence`` table of the sweep
@@ -222,6 +226,12 @@ def goal_table(table: pd.DataFrame, label: str, reference: str = "sumo", plan: s
         add("median standstill gap (m)",
             f"within +-{MAX_STANDSTILL_GAP_OFF_M:g} of {reference} ({ref_gap.mean():.2f})", gap,
             abs(gap.mean() - ref_gap.mean()) <= MAX_STANDSTILL_GAP_OFF_M, 2)
+    accepted = values(label, "macro", "gaps all", "accepted_median_s").dropna()
+    ref_accepted = values(reference, "macro", "gaps all", "accepted_median_s").dropna()
+    if len(accepted) and len(ref_accepted):
+        add("median accepted interval of permissive lefts (s)",
+            f"within +-{MAX_ACCEPTED_GAP_OFF_S:g} of {reference} ({ref_accepted.mean():.1f})",
+            accepted, abs(accepted.mean() - ref_accepted.mean()) <= MAX_ACCEPTED_GAP_OFF_S)
     movements = sorted(c for c in table.loc[table["source"] == "macro", "cluster"].unique()
                        if c.startswith("movement ") and c != "movement all")
     off = {m: (values(label, "macro", m, "travel_time_mean_s")

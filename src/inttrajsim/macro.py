@@ -102,13 +102,25 @@ def spacing_stats(rows: Rows) -> pd.DataFrame:
                           "standstill_follower_steps": float(len(gaps))}]).round(3)
 
 
+def gap_stats(rows: Rows, imap: IntersectionMap) -> pd.DataFrame:
+    """:func:`gap_summary` of the permissive lefts' lags and gaps (:func:`permissive_gaps`): of
+    all of them (``all``) and of each approach's with a permissive left turner."""
+    gaps = permissive_gaps(rows, imap)
+    scopes = [("all", gaps), *((a, g) for a, g in gaps.groupby("approach", sort=True))]
+    return pd.DataFrame([{"scope_key": k, **gap_summary(g)} for k, g in scopes]).astype(
+        {"scope_key": object})
+
+
 def macro_table(vehicles: pd.DataFrame, rows: Rows, imap: IntersectionMap) -> pd.DataFrame:
-    """Movement, queue and spacing statistics in one long table: ``scope, key, statistic,
-    value``."""
+    """Movement, queue, spacing and permissive-gap statistics in one long table: ``scope,
+    key, statistic, value``. (The nearest-vehicle distances, :func:`nearest_vehicle`, take
+    about twice the rest of an evaluation at paper scale: benchmarks/gaps.py has them, the
+    sweep's realism score its per-step centre distances.)"""
     parts = []
     for scope, table, key in (("movement", movement_stats(vehicles, rows, imap), "movement"),
                               ("approach", queue_stats(rows), "approach"),
-                              ("spacing", spacing_stats(rows), "scope_key")):
+                              ("spacing", spacing_stats(rows), "scope_key"),
+                              ("gaps", gap_stats(rows, imap), "scope_key")):
         long = table.melt(id_vars=key, var_name="statistic", value_name="value")
         parts.append(long.rename(columns={key: "key"}).assign(scope=scope))
     return pd.concat(parts)[["scope", "key", "statistic", "value"]].reset_index(drop=True)

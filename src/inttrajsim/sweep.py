@@ -63,6 +63,11 @@ DIVERGED_QUANTITIES = ("speed_mps", "accel_mps2")
 #: metadata (:data:`ROWS_KEY`), so rows and key are written in one atomic step.
 SPEC_NAME = "sweep_spec.json"
 ROWS_KEY = b"inttrajsim_rollout_key"
+#: ... and the version of the evaluation its rows come from (:data:`.evaluation.EVALUATION_VERSION`):
+#: a finished rollout evaluated by an older version is evaluated again, not run again.
+ROWS_EVALUATION = b"inttrajsim_evaluation_version"
+#: :func:`finished_damage`'s reason for such a rollout.
+OLDER_EVALUATION = "evaluated by an older version"
 #: Version of :func:`rollout_key`'s contents: bumped when they change (every rollout reruns).
 KEY_VERSION = 2
 #: A label, a plan's folder name: letters, digits, '_', '-' and '.', not starting with '.'.
@@ -293,39 +298,44 @@ def rollout_key(spec: RolloutSpec, scale: str, duration: float | None) -> dict:
             "duration_s": duration if duration is not None else get_scale(scale).eval_duration}
 
 
-def _rows_key(path: Path) -> str | None:
-    """The key a rows file was written for (None for one without)."""
+def _rows_meta(path: Path, name: bytes) -> str | None:
+    """Entry ``name`` of a rows file's metadata (None where it has none): :data:`ROWS_KEY`, the
+    key it was written for, or :data:`ROWS_EVALUATION`."""
     import pyarrow.parquet as pq
 
     metadata = pq.read_schema(path).metadata or {}
-    key = metadata.get(ROWS_KEY)
-    return key.decode() if key is not None else None
+    value = metadata.get(name)
+    return value.decode() if value is not None else None
 
 
 def _write_rows(path: Path, rows: pd.DataFrame, key: str) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    from .evaluation import EVALUATION_VERSION
     from .fileio import atomic_write
 
     table = pa.Table.from_pandas(rows, preserve_index=False)
-    table = table.replace_schema_metadata({**(table.schema.metadata or {}), ROWS_KEY: key.encode()})
+    table = table.replace_schema_metadata({**(table.schema.metadata or {}), ROWS_KEY: key.encode(),
+                                           ROWS_EVALUATION: str(EVALUATION_VERSION).encode()})
     atomic_write(path, lambda p: pq.write_table(table, p))
 
 
 def finished_damage(folder: Path, key: str) -> str | None:
     """Why the rollout folder does not hold a finished rollout of ``key``: None if it does
     (rows of this key, the recording verified against its checksum, the evaluation's files
-    readable), else a short reason ("missing", "made from other inputs", "damaged: ...")."""
+    readable, evaluated by this version of the code), else a short reason ("missing", "made
+    from other inputs", "damaged: ...", :data:`OLDER_EVALUATION`)."""
     import pyarrow.parquet as pq
 
+    from .evaluation import EVALUATION_VERSION
     from .recording import check_data, read_metadata
 
     rows_path = folder / ROWS_NAME
     if not rows_path.exists():
         return "missing"
     try:
-        if _rows_key(rows_path) != key:
+        if _rows_meta(rows_path, ROWS_KEY) != key:
             return "made from other inputs"
         pd.read_parquet(rows_path, columns=["wall_s"])
         check_data(folder, read_metadata(folder))
@@ -334,6 +344,8 @@ def finished_damage(folder: Path, key: str) -> str | None:
         pd.read_csv(folder / DISTRIBUTIONS_PATH, nrows=1)
     except Exception as exc:  # any unreadable part: the rollout is run again
         return f"damaged: {_error_text(exc)}"
+    if _rows_meta(rows_path, ROWS_EVALUATION) != str(EVALUATION_VERSION):
+        return OLDER_EVALUATION
     return None
 
 
@@ -341,14 +353,13 @@ def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> 
     """One sweep task: rollout, evaluation, rows (kept if already finished with the same
     :func:`rollout_key`). Returns the rollout's line of ``rollouts.csv``; raises what the
     rollout raised. A folder made from other inputs, or damaged, is run again; its old rows
-    stay until the new ones replace them (atomically), and never count for the new key."""
+    stay until the new ones replace them (atomically), and never count for the new key. A
+    finished rollout evaluated by an older version of the code is evaluated again from its
+    verified recording (status "evaluated again"), keeping its wall time."""
     import torch
 
-    from .evaluation import evaluate, write_evaluation
     from .fileio import atomic_write_text
-    from .intersection_map import IntersectionMap
     from .pipeline import run_rollout
-    from .realism import step_quantities
     from .recording import read_metadata, read_recording
 
     torch.set_num_threads(1)  # one core per worker; the rollout's child takes its own
@@ -357,9 +368,13 @@ def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> 
     key_dict = rollout_key(spec, scale, duration)
     key = json.dumps(key_dict, sort_keys=True)
     damage = finished_damage(folder, key)
-    if damage is None:
+    if damage in (None, OLDER_EVALUATION):
         wall = float(pd.read_parquet(rows_path, columns=["wall_s"])["wall_s"].iloc[0])
-        return {**_line(spec), "status": "kept", "wall_s": wall, "error": "", "note": ""}
+        if damage is None:
+            return {**_line(spec), "status": "kept", "wall_s": wall, "error": "", "note": ""}
+        _evaluate_rollout(folder, spec, key, wall)
+        return {**_line(spec), "status": "evaluated again", "wall_s": wall, "error": "",
+                "note": OLDER_EVALUATION}
     note = "" if damage == "missing" else f"{damage}; run again"
     spec_path = folder / SPEC_NAME
     # The recording in the folder may be kept (run_rollout verifies it) only if the folder was
@@ -390,15 +405,30 @@ def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> 
         if value != key_dict[name]:
             raise InputError(f"{name.split('_')[0]} of rollout {spec.name} changed while it "
                              f"ran: run the sweep again")
+    _evaluate_rollout(folder, spec, key, start=start, recording=recording)
+    wall = float(pd.read_parquet(rows_path, columns=["wall_s"])["wall_s"].iloc[0])
+    return {**_line(spec), "status": "finished", "wall_s": wall, "error": "", "note": note}
+
+
+def _evaluate_rollout(folder: Path, spec: RolloutSpec, key: str, wall: float | None = None,
+                      start: float | None = None, recording=None) -> None:
+    """Evaluate the rollout in ``folder`` (its recording read if not given) and write its
+    evaluation, realism quantities and, last, its rows of ``key`` with the rollout's wall time
+    (``wall``, or the seconds since ``start``)."""
+    from .evaluation import evaluate, write_evaluation
+    from .intersection_map import IntersectionMap
+    from .realism import step_quantities
+    from .recording import read_recording
+
+    recording = recording if recording is not None else read_recording(folder)
     imap = IntersectionMap()
     result = evaluate(recording, imap)
     write_evaluation(result, recording.meta, folder, folder / "evaluation")
     per_row, flags = step_quantities(result.rows, result.vehicles, imap)
     write_realism(folder, per_row, flags)
-    wall = time.perf_counter() - start
-    rows = tidy_rows(result, recording.meta, spec).assign(wall_s=wall)
-    _write_rows(rows_path, rows, key)
-    return {**_line(spec), "status": "finished", "wall_s": wall, "error": "", "note": note}
+    wall = wall if wall is not None else time.perf_counter() - start
+    _write_rows(folder / ROWS_NAME, tidy_rows(result, recording.meta, spec).assign(wall_s=wall),
+                key)
 
 
 def write_realism(folder: Path, per_row: pd.DataFrame, flags: pd.DataFrame) -> None:
