@@ -229,7 +229,7 @@ class ModelDriver:
         self.checkpoint_sha256 = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()
         self.imap, self.fmap = imap, FeatureMap.from_map(imap)
         self.link_rule = LinkRule.from_map(imap)
-        self.sample = sample
+        #: How the driver samples (None: it drives the most likely mode).
         self.sampling = sampling if sample else None
         self.rng = np.random.default_rng(seed)
         #: What, besides the checkpoint, decides this driver's predictions (in the sidecar: a
@@ -251,6 +251,11 @@ class ModelDriver:
         #: wall time, and this process's CPU time.
         self.timing_s = {"features": 0.0, "model": 0.0}
         self.cpu_s = {"features": 0.0, "model": 0.0}
+
+    @property
+    def sample(self) -> bool:
+        """Whether the driver samples its modes."""
+        return self.sampling is not None
 
     @cached_property
     def plan(self) -> OnnxPlan:

@@ -236,13 +236,13 @@ def plan_sweep(drivers: list[str], plans: list[str], seeds: list[int], repetitio
         # A learned driver's checkpoint (the recommended one if none), plan steps and rules as
         # it will drive: "PATH" and "PATH@N" with the N it records are the same rollouts.
         # --sample is for the learned drivers; SUMO and constant velocity ignore it.
-        made = make_driver(driver, checkpoint, sample=sample and driver in LEARNED_DRIVERS,
-                           imap=imap, replan_steps=replan, rules=rules or None)
-        resolved.append((label, driver, getattr(made, "checkpoint", None),
+        sampled = sample and driver in LEARNED_DRIVERS
+        made = make_driver(driver, checkpoint, sample=sampled, imap=imap, replan_steps=replan,
+                           rules=rules or None)
+        resolved.append((label, driver, getattr(made, "checkpoint", None), sampled,
                          getattr(made, "replan_steps", 1), tuple(getattr(made, "rules", ()))))
-    return [RolloutSpec(label, driver, checkpoint, plan, seed, r,
-                        sample and driver in LEARNED_DRIVERS, replan, rules)
-            for label, driver, checkpoint, replan, rules in resolved for plan in plans
+    return [RolloutSpec(label, driver, checkpoint, plan, seed, r, sampled, replan, rules)
+            for label, driver, checkpoint, sampled, replan, rules in resolved for plan in plans
             for seed in seeds
             for r in range(repetitions)]
 
@@ -405,16 +405,15 @@ def run_one(spec: RolloutSpec, out: str, scale: str, duration: float | None) -> 
         if value != key_dict[name]:
             raise InputError(f"{name.split('_')[0]} of rollout {spec.name} changed while it "
                              f"ran: run the sweep again")
-    _evaluate_rollout(folder, spec, key, start=start, recording=recording)
-    wall = float(pd.read_parquet(rows_path, columns=["wall_s"])["wall_s"].iloc[0])
+    wall = _evaluate_rollout(folder, spec, key, start=start, recording=recording)
     return {**_line(spec), "status": "finished", "wall_s": wall, "error": "", "note": note}
 
 
 def _evaluate_rollout(folder: Path, spec: RolloutSpec, key: str, wall: float | None = None,
-                      start: float | None = None, recording=None) -> None:
+                      start: float | None = None, recording=None) -> float:
     """Evaluate the rollout in ``folder`` (its recording read if not given) and write its
     evaluation, realism quantities and, last, its rows of ``key`` with the rollout's wall time
-    (``wall``, or the seconds since ``start``)."""
+    (``wall``, or the seconds since ``start``); that wall time."""
     from .evaluation import evaluate, write_evaluation
     from .intersection_map import IntersectionMap
     from .realism import step_quantities
@@ -429,6 +428,7 @@ def _evaluate_rollout(folder: Path, spec: RolloutSpec, key: str, wall: float | N
     wall = wall if wall is not None else time.perf_counter() - start
     _write_rows(folder / ROWS_NAME, tidy_rows(result, recording.meta, spec).assign(wall_s=wall),
                 key)
+    return wall
 
 
 def write_realism(folder: Path, per_row: pd.DataFrame, flags: pd.DataFrame) -> None:
