@@ -231,34 +231,40 @@ def test_the_decel_limit_rule_brakes_at_most_as_hard_as_sumo_cars(imap, paper_pl
     assert len(driven) > 100 and slowing.max() <= DECEL_LIMIT + 1e-3
 
 
-def test_the_keep_clear_layer_in_the_loop_only_shortens_and_is_reported(imap, paper_plan,
-                                                                        tiny_checkpoint):
-    """In a live run, every step the layer gives is the planned one or a shorter one along the
-    same direction, and the sidecar counts what each of its stages shortened (that the stages
-    act is tests/test_safety.py's)."""
-    from inttrajsim.safety import STAGES, KeepClear
+def test_the_safety_layers_in_the_loop_only_shorten_and_are_reported(imap, paper_plan,
+                                                                     tiny_checkpoint):
+    """In a live run, every step each layer (give_way, then keep_clear) gives is the step it
+    was handed or a shorter one along the same direction, and the sidecar counts what each
+    acted (that they act is tests/test_safety.py's)."""
+    from inttrajsim.safety import STAGES, GiveWay, KeepClear
 
-    driver = make_driver("inttrajsim", tiny_checkpoint, imap=imap, rules=("keep_clear",))
-    assert driver.settings["rules"] == ["keep_clear"]
-    layer_call = KeepClear.__call__
-    seen = []
+    driver = make_driver("inttrajsim", tiny_checkpoint, imap=imap,
+                         rules=("keep_clear", "give_way"))
+    assert driver.settings["rules"] == ["give_way", "keep_clear"]
+    calls = {layer: layer.__call__ for layer in (GiveWay, KeepClear)}
+    seen = dict.fromkeys(calls, 0)
 
-    def checked(self, scene, step):
-        out = layer_call(self, scene, step)
-        ratio = np.hypot(*out.T) / np.maximum(np.hypot(*step.T), 1e-12)
-        assert np.all(ratio <= 1.0 + 1e-9)
-        np.testing.assert_allclose(out, step * np.minimum(ratio, 1.0)[:, None], atol=1e-9)
-        seen.append(len(step))
-        return out
+    def checked(layer):
+        def call(self, scene, step, *links):
+            out = calls[layer](self, scene, step, *links)
+            ratio = np.hypot(*out.T) / np.maximum(np.hypot(*step.T), 1e-12)
+            assert np.all(ratio <= 1.0 + 1e-9)
+            np.testing.assert_allclose(out, step * np.minimum(ratio, 1.0)[:, None], atol=1e-9)
+            seen[layer] += len(step)
+            return out
+        return call
 
-    KeepClear.__call__ = checked
+    for layer in calls:
+        layer.__call__ = checked(layer)
     try:
         rollout = simulate(Scenario(paper_plan, 11, 40.0), driver, imap, progress=False)
     finally:
-        KeepClear.__call__ = layer_call
-    assert sum(seen) > 100
+        for layer, call in calls.items():
+            layer.__call__ = call
+    assert min(seen.values()) > 100
     shortened = rollout.meta["loop"]["keep_clear_shortened"]
     assert set(shortened) == set(STAGES) and min(shortened.values()) >= 0
+    assert rollout.meta["loop"]["give_way_held"] >= 0
     assert accounted(rollout.meta) == rollout.vehicles["inserted"]
 
 

@@ -1,4 +1,5 @@
-"""The keep_clear safety layer (src/inttrajsim/safety.py): known answers on hand-made scenes."""
+"""The safety layers (src/inttrajsim/safety.py): keep_clear and give_way, known answers on hand-made
+scenes."""
 
 from __future__ import annotations
 
@@ -7,8 +8,8 @@ import pytest
 
 from inttrajsim.constants import STEP_LENGTH, SUMO_DECEL, VEHICLE_LENGTH
 from inttrajsim.driver_base import LiveScene
-from inttrajsim.footprints import centres, penetration
-from inttrajsim.safety import MARGIN_M, MIN_GAP_M, TAU_S, KeepClear
+from inttrajsim.footprints import centres, conflict_areas, penetration
+from inttrajsim.safety import MARGIN_M, MIN_GAP_M, TAU_S, GiveWay, KeepClear, _earliest
 
 
 def scene(fronts, headings, controlled, last_steps=None) -> LiveScene:
@@ -139,3 +140,101 @@ def test_the_kernels_footprint_test_is_the_evaluations():
     got = [_depth_at(*front[k, 0], heading[k, 0], *front[k, 1], heading[k, 1])
            for k in range(500)]
     np.testing.assert_allclose(got, expected, atol=1e-9)
+
+
+# ---------------------------------------------------------------------- give_way (junction)
+
+#: The ``paper`` plan's through phase: EB and WB through green, the WB left (link 3) permissive.
+THROUGH_PHASE = "GGGgrrrGGGr"
+
+
+def on_link(imap, link: int, s: float) -> tuple[np.ndarray, float]:
+    """The point at arc length ``s`` of ``link``'s centre line and the heading there."""
+    line = imap.links[link].centre_line
+    ahead, behind = line.point_at(s + 0.05), line.point_at(s - 0.05)
+    return line.point_at(s), float(np.arctan2(*(ahead - behind)[::-1]))
+
+
+def junction_scene(imap, cars, state=THROUGH_PHASE):
+    """``cars``: (link, arc length of the front, speed along the link, controlled); a scene and
+    each car's link (none has reached its exit lane)."""
+    fronts, headings, lasts = [], [], []
+    for link, s, speed, _ in cars:
+        front, heading = on_link(imap, link, s)
+        fronts.append(front)
+        headings.append(heading)
+        lasts.append(front - on_link(imap, link, s - speed * STEP_LENGTH)[0])
+    live = scene(fronts, headings, [c[3] for c in cars], last_steps=lasts)
+    live = LiveScene(**{**live.__dict__, "signal_state": state})
+    return live, np.array([c[0] for c in cars]), np.zeros(len(cars), dtype=bool)
+
+
+def area(imap, i: int, j: int) -> np.ndarray:
+    rows = conflict_areas(imap, margin=2 * MARGIN_M)
+    return rows[(rows[:, 0] == i) & (rows[:, 1] == j)][0]
+
+
+def along_step(imap, link: int, s: float, length: float) -> np.ndarray:
+    return (on_link(imap, link, s + length)[0] - on_link(imap, link, s)[0])[None]
+
+
+def test_earliest_arrival_known_answers():
+    assert _earliest(4.0, 0.0, 2.0, 10.0) == pytest.approx(2.0)  # d = a t^2 / 2
+    assert _earliest(30.0, 10.0, 2.0, 10.0) == pytest.approx(3.0)  # at its top speed
+    assert _earliest(25.0 + 10.0, 0.0, 2.0, 10.0) == pytest.approx(5.0 + 1.0)  # ramp, then top
+    assert _earliest(-1.0, 5.0, 2.0, 10.0) == 0.0
+
+
+def test_conflict_areas_hold_every_touch_of_the_foes_footprints(imap):
+    """Known geometry: each area holds the point where the centre lines cross; a car whose
+    front is just short of ``enter`` does not touch a car anywhere on the foe link, one at the
+    crossing does; merges (lines meeting at under 30 degrees) have no area."""
+    rows = conflict_areas(imap, margin=2 * MARGIN_M)
+    crossing = {(int(i), int(j)): s for i, j, s, _ in imap.conflicts}
+    assert len(rows) and (0, 5) in crossing and not ((rows[:, 0] == 0) & (rows[:, 1] == 5)).any()
+    for i, j, enter, leave, enter_j, leave_j in rows:
+        i, j = int(i), int(j)
+        assert enter < crossing[i, j] < leave and enter_j < leave_j
+        line_j = imap.links[j].centre_line
+        foe = [on_link(imap, j, s) for s in np.arange(leave_j - 40.0, leave_j + 10.0, 0.2)]
+        for s, touches in ((enter - 0.15, False), (crossing[i, j], True)):
+            front, heading = on_link(imap, i, s)
+            deepest = max(depth(front, heading, f, h) for f, h in foe)
+            assert (deepest > -2 * MARGIN_M) == touches, (i, j, s, deepest)
+        assert line_j.length > leave_j
+
+
+def test_a_permissive_left_is_held_short_of_an_oncoming_car(imap):
+    """The WB left (link 3) stands 0.4 m short of the area it shares with EB's inner through
+    lane (link 9); an EB car arrives there in 2 s at 12 m/s. Known answer: SUMO's safe speed
+    behind a car standing at the area's edge, 0.4 m / tau, so 0.04 m this step."""
+    enter, enter_j = area(imap, 3, 9)[[2, 4]]
+    live, link, reached = junction_scene(imap, [(3, enter - 0.4, 0.0, True),
+                                                (9, enter_j - 24.0, 12.0, False)])
+    layer = GiveWay(imap)
+    step = layer(live, along_step(imap, 3, enter - 0.4, 0.3), link, reached)
+    assert np.hypot(*step[0]) == pytest.approx(0.4 / TAU_S * STEP_LENGTH, rel=1e-3)
+    assert layer.held == 1
+
+
+@pytest.mark.parametrize("case", ["no foe", "far foe", "foe at red", "protected left",
+                                  "too close to stop"])
+def test_a_car_with_the_right_of_way_or_a_clear_area_goes(imap, case):
+    enter, enter_j = area(imap, 3, 9)[[2, 4]]
+    turner = (3, enter - 0.4, 0.0, True)
+    foe = (9, enter_j - 24.0, 12.0, False)
+    state = THROUGH_PHASE
+    if case == "far foe":  # 20 s away: the turner clears it long before
+        foe = (9, enter_j - 240.0, 12.0, False)
+    elif case == "foe at red":  # the EB through cars stand at a red
+        state, foe = "rrrgrrrrrrr", (9, enter_j - 24.0, 0.0, False)
+    elif case == "protected left":
+        state = "GGGGrrrGGGr"
+    elif case == "too close to stop":  # 8 m/s, 1 m short: it cannot stop at SUMO's 4.5 m/s^2
+        turner = (3, enter - 1.0, 8.0, True)
+    cars = [turner] + ([] if case == "no foe" else [foe])
+    live, link, reached = junction_scene(imap, cars, state)
+    planned = along_step(imap, 3, turner[1], 0.3)
+    layer = GiveWay(imap)
+    np.testing.assert_array_equal(layer(live, planned, link, reached)[:1], planned)
+    assert layer.held == 0

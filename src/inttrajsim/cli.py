@@ -244,8 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="a named rule on a learned driver's output (repeatable): hold_at_red "
                      "holds a car slower than 1 m/s still at a red or yellow, no_reverse drops "
                      "the backward part of a step, decel_limit brakes at most 4.5 m/s^2 (SUMO's "
-                     "passenger car), keep_clear shortens a step that would put the car's "
-                     "footprint into another's; reported in the sidecar")
+                     "passenger car), give_way holds a car short of a junction conflict where "
+                     "a car with the right of way comes first, keep_clear shortens a step that "
+                     "would put the car's footprint into another's; reported in the sidecar")
     sim.add_argument("--replan-steps", type=int, default=None, metavar="N",
                      help="a learned driver drives the first N steps (0.1 s each) of each plan "
                      "before it plans again (1-20; default: as its checkpoint's recipe "

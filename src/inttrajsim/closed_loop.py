@@ -502,6 +502,9 @@ class _Loop:
         layer = getattr(driver, "keep_clear", None)
         if layer is not None:  # how often the safety layer acted (model_driver.RULES)
             loop["keep_clear_shortened"] = dict(layer.shortened)
+        give_way = getattr(driver, "give_way", None)
+        if give_way is not None:  # how often the give-way rule held a car (model_driver.RULES)
+            loop["give_way_held"] = give_way.held
         meta = run.metadata("rollout" if driver.moves_vehicles else "ground_truth", driver.name,
                             frame, checkpoint_sha256=getattr(driver, "checkpoint_sha256", None),
                             driver_settings=getattr(driver, "settings", None),

@@ -6,6 +6,8 @@ STEP_LENGTH = 0.1
 #: ``decel`` (m/s^2) of SUMO's default passenger car, the vehicle type of every trip of the
 #: scenario (randomTrips.py sets none): the hardest its Krauss drivers brake in the ground truth.
 SUMO_DECEL = 4.5
+#: ``accel`` (m/s^2) of that car: the hardest it speeds up.
+SUMO_ACCEL = 2.6
 #: ``minGap`` (m) of that car: the gap its drivers keep to a standing leader.
 SUMO_MIN_GAP = 2.5
 #: Its box (m), for TTC and gaps: SUMO's default passenger car is 5 m long and 1.8 m wide.

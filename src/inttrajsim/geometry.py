@@ -104,6 +104,28 @@ class PolylineSet:
         return _project_points(finite_points(xy), self.arrays)
 
 
+def first_crossing(p: Polyline, q: Polyline) -> tuple[float, float] | None:
+    """Arc lengths (on ``p``, on ``q``) of the first point along polyline ``p`` where it meets
+    polyline ``q`` (segment intersection, shared end points included); None if they never
+    meet."""
+    a, r = p.points[:-1, None], np.diff(p.points, axis=0)[:, None]
+    c, s = q.points[None, :-1], np.diff(q.points, axis=0)[None]
+    den = r[..., 0] * s[..., 1] - r[..., 1] * s[..., 0]
+    ca = c - a
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (ca[..., 0] * s[..., 1] - ca[..., 1] * s[..., 0]) / den
+        u = (ca[..., 0] * r[..., 1] - ca[..., 1] * r[..., 0]) / den
+    eps = 1e-9
+    hit = (den != 0) & (t >= -eps) & (t <= 1 + eps) & (u >= -eps) & (u <= 1 + eps)
+    if not hit.any():
+        return None
+    i, j = np.nonzero(hit)
+    sp = p.cumulative[i] + np.clip(t[i, j], 0, 1) * np.diff(p.cumulative)[i]
+    k = int(np.argmin(sp))
+    sq = q.cumulative[j[k]] + np.clip(u[i[k], j[k]], 0, 1) * np.diff(q.cumulative)[j[k]]
+    return float(sp[k]), float(sq)
+
+
 def finite_points(xy: np.ndarray) -> np.ndarray:
     """``xy`` as a contiguous (n, 2) float array; ValueError if any coordinate is not finite
     (the compiled kernels would give a lane or a projection for it, not NaN)."""

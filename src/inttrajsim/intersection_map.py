@@ -19,7 +19,7 @@ import pandas as pd
 import sumolib
 from matplotlib.path import Path as MplPath
 
-from .geometry import Polyline, PolylineSet, finite_points, project_point
+from .geometry import Polyline, PolylineSet, finite_points, first_crossing, project_point
 from .scenario import TLS_ID, compile_network
 
 #: Half-width (m) of the study area, the square around the junction centre in which vehicles are
@@ -193,6 +193,8 @@ class IntersectionMap:
 
         lanes: dict[str, Lane] = {}
         links: list[Link] = []
+        connections: dict[int, object] = {}  # signal link index -> sumolib connection
+        turn_speeds: dict[int, float] = {}  # signal link index -> slowest junction lane (m/s)
         for edge in net.getEdges(withInternal=True):
             internal = edge.getFunction() == "internal"
             kind = ("internal" if internal else
@@ -214,6 +216,9 @@ class IntersectionMap:
                         via_id = nxt[0].getViaLaneID() if nxt else ""
                     shape = [pt for lid in (lane.getID(), *via, conn.getToLane().getID())
                              for pt in net.getLane(lid).getShape()]
+                    connections[conn.getTLLinkIndex()] = conn
+                    turn_speeds[conn.getTLLinkIndex()] = min(
+                        net.getLane(lid).getSpeed() for lid in (*via, conn.getToLane().getID()))
                     links.append(Link(
                         index=conn.getTLLinkIndex(),
                         approach=self._approach_of(lane),
@@ -249,6 +254,14 @@ class IntersectionMap:
         #: foes[i, j]: links i and j cross or merge in the junction (netconvert's foe matrix).
         self.foes = np.array([[node.areFoes(i, j) for j in range(len(links))]
                               for i in range(len(links))], dtype=bool)
+        #: yields_to[i, j]: link i gives way to link j where both may go (netconvert's response
+        #: matrix: j prohibits i), e.g. a permissive left to the oncoming through traffic.
+        self.yields_to = np.array([[node.forbids(connections[j], connections[i])
+                                    for j in range(len(links))] for i in range(len(links))],
+                                  dtype=bool)
+        #: The speed limit (m/s) of each link's slowest lane beyond the stop line (netconvert's
+        #: speed for the turn's radius).
+        self.turn_speeds = np.array([turn_speeds[i] for i in range(len(links))])
         self.stop_lines: dict[str, np.ndarray] = {
             lane_id: self._stop_line(lane) for lane_id, lane in lanes.items()
             if lane.kind == "approach"}
@@ -398,6 +411,26 @@ class IntersectionMap:
         for code, key in enumerate(self.movement_keys):
             of_movement[code, list(self.movements[key])] = True
         return lines, of_movement
+
+    @cached_property
+    def conflicts(self) -> np.ndarray:
+        """Where the centre lines of two foe links (:attr:`foes`) first meet: rows (link i,
+        link j, arc length along i, arc length along j), m from the start of each link's
+        approach lane, for every ordered pair of foes whose centre lines meet (a crossing, or
+        the start of a merge into one exit lane); sorted by i, then by the arc along i."""
+        rows = []
+        for i, j in zip(*np.nonzero(self.foes)):
+            met = first_crossing(self.links[i].centre_line, self.links[j].centre_line)
+            if met is not None:
+                rows.append((float(i), float(j), *met))
+        table = np.array(rows, dtype=np.float64).reshape(-1, 4)
+        return table[np.lexsort((table[:, 2], table[:, 0]))]
+
+    @cached_property
+    def link_lines(self) -> PolylineSet:
+        """Every link's centre line, in link order (:func:`.geometry.project_point` works on
+        its ``arrays``)."""
+        return self._movement_links[0]
 
     def route_projection(self, xy: np.ndarray, movement: np.ndarray
                          ) -> tuple[np.ndarray, np.ndarray]:

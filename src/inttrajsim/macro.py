@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 
 from . import footprints
+from .geometry import first_crossing
 from .intersection_map import IntersectionMap
 from .metrics import Rows
 from .constants import STEP_LENGTH, VEHICLE_LENGTH, VEHICLE_WIDTH
@@ -198,28 +199,6 @@ GAP_COLUMNS = ("vehicle_id", "approach", "kind", "start_s", "end_s", "gap_s", "a
 _OPPOSITE = {"EB": "WB", "WB": "EB", "NB": "SB", "SB": "NB"}
 
 
-def _first_crossing(p, q) -> tuple[float, float] | None:
-    """Arc lengths (on ``p``, on ``q``) of the first point along polyline ``p`` where it meets
-    polyline ``q`` (segment intersection, shared end points included); None if they never
-    meet."""
-    a, r = p.points[:-1, None], np.diff(p.points, axis=0)[:, None]
-    c, s = q.points[None, :-1], np.diff(q.points, axis=0)[None]
-    den = r[..., 0] * s[..., 1] - r[..., 1] * s[..., 0]
-    ca = c - a
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (ca[..., 0] * s[..., 1] - ca[..., 1] * s[..., 0]) / den
-        u = (ca[..., 0] * r[..., 1] - ca[..., 1] * r[..., 0]) / den
-    eps = 1e-9
-    hit = (den != 0) & (t >= -eps) & (t <= 1 + eps) & (u >= -eps) & (u <= 1 + eps)
-    if not hit.any():
-        return None
-    i, j = np.nonzero(hit)
-    sp = p.cumulative[i] + np.clip(t[i, j], 0, 1) * np.diff(p.cumulative)[i]
-    k = int(np.argmin(sp))
-    sq = q.cumulative[j[k]] + np.clip(u[i[k], j[k]], 0, 1) * np.diff(q.cumulative)[j[k]]
-    return float(sp[k]), float(sq)
-
-
 def conflict_points(imap: IntersectionMap) -> pd.DataFrame:
     """Where each left turn meets the oncoming traffic it yields to: one row per (left link,
     oncoming link) for the through and right links of the opposite approach that the foe
@@ -237,7 +216,7 @@ def conflict_points(imap: IntersectionMap) -> pd.DataFrame:
             if (other.approach != _OPPOSITE[left.approach] or other.maneuver not in ("T", "R")
                     or not imap.foes[left.index, other.index]):
                 continue
-            met = _first_crossing(left.centre_line, other.centre_line)
+            met = first_crossing(left.centre_line, other.centre_line)
             if met is None:
                 continue
             x, y = left.centre_line.point_at(met[0])

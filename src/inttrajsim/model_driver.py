@@ -57,7 +57,7 @@ from .links import NO_LINK_CODE, LinkRule, track_links_over
 from .constants import STEP_LENGTH, SUMO_DECEL
 from .models import TrajectoryModel
 from .checkpoint import load_checkpoint
-from .safety import KeepClear
+from .safety import GiveWay, KeepClear
 
 
 _EXPORT_LOCK = threading.Lock()
@@ -175,8 +175,10 @@ def _actor_signal(link: np.ndarray, reached_exit: np.ndarray, state: str) -> np.
 #: :data:`.constants.SUMO_DECEL` per second (a shorter step is lengthened to that speed along
 #: its own direction, along the route where it has none): the braking capability SUMO gives
 #: the same cars. ``keep_clear``: the safety layer of :mod:`.safety`, applied after the others:
-#: a step that would put the vehicle's footprint into another's is shortened.
-RULES = ("decel_limit", "hold_at_red", "keep_clear", "no_reverse")
+#: a step that would put the vehicle's footprint into another's is shortened. ``give_way``:
+#: :class:`.safety.GiveWay`, applied before ``keep_clear``: a car is held short of a conflict in
+#: the junction where a car with the right of way would arrive before it has cleared it.
+RULES = ("decel_limit", "give_way", "hold_at_red", "keep_clear", "no_reverse")
 #: Speed (m/s) below which ``hold_at_red`` holds a car still.
 HOLD_SPEED = 1.0
 #: Most steps of a plan a learned driver may drive before it plans again: the horizon.
@@ -224,6 +226,7 @@ class ModelDriver:
         self.replan_steps = replan_steps
         self.rules = tuple(sorted(set(rules)))
         self.keep_clear = KeepClear() if "keep_clear" in self.rules else None
+        self.give_way = GiveWay(imap) if "give_way" in self.rules else None
         self.checkpoint = str(checkpoint)
         self.name = name
         self.checkpoint_sha256 = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()
@@ -349,7 +352,7 @@ class ModelDriver:
         actors = np.asarray(scene.controlled).nonzero()[0]
         current = self._remember(scene)[actors]
         planners = replanned.nonzero()[0]
-        if (len(planners) or "hold_at_red" in self.rules
+        if (len(planners) or "hold_at_red" in self.rules or self.give_way is not None
                 or len(self._pending) >= _PENDING_SCENES):
             link, reached = self._track_links()
         if len(planners):
@@ -384,6 +387,8 @@ class ModelDriver:
                                                    scene.signal_state)
             step = self._apply_rules(step, current, np.asarray(scene.history)[
                 scene.controlled, -2], scene.movement[scene.controlled])
+            if self.give_way is not None:
+                step = self.give_way(scene, step, link, reached)
             if self.keep_clear is not None:
                 step = self.keep_clear(scene, step)
         self.timing_s["model"] += time.perf_counter() - built

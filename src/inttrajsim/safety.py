@@ -48,9 +48,11 @@ import math
 import numba
 import numpy as np
 
-from .constants import STEP_LENGTH, SUMO_DECEL, VEHICLE_LENGTH, VEHICLE_WIDTH
+from .constants import STEP_LENGTH, SUMO_ACCEL, SUMO_DECEL, VEHICLE_LENGTH, VEHICLE_WIDTH
 from .driver_base import LiveScene
 from .features import HEADING_MIN_STEP
+from .footprints import conflict_areas
+from .geometry import project_point
 
 #: The layer's stages, in order (the module's docstring).
 STAGES = ("safe_speed", "braking", "backstop")
@@ -267,4 +269,149 @@ class KeepClear:
                               np.asarray(step, dtype=np.float64).reshape(-1, 2), FRACTIONS)
         for stage, count in zip(STAGES, counts.tolist()):
             self.shortened[stage] += count
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+# ``give_way``: right of way in the junction.
+
+#: Signal characters as the give-way kernel reads them: priority green, green that gives way
+#: (``g``; ``s``: right turn on red after a stop), yellow, and no right to go.
+_PRIORITY, _MINOR, _YELLOW, _STOP = 0, 1, 2, 3
+_STATE_CODE = {"G": _PRIORITY, "g": _MINOR, "s": _MINOR, "y": _YELLOW, "Y": _YELLOW}
+#: SUMO's ``jmTimegapMinor`` default (s): the time a car on a link that gives way keeps
+#: between clearing a conflict and the arrival of a car with priority there.
+TIMEGAP_MINOR_S = 1.0
+#: Speed (m/s) above which a car in the junction is crossing it, not waiting in it.
+MOVING_MPS = 1.0
+
+
+@numba.njit(cache=True)
+def _earliest(distance: float, v: float, accel: float, v_max: float) -> float:
+    """Seconds to cover ``distance`` (m) from speed ``v``, speeding up at ``accel`` to at most
+    ``max(v, v_max)``: the earliest a car can get there."""
+    if distance <= 0.0:
+        return 0.0
+    top = max(v, v_max)
+    ramp = (top * top - v * v) / (2 * accel)
+    if distance <= ramp:
+        return (math.sqrt(v * v + 2 * accel * distance) - v) / accel
+    return (top - v) / accel + (distance - ramp) / top
+
+
+@numba.njit(cache=True)
+def _give_way_kernel(front: np.ndarray, last: np.ndarray, link: np.ndarray,
+                     reached: np.ndarray, state: np.ndarray, actors: np.ndarray,
+                     planned: np.ndarray, conflicts: np.ndarray, first: np.ndarray,
+                     yields_to: np.ndarray, stop_arc: np.ndarray, turn_speed: np.ndarray,
+                     arrays: tuple) -> tuple[np.ndarray, int]:
+    """The steps of the controlled vehicles ``actors`` held before the conflicts they must give
+    way at (the docstring of :class:`GiveWay`), and how many were held."""
+    n, dt, b = len(front), STEP_LENGTH, SUMO_DECEL
+    arc = np.full(n, np.nan)
+    tx, ty = np.zeros(n), np.zeros(n)
+    speed = np.zeros(n)
+    for j in range(n):
+        if math.isfinite(last[j, 0]) and math.isfinite(last[j, 1]):
+            speed[j] = math.hypot(last[j, 0], last[j, 1]) / dt
+        if link[j] >= 0 and not reached[j]:
+            arc[j], _, tx[j], ty[j] = project_point(front[j, 0], front[j, 1], link[j], arrays)
+    step = planned.copy()
+    held = 0
+    for k in range(len(actors)):
+        a = actors[k]
+        i = link[a]
+        if i < 0 or reached[a]:
+            continue
+        v_a, s_a = speed[a], arc[a]
+        hold = math.inf  # the farthest (m along its link) the front may go this step
+        for c in range(first[i], first[i + 1]):
+            j, enter, leave = int(conflicts[c, 1]), conflicts[c, 2], conflicts[c, 3]
+            if s_a > enter:
+                continue  # it is in the conflict area or past it: it clears
+            a_arrive = _earliest(enter - s_a, v_a, SUMO_ACCEL, turn_speed[i])
+            a_clear = _earliest(leave - s_a, v_a, SUMO_ACCEL, turn_speed[i])
+            for f in range(n):
+                if f == a or link[f] != j or reached[f]:
+                    continue
+                s_f, v_f = arc[f], speed[f]
+                if s_f > conflicts[c, 5]:
+                    continue  # it has cleared the conflict area
+                f_arrive = _earliest(conflicts[c, 4] - s_f, v_f, SUMO_ACCEL, turn_speed[j])
+                committed = s_f > stop_arc[j] and v_f > MOVING_MPS and f_arrive < a_arrive
+                priority = state[j] != _STOP and (
+                    (state[i] == _MINOR and state[j] == _PRIORITY)
+                    or (state[i] != _PRIORITY and yields_to[i, j]))
+                if not (priority or committed):
+                    continue
+                f_leave = (conflicts[c, 5] - s_f) / max(v_f, 1e-3)
+                if a_clear + TIMEGAP_MINOR_S <= f_arrive or f_leave <= a_arrive:
+                    continue  # it clears before the other arrives, or goes after it left
+                hold = min(hold, enter)
+        if hold == math.inf:
+            continue
+        gap = hold - s_a
+        if v_a * v_a / (2 * b) > gap + v_a * dt:
+            continue  # too close to stop before the conflict at SUMO's deceleration: it goes
+        # SUMO's safe speed (Krauss) behind a car standing at the hold point
+        safe = max(gap, 0.0) / (v_a / (2 * b) + TAU_S)
+        longest = min(max(max(safe, v_a - b * dt), 0.0) * dt, max(gap, 0.0))
+        along = step[k, 0] * tx[a] + step[k, 1] * ty[a]
+        if along > longest + 1e-12:
+            f = longest / along
+            step[k, 0], step[k, 1] = step[k, 0] * f, step[k, 1] * f
+            held += 1
+    return step, held
+
+
+class GiveWay:
+    """``give_way``: a controlled car gives way in the junction where SUMO's cars would.
+
+    A named driver rule (:data:`.model_driver.RULES`), applied after the model's other rules
+    and before ``keep_clear``; like it, it only shortens a step along its direction. For every
+    conflict ahead of a controlled car (:attr:`.intersection_map.IntersectionMap.conflicts`:
+    where its link's centre line meets a foe link's, an area :data:`CONFLICT_HALF_M` either
+    side), every car on the foe link that has not cleared it is checked if it has the right
+    of way: its signal lets it go, and the car's own link shows ``g``/``s`` while the foe's
+    shows priority ``G``, or the car's link is not ``G`` and gives way to the foe's by
+    netconvert's response matrix (:attr:`.intersection_map.IntersectionMap.yields_to`); or the
+    foe is crossing the junction already (past its stop line, faster than
+    :data:`MOVING_MPS`) and gets there first. Times as SUMO's junction model reckons them:
+    the earliest arrival of each car (speeding up at SUMO's :data:`.constants.SUMO_ACCEL` to
+    its link's turn speed), the foe's departure from the area at its present speed; the car
+    may go if it clears the area :data:`TIMEGAP_MINOR_S` before the foe arrives, or arrives
+    after the foe has left. Otherwise it is held short of the conflict area at SUMO's safe
+    speed (Krauss) behind a car standing there, no harder than SUMO's deceleration; a car too
+    close to stop goes on, as SUMO's do.
+    """
+
+    def __init__(self, imap) -> None:
+        conflicts = conflict_areas(imap, margin=2 * MARGIN_M)
+        self.conflicts = np.ascontiguousarray(conflicts)
+        #: conflicts of link i: rows first[i] to first[i + 1]
+        self.first = np.searchsorted(conflicts[:, 0], np.arange(imap.n_links + 1)).astype(
+            np.int64)
+        self.yields_to = np.ascontiguousarray(imap.yields_to)
+        self.stop_arc = np.array([imap.lanes[link.from_lane].centre_line.length
+                                  for link in imap.links])
+        self.turn_speed = np.asarray(imap.turn_speeds, dtype=np.float64)
+        self.arrays = imap.link_lines.arrays
+        #: Vehicle steps held short of a conflict over the rollout (the sidecar reports them).
+        self.held = 0
+
+    def __call__(self, scene: LiveScene, step: np.ndarray, link: np.ndarray,
+                 reached: np.ndarray) -> np.ndarray:
+        """The steps (n_controlled, 2) of the controlled vehicles, held where they must give
+        way; ``link``, ``reached``: every scene vehicle's link (-1 unknown) and whether it is
+        on its exit lane (:func:`.links.track_links_over`)."""
+        history = np.asarray(scene.history, dtype=np.float64)
+        state = np.array([_STATE_CODE.get(ch, _STOP) for ch in scene.signal_state], np.int64)
+        out, held = _give_way_kernel(
+            np.ascontiguousarray(history[:, -1]),
+            np.ascontiguousarray(history[:, -1] - history[:, -2]),
+            np.asarray(link, dtype=np.int64), np.asarray(reached, dtype=np.bool_), state,
+            np.flatnonzero(np.asarray(scene.controlled, dtype=bool)),
+            np.asarray(step, dtype=np.float64).reshape(-1, 2), self.conflicts, self.first,
+            self.yields_to, self.stop_arc, self.turn_speed, self.arrays)
+        self.held += held
         return out
