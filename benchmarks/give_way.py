@@ -2,7 +2,7 @@
 
     python benchmarks/give_way.py [--seeds 7 8] [--plan paper] [--workers 1]
         [--drivers sumo keep_clear give_way+keep_clear give_way] [--duration S]
-        [--out results/paper/give_way/validation.csv]
+        [--out results/paper/give_way/validation.csv] [--recordings DIR]
 
 For every validation demand (paper scale, seed + 1000; the evaluation seeds 42-46 and the
 what-if plans are not used here) and driver: SUMO's recording, or the recommended checkpoint's
@@ -32,9 +32,9 @@ SHARES = ("Red Light Violation", "Mid-Intersection Stoppage", "Pre-Stopbar Stopp
 DRIVERS = ("sumo", "keep_clear", "give_way+keep_clear", "give_way")
 
 
-def run(job: tuple[str, int, str, float | None]) -> dict:
+def run(job: tuple[str, int, str, float | None, str | None]) -> dict:
     """One rollout of ``job`` = (driver: ``sumo`` or rules joined by ``+``, demand seed, plan,
-    duration) and its row."""
+    duration, folder to keep the recording in or None) and its row."""
     import torch
 
     from inttrajsim.closed_loop import simulate
@@ -47,7 +47,7 @@ def run(job: tuple[str, int, str, float | None]) -> dict:
     from inttrajsim.scenario import Scenario, load_plan
 
     torch.set_num_threads(1)
-    name, seed, plan, duration = job
+    name, seed, plan, duration, keep = job
     imap = IntersectionMap()
     scenario = Scenario(load_plan(plan, n_links=imap.n_links), eval_seed(seed),
                         duration or SCALES["paper"].eval_duration)
@@ -58,6 +58,10 @@ def run(job: tuple[str, int, str, float | None]) -> dict:
         driver = make_driver("inttrajsim", imap=imap, rules=tuple(name.split("+")))
         recording = simulate(scenario, driver, imap, progress=False)
     cpu = time.process_time() - cpu
+    if keep:
+        from inttrajsim.recording import write_recording
+
+        write_recording(recording, Path(keep) / f"{name}-{plan}-seed{seed}")
     result = evaluate(recording, imap)
     total = result.table.set_index("Trajectory Cluster").loc["Total"]
     outcome = result.outcomes.iloc[0]
@@ -96,10 +100,11 @@ def main() -> None:
     parser.add_argument("--duration", type=float, help="seconds of demand (default: the "
                         "paper scale's 4000)")
     parser.add_argument("--out", default="results/paper/give_way/validation.csv")
+    parser.add_argument("--recordings", help="a folder to keep each rollout's recording in")
     args = parser.parse_args()
     if "sumo" not in args.drivers:
         parser.error("--drivers needs sumo: travel times are compared with its")
-    jobs = [(name, seed, args.plan, args.duration) for seed in args.seeds
+    jobs = [(name, seed, args.plan, args.duration, args.recordings) for seed in args.seeds
             for name in args.drivers]
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         rows = pd.DataFrame.from_records(list(pool.map(run, jobs)))

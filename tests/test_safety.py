@@ -6,13 +6,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from inttrajsim.constants import STEP_LENGTH, SUMO_DECEL, VEHICLE_LENGTH
+from inttrajsim.constants import STEP_LENGTH, SUMO_DECEL, SUMO_MIN_GAP, VEHICLE_LENGTH
 from inttrajsim.driver_base import LiveScene
 from inttrajsim.footprints import centres, conflict_areas, penetration
 from inttrajsim.safety import MARGIN_M, MIN_GAP_M, TAU_S, GiveWay, KeepClear, _earliest
 
 
-def scene(fronts, headings, controlled, last_steps=None) -> LiveScene:
+#: Movement code -> approach in the hand-made scenes: movement 0 from one approach, 1 from another.
+APPROACH_OF = np.array([0, 1])
+
+
+def scene(fronts, headings, controlled, last_steps=None, movement=None) -> LiveScene:
     """A scene of vehicles at ``fronts`` (n, 2) with ``headings`` (rad); each one's position one
     step before is ``last_steps`` behind (default: standing)."""
     fronts = np.asarray(fronts, dtype=np.float64)
@@ -20,7 +24,8 @@ def scene(fronts, headings, controlled, last_steps=None) -> LiveScene:
     history = np.stack([fronts - last, fronts], axis=1)
     n = len(fronts)
     return LiveScene(step=0, signal_state="G", vehicle_ids=tuple(f"v{k}" for k in range(n)),
-                     movement=np.zeros(n, np.int64), history=history,
+                     movement=np.zeros(n, np.int64) if movement is None else np.asarray(movement),
+                     history=history,
                      heading=np.asarray(headings, float), controlled=np.asarray(controlled))
 
 
@@ -34,7 +39,7 @@ def test_follower_at_the_leaders_bumper_stands():
     # Leader's rear at x = 0; the follower's front 0.5 m behind it, planning 1 m: closer than
     # SUMO's minimum gap, the safe speed is 0 (and the footprints would touch).
     live = scene([[VEHICLE_LENGTH, 0.0], [-0.5, 0.0]], [0.0, 0.0], [False, True])
-    layer = KeepClear()
+    layer = KeepClear(APPROACH_OF)
     np.testing.assert_array_equal(layer(live, np.array([[1.0, 0.0]])), [[0.0, 0.0]])
     assert layer.shortened["safe_speed"] == 1
 
@@ -47,7 +52,7 @@ def test_follower_is_capped_at_sumos_safe_speed(gap, speed):
     live = scene([[VEHICLE_LENGTH, 0.0], [-gap, 0.0]], [0.0, 0.0], [False, True],
                  last_steps=[[0.0, 0.0], [speed * STEP_LENGTH, 0.0]])
     planned = np.array([[speed * STEP_LENGTH * 1.5, 0.0]])
-    step = KeepClear()(live, planned)
+    step = KeepClear(APPROACH_OF)(live, planned)
     safe = (gap - 2 * MARGIN_M - MIN_GAP_M) / (speed / (2 * SUMO_DECEL) + TAU_S)
     expected = min(planned[0, 0], max(safe, speed - SUMO_DECEL * STEP_LENGTH) * STEP_LENGTH)
     assert step[0, 0] == pytest.approx(expected)
@@ -56,13 +61,13 @@ def test_follower_is_capped_at_sumos_safe_speed(gap, speed):
 def test_a_clear_step_is_left_alone():
     live = scene([[VEHICLE_LENGTH, 0.0], [-30.0, 0.0]], [0.0, 0.0], [False, True],
                  last_steps=[[0.0, 0.0], [1.0, 0.0]])
-    np.testing.assert_array_equal(KeepClear()(live, np.array([[1.0, 0.0]])), [[1.0, 0.0]])
+    np.testing.assert_array_equal(KeepClear(APPROACH_OF)(live, np.array([[1.0, 0.0]])), [[1.0, 0.0]])
 
 
 def test_a_car_in_the_next_lane_is_no_leader():
     live = scene([[VEHICLE_LENGTH, 3.2], [-1.0, 0.0]], [0.0, 0.0], [False, True],
                  last_steps=[[0.0, 0.0], [1.0, 0.0]])
-    np.testing.assert_array_equal(KeepClear()(live, np.array([[1.0, 0.0]])), [[1.0, 0.0]])
+    np.testing.assert_array_equal(KeepClear(APPROACH_OF)(live, np.array([[1.0, 0.0]])), [[1.0, 0.0]])
 
 
 def test_follower_keeps_clear_of_a_driven_leader_now_and_where_it_goes():
@@ -70,7 +75,7 @@ def test_follower_keeps_clear_of_a_driven_leader_now_and_where_it_goes():
     # leader's next footprint but not of its present one, which the layer also keeps clear of
     # (the leader's own step may yet be shortened).
     live = scene([[VEHICLE_LENGTH + 1.0, 0.0], [0.0, 0.0]], [0.0, 0.0], [True, True])
-    step = KeepClear()(live, np.array([[1.0, 0.0], [1.6, 0.0]]))
+    step = KeepClear(APPROACH_OF)(live, np.array([[1.0, 0.0], [1.6, 0.0]]))
     np.testing.assert_array_equal(step[0], [1.0, 0.0])
     assert 0.0 < step[1, 0] <= 1.0 - 2 * MARGIN_M
 
@@ -80,26 +85,40 @@ def test_no_cut_in_onto_a_followers_nose():
     # its side, edges sideways towards it: the step stops at the grown footprints' edge.
     live = scene([[VEHICLE_LENGTH - 0.1, 1.8 + 0.32], [0.0, 0.0]], [0.0, 0.0], [True, False])
     planned = np.array([[0.0, -0.045]])
-    step = KeepClear()(live, planned)
+    step = KeepClear(APPROACH_OF)(live, planned)
     assert -0.045 < step[0, 1] < 0.0
     assert 1.8 + 0.32 + step[0, 1] - 1.8 >= 2 * MARGIN_M - 1e-9
 
 
 def test_crossing_traffic_is_left_to_the_model():
-    # i drives north into the path of j, which drives east (SUMO's, at its last speed): the
-    # layer acts on vehicles going the same way only (safety.py says why).
+    # i drives north into the path of j, which drives east from another approach (SUMO's, at
+    # its last speed): the layer acts on vehicles going the same way only (safety.py says why).
     live = scene([[0.0, -3.0], [1.0, 0.0]], [np.pi / 2, 0.0], [True, False],
-                 last_steps=[[0.0, 0.0], [1.0, 0.0]])
+                 last_steps=[[0.0, 0.0], [1.0, 0.0]], movement=[0, 1])
     planned = np.array([[0.0, 2.5]])
-    np.testing.assert_array_equal(KeepClear()(live, planned), planned)
+    np.testing.assert_array_equal(KeepClear(APPROACH_OF)(live, planned), planned)
+
+
+def test_a_car_turning_off_the_shared_lane_is_kept_clear_of():
+    # A right turner of the same approach stands 4 m ahead, turned 90 degrees, its rear still
+    # across the lane; the through car behind it plans 1.5 m: it is held to SUMO's safe speed
+    # behind the turner's rear (from another approach it would be crossing traffic).
+    turner = [[VEHICLE_LENGTH / 2, -2.0], [0.0, 0.0]]
+    live = scene([turner[0], [-4.0, 0.0]], [-np.pi / 2, 0.0], [False, True],
+                 last_steps=[[0.0, 0.0], [1.0, 0.0]])
+    assert KeepClear(APPROACH_OF)(live, np.array([[1.5, 0.0]]))[0, 0] < 1.0
+    live = scene([turner[0], [-4.0, 0.0]], [-np.pi / 2, 0.0], [False, True],
+                 last_steps=[[0.0, 0.0], [1.0, 0.0]], movement=[1, 0])
+    np.testing.assert_array_equal(KeepClear(APPROACH_OF)(live, np.array([[1.5, 0.0]])),
+                                  [[1.5, 0.0]])
 
 
 def test_contact_may_not_deepen_but_the_car_ahead_may_drive_off():
     # The follower already overlaps the leader by 1 m: it may not close in, the leader may go.
     live = scene([[VEHICLE_LENGTH, 0.0], [1.0, 0.0]], [0.0, 0.0], [False, True])
-    assert KeepClear()(live, np.array([[0.5, 0.0]]))[0, 0] == 0.0
+    assert KeepClear(APPROACH_OF)(live, np.array([[0.5, 0.0]]))[0, 0] == 0.0
     live = scene([[VEHICLE_LENGTH, 0.0], [1.0, 0.0]], [0.0, 0.0], [True, False])
-    np.testing.assert_array_equal(KeepClear()(live, np.array([[0.5, 0.0]])), [[0.5, 0.0]])
+    np.testing.assert_array_equal(KeepClear(APPROACH_OF)(live, np.array([[0.5, 0.0]])), [[0.5, 0.0]])
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -112,7 +131,7 @@ def test_random_queues_never_end_deeper_in_contact(seed):
     headings = rng.normal(0.0, 0.1, n)
     live = scene(fronts, headings, np.ones(n, bool))
     planned = np.column_stack([rng.uniform(-0.3, 2.0, n), rng.normal(0.0, 0.2, n)])
-    step = KeepClear()(live, planned)
+    step = KeepClear(APPROACH_OF)(live, planned)
     ratio = np.hypot(*step.T) / np.hypot(*planned.T)
     assert np.all(ratio <= 1.0 + 1e-12)
     np.testing.assert_allclose(step, planned * ratio[:, None])
@@ -186,22 +205,26 @@ def test_earliest_arrival_known_answers():
 
 
 def test_conflict_areas_hold_every_touch_of_the_foes_footprints(imap):
-    """Known geometry: each area holds the point where the centre lines cross; a car whose
+    """Known geometry: each area holds the point where the centre lines meet; a car whose
     front is just short of ``enter`` does not touch a car anywhere on the foe link, one at the
-    crossing does; merges (lines meeting at under 30 degrees) have no area."""
+    meeting point does; a merge's area (WB right and NB through into one lane) ends a car
+    length and SUMO's minimum gap past its start."""
     rows = conflict_areas(imap, margin=2 * MARGIN_M)
-    crossing = {(int(i), int(j)): s for i, j, s, _ in imap.conflicts}
-    assert len(rows) and (0, 5) in crossing and not ((rows[:, 0] == 0) & (rows[:, 1] == 5)).any()
+    met = {(int(i), int(j)): s for i, j, s, _ in imap.conflicts}
+    met_j = {(int(i), int(j)): s for i, j, _, s in imap.conflicts}
+    assert len(rows) == len(met)
     for i, j, enter, leave, enter_j, leave_j in rows:
         i, j = int(i), int(j)
-        assert enter < crossing[i, j] < leave and enter_j < leave_j
-        line_j = imap.links[j].centre_line
-        foe = [on_link(imap, j, s) for s in np.arange(leave_j - 40.0, leave_j + 10.0, 0.2)]
-        for s, touches in ((enter - 0.15, False), (crossing[i, j], True)):
+        merge = leave - enter == pytest.approx(VEHICLE_LENGTH + SUMO_MIN_GAP)
+        assert enter < met[i, j] and (merge or met[i, j] < leave) and enter_j < leave_j
+        # the foe where the areas are searched: 15 m either side, every 0.2 m
+        foe = [on_link(imap, j, s) for s in met_j[i, j] + np.arange(-15.0, 15.0 + 1e-9, 0.2)]
+        for s, touches in ((enter - 0.15, False), (met[i, j], True)):
             front, heading = on_link(imap, i, s)
             deepest = max(depth(front, heading, f, h) for f, h in foe)
             assert (deepest > -2 * MARGIN_M) == touches, (i, j, s, deepest)
-        assert line_j.length > leave_j
+    merge = rows[(rows[:, 0] == 0) & (rows[:, 1] == 5)][0]
+    assert merge[3] - merge[2] == pytest.approx(VEHICLE_LENGTH + SUMO_MIN_GAP)
 
 
 def test_a_permissive_left_is_held_short_of_an_oncoming_car(imap):

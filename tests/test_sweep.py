@@ -441,8 +441,9 @@ def test_rollout_keys_hold_contents_not_paths(tmp_path):
     checkpoint.rename(moved)
     assert rollout_key(RolloutSpec("m", "inttrajsim", str(moved), "paper", 3), "ci",
                        None) == second  # the same contents at another path: the same key
-    assert rollout_key(RolloutSpec("m", "inttrajsim", str(moved), "paper", 3,
-                                   rules=("no_reverse",)), "ci", None) != second
+    ruled = rollout_key(RolloutSpec("m", "inttrajsim", str(moved), "paper", 3,
+                                    rules=("no_reverse",)), "ci", None)
+    assert ruled != second and "rules_version" not in second and ruled["rules_version"]
     assert rollout_key(RolloutSpec("m", "inttrajsim", str(moved), "paper", 3), "ci",
                        20.0) != second
     assert rollout_key(RolloutSpec("m", "inttrajsim", str(moved), "paper", 3, sample=True),
@@ -455,15 +456,24 @@ def test_rollout_keys_hold_contents_not_paths(tmp_path):
 from test_closed_loop import tiny_checkpoint  # noqa: E402,F401  (the fixture, shared)
 
 
-def test_the_same_label_with_another_rule_replaces_its_rollout(tiny_checkpoint, tmp_path):
+def test_the_same_label_with_another_rule_replaces_its_rollout(tiny_checkpoint, tmp_path,
+                                                               monkeypatch):
     """``m=...+no_reverse``, then ``m=...`` without the rule: the rerun runs the rollout again
-    (no "already holds a recording of another run ... pass --force") and its table holds it."""
+    (no "already holds a recording of another run ... pass --force") and its table holds it;
+    so does the same rule once the rules' behaviour changed (``RULES_VERSION``)."""
+    from inttrajsim import model_driver
+
     out = tmp_path / "sw"
-    for driver in (f"m=inttrajsim:{tiny_checkpoint}+no_reverse", f"m=inttrajsim:{tiny_checkpoint}"):
+    ruled, plain = f"m=inttrajsim:{tiny_checkpoint}+no_reverse", f"m=inttrajsim:{tiny_checkpoint}"
+    # (driver, rules version, the rollout's status, run again over the last one's rollout)
+    for driver, version, status, again in ((ruled, 2, "finished", False),
+                                           (ruled, 3, "finished", True),
+                                           (plain, 3, "finished", True)):
+        monkeypatch.setattr(model_driver, "RULES_VERSION", version)
         table, lines = run_sweep(plan_sweep([driver], ["paper"], [5]), out, scale="ci",
                                  duration=20.0, workers=0, progress=False)
-        assert list(lines["status"]) == ["finished"], lines["error"].tolist()
-    assert list(lines["note"]) == ["made from other inputs; run again"]
+        assert list(lines["status"]) == [status], lines["error"].tolist()
+        assert (list(lines["note"]) == ["made from other inputs; run again"]) == again
     assert set(table["label"]) == {"m"} and len(table)
 
 

@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .constants import STEP_LENGTH, VEHICLE_LENGTH, VEHICLE_WIDTH
+from .constants import STEP_LENGTH, SUMO_MIN_GAP, VEHICLE_LENGTH, VEHICLE_WIDTH
 from .intersection_map import IntersectionMap
 
 #: A vehicle slower than this (m/s) stands, and is aligned with its lane outside the junction.
@@ -101,7 +101,7 @@ def penetration(centre_a: np.ndarray, heading_a: np.ndarray, centre_b: np.ndarra
 
 
 #: Two foe links whose centre lines meet at less than this angle (rad) merge rather than cross:
-#: the cars follow one another there (:mod:`.safety`'s ``keep_clear``), no conflict area.
+#: past the merge the cars follow one another (:mod:`.safety`'s ``keep_clear``).
 CROSSING_MIN_RAD = np.pi / 6
 #: Arc lengths (m) either side of where two centre lines meet that :func:`conflict_areas`
 #: searches, and its steps along the car's own link and the foe's.
@@ -117,11 +117,13 @@ def _along(line, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def conflict_areas(imap: IntersectionMap, margin: float = 0.0) -> np.ndarray:
     """Where two foe links' cars can touch: rows (link i, link j, enter_i, leave_i, enter_j,
     leave_j) for every ordered pair of foes (:attr:`.intersection_map.IntersectionMap.foes`)
-    whose centre lines cross (:attr:`.intersection_map.IntersectionMap.conflicts`, at
-    :data:`CROSSING_MIN_RAD` or more). ``enter_i`` to ``leave_i``: the arc lengths along link
-    i of a car's front while its footprint, heading along its centre line, overlaps (by more
-    than ``-margin``) the footprint of a car anywhere near the crossing on link j; likewise
-    along j. Sorted by i, then by ``enter_i``."""
+    whose centre lines meet (:attr:`.intersection_map.IntersectionMap.conflicts`).
+    ``enter_i`` to ``leave_i``: the arc lengths along link i of a car's front while its
+    footprint, heading along its centre line, overlaps (by more than ``-margin``) the footprint
+    of a car anywhere near the meeting point on link j; likewise along j. Where the lines merge
+    (meet at less than :data:`CROSSING_MIN_RAD`) the cars share the lane beyond, and the area
+    ends a car length and SUMO's minimum gap past where it begins. Sorted by i, then by
+    ``enter_i``."""
     rows = []
     span = np.arange(-_AREA_REACH_M, _AREA_REACH_M + 1e-9, _AREA_STEP_M)
     foe_span = np.arange(-_AREA_REACH_M, _AREA_REACH_M + 1e-9, _FOE_STEP_M)
@@ -129,9 +131,8 @@ def conflict_areas(imap: IntersectionMap, margin: float = 0.0) -> np.ndarray:
         li, lj = imap.links[int(i)].centre_line, imap.links[int(j)].centre_line
         front_i, head_i = _along(li, s_i + span)
         front_j, head_j = _along(lj, s_j + foe_span)
-        if abs(np.cos(head_i[len(span) // 2] - head_j[len(foe_span) // 2])) > np.cos(
-                CROSSING_MIN_RAD):
-            continue
+        merge = abs(np.cos(head_i[len(span) // 2] - head_j[len(foe_span) // 2])) > np.cos(
+            CROSSING_MIN_RAD)
         a = np.repeat(np.arange(len(span)), len(foe_span))
         b = np.tile(np.arange(len(foe_span)), len(span))
         depth = penetration(centres(*front_i[a].T, head_i[a]), head_i[a],
@@ -139,8 +140,13 @@ def conflict_areas(imap: IntersectionMap, margin: float = 0.0) -> np.ndarray:
             len(span), len(foe_span))
         touch = depth > -margin
         on_i, on_j = np.flatnonzero(touch.any(axis=1)), np.flatnonzero(touch.any(axis=0))
-        rows.append((i, j, s_i + span[on_i[0]], s_i + span[on_i[-1]],
-                     s_j + foe_span[on_j[0]], s_j + foe_span[on_j[-1]]))
+        enter_i, enter_j = s_i + span[on_i[0]], s_j + foe_span[on_j[0]]
+        if merge:
+            rows.append((i, j, enter_i, enter_i + VEHICLE_LENGTH + SUMO_MIN_GAP,
+                         enter_j, enter_j + VEHICLE_LENGTH + SUMO_MIN_GAP))
+        else:
+            rows.append((i, j, enter_i, s_i + span[on_i[-1]], enter_j,
+                         s_j + foe_span[on_j[-1]]))
     table = np.array(rows, dtype=np.float64).reshape(-1, 6)
     return table[np.lexsort((table[:, 2], table[:, 0]))]
 

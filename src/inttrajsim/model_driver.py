@@ -57,7 +57,7 @@ from .links import NO_LINK_CODE, LinkRule, track_links_over
 from .constants import STEP_LENGTH, SUMO_DECEL
 from .models import TrajectoryModel
 from .checkpoint import load_checkpoint
-from .safety import GiveWay, KeepClear
+from .safety import GiveWay, KeepClear, approach_codes
 
 
 _EXPORT_LOCK = threading.Lock()
@@ -179,6 +179,10 @@ def _actor_signal(link: np.ndarray, reached_exit: np.ndarray, state: str) -> np.
 #: :class:`.safety.GiveWay`, applied before ``keep_clear``: a car is held short of a conflict in
 #: the junction where a car with the right of way would arrive before it has cleared it.
 RULES = ("decel_limit", "give_way", "hold_at_red", "keep_clear", "no_reverse")
+#: The rules' behaviour, in a sweep's key so that a rollout driven under older rules is run
+#: again: 2 when ``give_way`` came and ``keep_clear`` began to keep a car clear of a turning car
+#: of its approach.
+RULES_VERSION = 2
 #: Speed (m/s) below which ``hold_at_red`` holds a car still.
 HOLD_SPEED = 1.0
 #: Most steps of a plan a learned driver may drive before it plans again: the horizon.
@@ -225,7 +229,8 @@ class ModelDriver:
         check_replan_steps(replan_steps)
         self.replan_steps = replan_steps
         self.rules = tuple(sorted(set(rules)))
-        self.keep_clear = KeepClear() if "keep_clear" in self.rules else None
+        self.keep_clear = (KeepClear(approach_codes(imap)) if "keep_clear" in self.rules
+                           else None)
         self.give_way = GiveWay(imap) if "give_way" in self.rules else None
         self.checkpoint = str(checkpoint)
         self.name = name

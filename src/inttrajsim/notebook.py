@@ -23,7 +23,8 @@ DRIVERS = tuple(ALL_DRIVERS)
 #: specified and the recommended pair; ``replicates``, where a scale has it: the recommended
 #: recipe's other training runs) and 06_what_if (``what_if``: the signal plans with the
 #: recommended driver), per scale; at paper scale each learned IntTrajSim also with the
-#: ``keep_clear`` safety layer (issue 26), always beside the same model without it:
+#: safety layers ``give_way`` and ``keep_clear`` (issue 26), always beside the same model
+#: without them:
 #: `inttrajsim sweep` driver specs (checkpoints relative to the repository), plans and seeds. All sweep into results/SCALE/sweep and share its finished
 #: rollouts. The evaluation seeds are not the validation seeds (7, 8) that chose the recipe.
 _SEEDS = [42, 43, 44, 45, 46]
@@ -32,7 +33,7 @@ _AS_SPECIFIED = ["inttrajsim:results/paper/checkpoints/as_specified/inttrajsim/b
 # The recommended recipe's pair (each checkpoint records its 0.5 s plans: no @N needed).
 _REST = ["inttrajsim-rest=inttrajsim:results/paper/checkpoints/rest/inttrajsim/best.pt",
          "earlier-rest=earlier:results/paper/checkpoints/rest/earlier/best.pt"]
-_KEEP_CLEAR = "-keep-clear"
+_SAFETY = "-safety"
 # The recommended IntTrajSim sampling (a label of its own: its rollouts are not the most likely
 # mode's, which share the rollout folders).
 _SAMPLED = _REST[0].replace("inttrajsim-rest=", "inttrajsim-rest-sampled=")
@@ -41,22 +42,22 @@ _REPLICATES = [f"inttrajsim-rest-seed{k}=inttrajsim:results/paper/checkpoints/re
                f"inttrajsim/best.pt" for k in (1, 2)]
 
 
-def _with_keep_clear(spec: str) -> list[str]:
-    """A driver spec and the same driver with the keep_clear layer (label ``LABEL-keep-clear``)."""
+def _with_safety(spec: str) -> list[str]:
+    """A driver spec and the same driver with the safety layers (label ``LABEL-safety``)."""
     label, _, rest = spec.partition("=")
-    return [spec, f"{label}{_KEEP_CLEAR}={rest}+keep_clear"]
+    return [spec, f"{label}{_SAFETY}={rest}+give_way+keep_clear"]
 
 SWEEPS: dict[str, dict[str, dict]] = {
     "paper": {
         # Tables I-III over seeds: the paper's recipe as specified and the recommended pair.
-        "paper": {"drivers": ["sumo", *_AS_SPECIFIED, *_with_keep_clear(_REST[0]), _REST[1]],
+        "paper": {"drivers": ["sumo", *_AS_SPECIFIED, *_with_safety(_REST[0]), _REST[1]],
                   "plans": ["paper"], "seeds": _SEEDS},
         # The signal plans, the recommended driver (trained on the paper plan only).
-        "what_if": {"drivers": ["sumo", *_with_keep_clear(_REST[0])],
+        "what_if": {"drivers": ["sumo", *_with_safety(_REST[0])],
                     "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
                     "seeds": _SEEDS},
         # The recommended recipe's other training runs, on the same demands.
-        "replicates": {"drivers": ["sumo", *(s for r in _REPLICATES for s in _with_keep_clear(r))],
+        "replicates": {"drivers": ["sumo", *(s for r in _REPLICATES for s in _with_safety(r))],
                        "plans": ["paper"], "seeds": _SEEDS},
         # Sampled rollouts (issue 27): the recommended driver drawing its modes, 8 repetitions
         # per demand (SUMO's own seed and the draws' differ), against SUMO's 8 seeds.

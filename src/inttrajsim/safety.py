@@ -4,8 +4,9 @@ A named driver rule (:data:`.model_driver.RULES`), reported in the rollout's sid
 shown beside the same model without it (issue 26). Every step, after the model (and the other
 rules) gave each controlled vehicle its step, the layer may shorten the step along its own
 direction; it never steers and never moves a vehicle farther than its plan. It acts between
-vehicles going the same way (headings less than :data:`SAME_WAY_RAD` apart): a leader in the
-lane, a car merging into the same lane. Of two such vehicles the one behind is the one whose
+vehicles going the same way (headings less than :data:`SAME_WAY_RAD` apart, or both from one
+approach: a car turning off the lane it shares with the one behind it): a leader in the
+lane, a car merging into the same lane, a turning car whose rear is still in the lane. Of two such vehicles the one behind is the one whose
 front is behind along the sum of their headings (of any two, exactly one).
 
 In three stages, each on the steps the last one left:
@@ -126,9 +127,12 @@ def _ray_gap(nx: float, ny: float, ux: float, uy: float, fx: float, fy: float, h
 
 
 @numba.njit(cache=True)
-def _follows(now: np.ndarray, u: np.ndarray, a: int, j: int) -> int:
-    """1 if j goes a's way ahead of it, -1 if a's way behind it, 0 if not a's way."""
-    if u[a, 0] * u[j, 0] + u[a, 1] * u[j, 1] <= math.cos(SAME_WAY_RAD):
+def _follows(now: np.ndarray, u: np.ndarray, approach: np.ndarray, a: int, j: int) -> int:
+    """1 if j goes a's way ahead of it, -1 if a's way behind it, 0 if not a's way: headings
+    within :data:`SAME_WAY_RAD`, or both from one approach (a turning car and the one behind it
+    on the lane they shared)."""
+    if (approach[a] != approach[j]
+            and u[a, 0] * u[j, 0] + u[a, 1] * u[j, 1] <= math.cos(SAME_WAY_RAD)):
         return 0
     ahead = ((now[j, 0] - now[a, 0]) * (u[a, 0] + u[j, 0])
              + (now[j, 1] - now[a, 1]) * (u[a, 1] + u[j, 1]))
@@ -146,8 +150,9 @@ def _scale_to(step: np.ndarray, k: int, longest: float) -> bool:
 
 
 @numba.njit(cache=True)
-def _kernel(now: np.ndarray, heading: np.ndarray, last: np.ndarray, actors: np.ndarray,
-            planned: np.ndarray, fractions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _kernel(now: np.ndarray, heading: np.ndarray, last: np.ndarray, approach: np.ndarray,
+            actors: np.ndarray, planned: np.ndarray, fractions: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray]:
     """The three stages; returns the steps and how many each stage shortened."""
     n, m = len(now), len(actors)
     dt, b = STEP_LENGTH, SUMO_DECEL
@@ -169,7 +174,7 @@ def _kernel(now: np.ndarray, heading: np.ndarray, last: np.ndarray, actors: np.n
         longest = math.inf
         for j in range(n):
             if j == a or math.hypot(now[j, 0] - now[a, 0], now[j, 1] - now[a, 1]) > \
-                    FOLLOW_REACH_M or _follows(now, u, a, j) != 1:
+                    FOLLOW_REACH_M or _follows(now, u, approach, a, j) != 1:
                 continue
             gap = _ray_gap(now[a, 0], now[a, 1], u[a, 0], u[a, 1], now[j, 0], now[j, 1],
                            heading[j])
@@ -188,7 +193,7 @@ def _kernel(now: np.ndarray, heading: np.ndarray, last: np.ndarray, actors: np.n
         ha = _heading_of(move[a, 0], move[a, 1], heading[a])
         speed_a = math.hypot(move[a, 0], move[a, 1])
         for j in range(n):
-            if j == a or _follows(now, u, a, j) != 1:
+            if j == a or _follows(now, u, approach, a, j) != 1:
                 continue
             reach = _REACH + LOOKAHEAD_STEPS * (speed_a + math.hypot(move[j, 0], move[j, 1]))
             if math.hypot(now[j, 0] - now[a, 0], now[j, 1] - now[a, 1]) > reach:
@@ -218,7 +223,7 @@ def _kernel(now: np.ndarray, heading: np.ndarray, last: np.ndarray, actors: np.n
         for j in range(n):
             if j == a:
                 continue
-            way = _follows(now, u, a, j)
+            way = _follows(now, u, approach, a, j)
             if way == 0 or math.hypot(now[j, 0] - now[a, 0], now[j, 1] - now[a, 1]) > \
                     _REACH + shift_a + math.hypot(move[j, 0], move[j, 1]) + VEHICLE_LENGTH:
                 continue
@@ -250,10 +255,20 @@ def _kernel(now: np.ndarray, heading: np.ndarray, last: np.ndarray, actors: np.n
     return step, counts
 
 
+def approach_codes(imap) -> np.ndarray:
+    """The approach of each movement code of ``imap`` (:meth:`.intersection_map.IntersectionMap.
+    movement_code`), as an index into its sorted approaches."""
+    approaches = sorted({a for a, _ in imap.movement_keys})
+    return np.array([approaches.index(a) for a, _ in imap.movement_keys], dtype=np.int64)
+
+
 class KeepClear:
     """The layer, counting the vehicle steps each stage shortened over a rollout."""
 
-    def __init__(self) -> None:
+    def __init__(self, approach_of: np.ndarray) -> None:
+        """``approach_of[code]``: the approach (any integer label) of movement ``code`` of the
+        scenes (:func:`approach_codes`)."""
+        self.approach_of = np.asarray(approach_of, dtype=np.int64)
         #: Per stage (:data:`STAGES`), the vehicle steps it shortened (the sidecar reports them).
         self.shortened = dict.fromkeys(STAGES, 0)
 
@@ -265,7 +280,9 @@ class KeepClear:
         actors = np.flatnonzero(np.asarray(scene.controlled, dtype=bool))
         out, counts = _kernel(np.ascontiguousarray(history[:, -1]),
                               np.asarray(scene.heading, dtype=np.float64),
-                              np.ascontiguousarray(history[:, -1] - history[:, -2]), actors,
+                              np.ascontiguousarray(history[:, -1] - history[:, -2]),
+                              self.approach_of[np.asarray(scene.movement, dtype=np.int64)],
+                              actors,
                               np.asarray(step, dtype=np.float64).reshape(-1, 2), FRACTIONS)
         for stage, count in zip(STAGES, counts.tolist()):
             self.shortened[stage] += count
@@ -338,7 +355,10 @@ def _give_way_kernel(front: np.ndarray, last: np.ndarray, link: np.ndarray,
                 if s_f > conflicts[c, 5]:
                     continue  # it has cleared the conflict area
                 f_arrive = _earliest(conflicts[c, 4] - s_f, v_f, SUMO_ACCEL, turn_speed[j])
-                committed = s_f > stop_arc[j] and v_f > MOVING_MPS and f_arrive < a_arrive
+                # in the junction: in the area (it clears, whatever its signal), or crossing
+                # towards it and there first
+                committed = s_f > stop_arc[j] and (
+                    s_f >= conflicts[c, 4] or (v_f > MOVING_MPS and f_arrive < a_arrive))
                 priority = state[j] != _STOP and (
                     (state[i] == _MINOR and state[j] == _PRIORITY)
                     or (state[i] != _PRIORITY and yields_to[i, j]))
@@ -375,8 +395,10 @@ class GiveWay:
     of way: its signal lets it go, and the car's own link shows ``g``/``s`` while the foe's
     shows priority ``G``, or the car's link is not ``G`` and gives way to the foe's by
     netconvert's response matrix (:attr:`.intersection_map.IntersectionMap.yields_to`); or the
-    foe is crossing the junction already (past its stop line, faster than
-    :data:`MOVING_MPS`) and gets there first. Times as SUMO's junction model reckons them:
+    foe is in the junction already and either in the area (it clears, whatever its signal) or
+    crossing towards it (faster than :data:`MOVING_MPS`) and there first. Where two links merge
+    into one lane the area ends a car length and SUMO's minimum gap past its start
+    (:func:`.footprints.conflict_areas`); beyond, ``keep_clear`` keeps the follower back. Times as SUMO's junction model reckons them:
     the earliest arrival of each car (speeding up at SUMO's :data:`.constants.SUMO_ACCEL` to
     its link's turn speed), the foe's departure from the area at its present speed; the car
     may go if it clears the area :data:`TIMEGAP_MINOR_S` before the foe arrives, or arrives

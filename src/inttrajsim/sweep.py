@@ -276,10 +276,10 @@ def _file_sha256(path: str | Path, what: str) -> str:
 
 def rollout_key(spec: RolloutSpec, scale: str, duration: float | None) -> dict:
     """What a rollout is made from, by content: the checkpoint's and the plan's sha256 (not
-    their paths), the driver and its settings (label, plan steps, rules, sampling: how and with
+    their paths), the driver and its settings (label, plan steps, rules and their version, sampling: how and with
     which seed) and the scenario (scale, demand seed, duration, SUMO's seed of a repetition). A rollout folder whose key differs
     is run again."""
-    from .model_driver import PLANNING, SAMPLING
+    from .model_driver import PLANNING, RULES_VERSION, SAMPLING
     from .registry import LEARNED_DRIVERS
     from .scenario import load_plan
 
@@ -290,7 +290,8 @@ def rollout_key(spec: RolloutSpec, scale: str, duration: float | None) -> dict:
                                   if spec.checkpoint else None),
             "plan": plan.name, "plan_sha256": plan.sha256, "replan_steps": spec.replan_steps,
             "planning": PLANNING if spec.replan_steps > 1 else None,
-            "rules": list(spec.rules), "sample": sampled,
+            "rules": list(spec.rules),
+            **({"rules_version": RULES_VERSION} if spec.rules else {}), "sample": sampled,
             **({"sampling": SAMPLING.to_json()} if sampled else {}),
             "driver_seed": spec.driver_seed if sampled else None,
             "scale": scale, "seed": spec.seed, "repetition": spec.repetition,
