@@ -5,12 +5,13 @@
         [--situations results/paper/exam_variants_situations.csv]
 
 Runs :func:`inttrajsim.exam.run_exam` for each driver of :data:`DRIVERS` as its checkpoint
-records it and again with the ``keep_clear`` rule (:mod:`inttrajsim.safety`), in one process,
-one driver after another. Writes to ``--out`` one row per driver, rule and kind of situation
-(:func:`inttrajsim.exam.exam_summary`: ``variants, passed, pass_rate, contacts``, the kind
-``all`` for the whole exam) with the seconds the driver's whole exam took (``exam_s``), and to
-``--situations`` every situation's row of every driver. Prints the table of passes per kind
-(:func:`inttrajsim.exam.exam_table`). No SUMO; about 20 s of one core per driver.
+records it, with the ``keep_clear`` rule, and with ``give_way`` and ``keep_clear``
+(:mod:`inttrajsim.safety`), in one process, one driver after another. Writes to ``--out`` one
+row per driver, rule and kind of situation (:func:`inttrajsim.exam.exam_summary`: ``variants,
+passed, pass_rate, contacts``, the kind ``all`` for the whole exam) with the seconds the
+driver's whole exam took (``exam_s``), and to ``--situations`` every situation's row of every
+driver. Prints the table of passes per kind (:func:`inttrajsim.exam.exam_table`). No SUMO; about
+20 s of one core per driver.
 """
 
 from __future__ import annotations
@@ -33,8 +34,8 @@ DRIVERS = {
     "rest_seed2": ("inttrajsim", "results/paper/checkpoints/rest_seed2/inttrajsim/best.pt"),
     "earlier-rest": ("earlier", "results/paper/checkpoints/rest/earlier/best.pt"),
 }
-#: Each driver without a rule (as its checkpoint records it) and with the safety layer.
-RULES = ((), ("keep_clear",))
+#: Each driver without a rule (as its checkpoint records it), with keep_clear, with both layers.
+RULES = ((), ("keep_clear",), ("give_way", "keep_clear"))
 
 
 def main() -> None:

@@ -61,13 +61,15 @@ def test_follower_is_capped_at_sumos_safe_speed(gap, speed):
 def test_a_clear_step_is_left_alone():
     live = scene([[VEHICLE_LENGTH, 0.0], [-30.0, 0.0]], [0.0, 0.0], [False, True],
                  last_steps=[[0.0, 0.0], [1.0, 0.0]])
-    np.testing.assert_array_equal(KeepClear(APPROACH_OF)(live, np.array([[1.0, 0.0]])), [[1.0, 0.0]])
+    np.testing.assert_array_equal(KeepClear(APPROACH_OF)(live, np.array([[1.0, 0.0]])),
+                                  [[1.0, 0.0]])
 
 
 def test_a_car_in_the_next_lane_is_no_leader():
     live = scene([[VEHICLE_LENGTH, 3.2], [-1.0, 0.0]], [0.0, 0.0], [False, True],
                  last_steps=[[0.0, 0.0], [1.0, 0.0]])
-    np.testing.assert_array_equal(KeepClear(APPROACH_OF)(live, np.array([[1.0, 0.0]])), [[1.0, 0.0]])
+    np.testing.assert_array_equal(KeepClear(APPROACH_OF)(live, np.array([[1.0, 0.0]])),
+                                  [[1.0, 0.0]])
 
 
 def test_follower_keeps_clear_of_a_driven_leader_now_and_where_it_goes():
@@ -118,7 +120,8 @@ def test_contact_may_not_deepen_but_the_car_ahead_may_drive_off():
     live = scene([[VEHICLE_LENGTH, 0.0], [1.0, 0.0]], [0.0, 0.0], [False, True])
     assert KeepClear(APPROACH_OF)(live, np.array([[0.5, 0.0]]))[0, 0] == 0.0
     live = scene([[VEHICLE_LENGTH, 0.0], [1.0, 0.0]], [0.0, 0.0], [True, False])
-    np.testing.assert_array_equal(KeepClear(APPROACH_OF)(live, np.array([[0.5, 0.0]])), [[0.5, 0.0]])
+    np.testing.assert_array_equal(KeepClear(APPROACH_OF)(live, np.array([[0.5, 0.0]])),
+                                  [[0.5, 0.0]])
 
 
 @pytest.mark.parametrize("seed", range(5))

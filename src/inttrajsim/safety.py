@@ -1,13 +1,16 @@
-"""``keep_clear``: a safety layer that keeps a learned driver's cars off the cars they follow.
+"""Safety layers: ``keep_clear`` keeps a learned driver's cars off the cars they follow,
+``give_way`` (:class:`GiveWay`, below) holds them short of a junction conflict where SUMO's
+cars would give way.
 
-A named driver rule (:data:`.model_driver.RULES`), reported in the rollout's sidecar and always
-shown beside the same model without it (issue 26). Every step, after the model (and the other
-rules) gave each controlled vehicle its step, the layer may shorten the step along its own
-direction; it never steers and never moves a vehicle farther than its plan. It acts between
-vehicles going the same way (headings less than :data:`SAME_WAY_RAD` apart, or both from one
-approach: a car turning off the lane it shares with the one behind it): a leader in the
-lane, a car merging into the same lane, a turning car whose rear is still in the lane. Of two such vehicles the one behind is the one whose
-front is behind along the sum of their headings (of any two, exactly one).
+``keep_clear`` is a named driver rule (:data:`.model_driver.RULES`), reported in the rollout's
+sidecar and always shown beside the same model without it (issue 26). Every step, after the
+model (and the other rules) gave each controlled vehicle its step, the layer may shorten the
+step along its own direction; it never steers and never moves a vehicle farther than its plan.
+It acts between vehicles going the same way (headings less than :data:`SAME_WAY_RAD` apart, or
+both from one approach: a car turning off the lane it shares with the one behind it): a leader
+in the lane, a car merging into the same lane, a turning car whose rear is still in the lane. Of
+two such vehicles the one behind is the one whose front is behind along the sum of their
+headings (of any two, exactly one).
 
 In three stages, each on the steps the last one left:
 
@@ -27,8 +30,9 @@ Where another vehicle goes next: a controlled vehicle's step as planned (the lay
 shortens a step along its direction, so its final footprint lies between the present and the
 planned one); a vehicle SUMO drives at its last step's speed.
 
-Crossing and oncoming traffic is left to the model. Broader versions gridlocked or made more
-contacts than they removed (docs/recipes.md, "A safety layer"): holding every vehicle back
+Crossing and oncoming traffic is left to the model or to ``give_way``. Broader versions of
+``keep_clear`` gridlocked or made more contacts than they removed (docs/recipes.md, "A safety
+layer"): holding every vehicle back
 from every footprint in an order of priority (the vehicle taken over first went first),
 keeping every vehicle clear of every other's present footprint whatever its heading, and
 making a crossing car yield where its nose would end in the other's footprint.
@@ -389,22 +393,22 @@ class GiveWay:
 
     A named driver rule (:data:`.model_driver.RULES`), applied after the model's other rules
     and before ``keep_clear``; like it, it only shortens a step along its direction. For every
-    conflict ahead of a controlled car (:attr:`.intersection_map.IntersectionMap.conflicts`:
-    where its link's centre line meets a foe link's, an area :data:`CONFLICT_HALF_M` either
-    side), every car on the foe link that has not cleared it is checked if it has the right
+    conflict ahead of a controlled car (:func:`.footprints.conflict_areas`: where its footprint
+    can touch a car on a foe link, grown by the margin :data:`MARGIN_M` on both), every car on
+    the foe link that has not cleared the area is checked if it has the right
     of way: its signal lets it go, and the car's own link shows ``g``/``s`` while the foe's
     shows priority ``G``, or the car's link is not ``G`` and gives way to the foe's by
     netconvert's response matrix (:attr:`.intersection_map.IntersectionMap.yields_to`); or the
     foe is in the junction already and either in the area (it clears, whatever its signal) or
     crossing towards it (faster than :data:`MOVING_MPS`) and there first. Where two links merge
     into one lane the area ends a car length and SUMO's minimum gap past its start
-    (:func:`.footprints.conflict_areas`); beyond, ``keep_clear`` keeps the follower back. Times as SUMO's junction model reckons them:
-    the earliest arrival of each car (speeding up at SUMO's :data:`.constants.SUMO_ACCEL` to
-    its link's turn speed), the foe's departure from the area at its present speed; the car
-    may go if it clears the area :data:`TIMEGAP_MINOR_S` before the foe arrives, or arrives
-    after the foe has left. Otherwise it is held short of the conflict area at SUMO's safe
-    speed (Krauss) behind a car standing there, no harder than SUMO's deceleration; a car too
-    close to stop goes on, as SUMO's do.
+    (:func:`.footprints.conflict_areas`); beyond, ``keep_clear`` keeps the follower back. Times
+    as SUMO's junction model reckons them: the earliest arrival of each car (speeding up at
+    SUMO's :data:`.constants.SUMO_ACCEL` to its link's turn speed), the foe's departure from the
+    area at its present speed; the car may go if it clears the area :data:`TIMEGAP_MINOR_S`
+    before the foe arrives, or arrives after the foe has left. Otherwise it is held short of the
+    conflict area at SUMO's safe speed (Krauss) behind a car standing there, no harder than
+    SUMO's deceleration; a car too close to stop goes on, as SUMO's do.
     """
 
     def __init__(self, imap) -> None:
