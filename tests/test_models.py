@@ -19,6 +19,7 @@ from inttrajsim.models import (FRAMES, MODELS, IntTrajSim, ModelConfig, build_mo
 from inttrajsim.recording import Recording, write_recording
 from inttrajsim.checkpoint import (LAST_NAME, default_config, load_checkpoint,
                                    read_checkpoint, save_checkpoint)
+from inttrajsim.scales import SCALES
 from inttrajsim.train import train
 
 #: A small model for the tests that train: the architecture of docs/DESIGN.md at width 32.
@@ -414,7 +415,8 @@ def test_training_on_two_recordings_validates_on_the_first(recordings, tmp_path,
     train_first, val_first = time_split(first.arrays["step"])
     train_second, _ = time_split(second.arrays["step"])
     assert config["train_exemplars"] == len(train_first) + len(train_second)
-    assert config["val_exemplars"] == min(len(val_first), 2_000)
+    assert config["val_exemplars"] == min(len(val_first),
+                                          SCALES["ci"].training["val_exemplars"])
 
 
 def _rotated_scene(batch, angle):

@@ -31,8 +31,8 @@ class Scale:
     open_loop_exemplars: int | None = None
 
 
-#: ``ci`` training: 10,000 random exemplars an epoch (of about 36,000), enough to exercise every
-#: stage of every recipe; its models are not meant to drive well. ``paper`` training: the 6 h
+#: ``ci`` training: 5,000 random exemplars an epoch (of about 36,000; 1,000 validate), enough to
+#: exercise every stage of every recipe; its models are not meant to drive well. ``paper`` training: the 6 h
 #: recording with the last 10 % of its time held out (an evenly
 #: spaced 10,000 of its exemplars validate each epoch). An epoch presents a fresh random 700,000
 #: training exemplars (consecutive steps of one vehicle are nearly identical, so a subsample
@@ -40,9 +40,9 @@ class Scale:
 #: docs/models.md.
 SCALES: dict[str, Scale] = {
     "ci": Scale("ci", 600.0, 300.0, "plumbing only: minutes on 2 cores, numbers not meaningful",
-                dict(epochs=2, batch_size=256, exemplars_per_epoch=10_000, learning_rate=1e-3,
+                dict(epochs=2, batch_size=256, exemplars_per_epoch=5_000, learning_rate=1e-3,
                      lr_decay=0.9, grad_clip=5.0, beta_max=1.0, anneal_epochs=1.0,
-                     val_fraction=0.1, val_exemplars=2_000), open_loop_exemplars=2_000),
+                     val_fraction=0.1, val_exemplars=1_000), open_loop_exemplars=2_000),
     "paper": Scale("paper", 21600.0, 4000.0, "the paper's sizes: 6 h training, 4000 s evaluation",
                    dict(epochs=10, batch_size=512, exemplars_per_epoch=700_000,
                         learning_rate=1e-3, lr_decay=0.85, grad_clip=5.0, beta_max=1.0,
