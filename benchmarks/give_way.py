@@ -26,6 +26,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pandas as pd  # noqa: E402
+from sampling import with_worst_travel  # noqa: E402  (benchmarks/sampling.py, beside this one)
 
 SHARES = ("Red Light Violation", "Mid-Intersection Stoppage", "Pre-Stopbar Stoppage",
           "Unsafe Deceleration", "Reversing")
@@ -108,11 +109,7 @@ def main() -> None:
             for name in args.drivers]
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         rows = pd.DataFrame.from_records(list(pool.map(run, jobs)))
-    travel = [c for c in rows if c.startswith("travel ")]
-    ref = rows[rows["driver"] == "sumo"].set_index("seed")[travel]
-    off = rows[travel].to_numpy() / ref.loc[rows["seed"]].to_numpy() - 1
-    rows["worst travel time vs SUMO %"] = 100 * pd.DataFrame(off).abs().max(axis=1)
-    rows = rows.drop(columns=travel)
+    rows = with_worst_travel(rows, rows["driver"] == "sumo")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     rows.round(3).to_csv(out, index=False)

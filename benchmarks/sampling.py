@@ -74,6 +74,16 @@ def run(job: tuple[str, int, int, float]) -> dict:
             **{f"travel {a} {m}": float(v) for (a, m), v in travel.items()}}
 
 
+def with_worst_travel(rows: pd.DataFrame, reference: pd.Series) -> pd.DataFrame:
+    """``rows`` with their ``travel A M`` columns (a movement's mean travel time) replaced by
+    the worst movement's relative difference (%) to the ``reference`` row of the same seed."""
+    travel = [c for c in rows if c.startswith("travel ")]
+    ref = rows[reference].set_index("seed")[travel]
+    off = rows[travel].to_numpy() / ref.loc[rows["seed"]].to_numpy() - 1
+    return rows.drop(columns=travel).assign(
+        **{"worst travel time vs SUMO %": 100 * pd.DataFrame(off).abs().max(axis=1).to_numpy()})
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", nargs="+", type=int, default=[7, 8])
@@ -92,11 +102,7 @@ def main() -> None:
     jobs += [("most likely", seed, 0, args.duration) for seed in args.seeds]
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         rows = pd.DataFrame.from_records(list(pool.map(run, jobs)))
-    travel = [c for c in rows if c.startswith("travel ")]
-    ref = rows[(rows["driver"] == "sumo") & (rows["repetition"] == 0)].set_index("seed")[travel]
-    off = rows[travel].to_numpy() / ref.loc[rows["seed"]].to_numpy() - 1
-    rows["worst travel time vs SUMO %"] = 100 * pd.DataFrame(off).abs().max(axis=1)
-    rows = rows.drop(columns=travel)
+    rows = with_worst_travel(rows, (rows["driver"] == "sumo") & (rows["repetition"] == 0))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     rows.round(3).to_csv(out, index=False)
