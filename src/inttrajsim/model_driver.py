@@ -179,8 +179,8 @@ def _actor_signal(link: np.ndarray, reached_exit: np.ndarray, state: str) -> np.
 #: :class:`.safety.GiveWay`, applied before ``keep_clear``: a car is held short of a conflict in
 #: the junction where a car with the right of way would arrive before it has cleared it.
 RULES = ("decel_limit", "give_way", "hold_at_red", "keep_clear", "no_reverse")
-#: The rules' behaviour, in a sweep's key so that a rollout driven under older rules is run
-#: again: 2 when ``give_way`` came and ``keep_clear`` began to keep a car clear of a turning car
+#: The rules' behaviour, in the sidecar's driver settings and a sweep's key, so that a rollout
+#: driven under older rules is not kept: 2 when ``give_way`` came and ``keep_clear`` began to keep a car clear of a turning car
 #: of its approach.
 RULES_VERSION = 2
 #: Speed (m/s) below which ``hold_at_red`` holds a car still.
@@ -245,7 +245,8 @@ class ModelDriver:
         self.settings = {"sample": sample, "seed": seed,
                          **({"sampling": sampling.to_json()} if sample else {}),
                          "inference": f"onnxruntime {onnxruntime.__version__} float32",
-                         **({"rules": list(self.rules)} if self.rules else {}),
+                         **({"rules": list(self.rules), "rules_version": RULES_VERSION}
+                            if self.rules else {}),
                          **({"replan_steps": replan_steps, "planning": PLANNING}
                             if replan_steps != 1 else {})}
         #: Each scene vehicle's link state, ``2 * link + reached_exit``
