@@ -1,7 +1,7 @@
 """Benchmark of simulation-in-the-loop against the plain SUMO recording of the same demand.
 
     python benchmarks/closed_loop.py [--driver NAME] [--checkpoint CKPT] [--replan-steps N]
-        [--sample] [--duration S] [--seed N]
+        [--sample] [--rule R ...] [--duration S] [--seed N]
 
 Runs, in one process, the ground-truth recorder and the closed loop on the paper-scale
 evaluation demand (4000 s, seed 1042 unless --duration/--seed say otherwise) and prints both
@@ -35,6 +35,8 @@ def main() -> None:
                         help="a learned driver drives N steps of each plan (default: as its "
                              "checkpoint records)")
     parser.add_argument("--sample", action="store_true", help="a learned driver samples")
+    parser.add_argument("--rule", action="append", help="a named rule on a learned driver "
+                        "(repeatable; default: as its checkpoint records)")
     parser.add_argument("--duration", type=float, default=SCALES["paper"].eval_duration)
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED)
     args = parser.parse_args()
@@ -43,7 +45,8 @@ def main() -> None:
     scenario = Scenario(plan, eval_seed(args.seed), args.duration)
     generate_demand(scenario.seed, scenario.duration)
     learned = args.driver not in ("sumo", "constant-velocity")
-    options = dict(sample=args.sample, replan_steps=args.replan_steps) if learned else {}
+    options = dict(sample=args.sample, replan_steps=args.replan_steps,
+                   rules=tuple(args.rule) if args.rule else None) if learned else {}
     driver = make_driver(args.driver, args.checkpoint, imap=imap, **options)
     # Compile the kernels and export the model outside the clocks: a short rollout first.
     warm = make_driver(args.driver, args.checkpoint, imap=imap, **options)
