@@ -1,7 +1,8 @@
 """How a sampling driver should draw, chosen on the validation demands (issue 27).
 
     python benchmarks/sampling.py [--seeds 7 8] [--repetitions 2] [--workers 2]
-        [--candidates T1 T1-top3 T0.5] [--duration S] [--out results/paper/sampling/validation.csv]
+        [--candidates T1 T1-top3 T0.5 T1-top2 T0.5-top3] [--duration S]
+        [--out results/paper/sampling/validation.csv]
 
 For every validation demand (paper scale, ``paper`` plan, seed + 1000) and repetition r (SUMO's
 own seed :func:`inttrajsim.scenario.repetition_seed`, the driver's seed r): SUMO's recording,
@@ -25,9 +26,10 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import pandas as pd  # noqa: E402
 
 #: Candidate draws: name -> (temperature, top_k).
-CANDIDATES = {"T1": (1.0, None), "T1-top3": (1.0, 3), "T0.5": (0.5, None)}
+CANDIDATES = {"T1": (1.0, None), "T1-top3": (1.0, 3), "T0.5": (0.5, None),
+              "T1-top2": (1.0, 2), "T0.5-top3": (0.5, 3)}
 SHARES = ("Red Light Violation", "Unsafe Deceleration", "Mid-Intersection Stoppage",
-          "Reversing")
+          "Pre-Stopbar Stoppage", "Reversing")
 
 
 def run(job: tuple[str, int, int, float]) -> dict:
