@@ -53,7 +53,8 @@ import math
 import numba
 import numpy as np
 
-from .constants import STEP_LENGTH, SUMO_ACCEL, SUMO_DECEL, VEHICLE_LENGTH, VEHICLE_WIDTH
+from .constants import (STEP_LENGTH, SUMO_ACCEL, SUMO_DECEL, SUMO_MIN_GAP, VEHICLE_LENGTH,
+                        VEHICLE_WIDTH)
 from .driver_base import LiveScene
 from .features import HEADING_MIN_STEP
 from .footprints import conflict_areas
@@ -69,7 +70,7 @@ MARGIN_M = 0.15
 SAME_WAY_RAD = math.pi / 4
 #: SUMO's passenger car: the gap (m) it keeps to its leader standing, and its reaction time (s)
 #: in the safe speed (Krauss) that caps a follower's step.
-MIN_GAP_M = 2.5
+MIN_GAP_M = SUMO_MIN_GAP
 TAU_S = 1.0
 #: Steps (0.1 s) ahead that a follower looks for a contact at constant velocities (1 s).
 LOOKAHEAD_STEPS = 10
