@@ -15,7 +15,6 @@ import numpy as np
 import pandas as pd
 
 from . import footprints
-from .geometry import first_crossing
 from .intersection_map import IntersectionMap
 from .metrics import Rows
 from .constants import STEP_LENGTH, VEHICLE_LENGTH, VEHICLE_WIDTH
@@ -209,22 +208,18 @@ def conflict_points(imap: IntersectionMap) -> pd.DataFrame:
     against EB's two through lanes and EB's right, the EB left against WB's two through
     lanes."""
     records = []
-    for left in imap.links:
-        if left.maneuver != "L" or left.approach not in _OPPOSITE:
+    for i, j, s_left, s_oncoming in imap.conflicts:  # foes whose centre lines meet
+        left, other = imap.links[int(i)], imap.links[int(j)]
+        if (left.maneuver != "L" or left.approach not in _OPPOSITE
+                or other.approach != _OPPOSITE[left.approach] or other.maneuver not in ("T", "R")):
             continue
-        for other in imap.links:
-            if (other.approach != _OPPOSITE[left.approach] or other.maneuver not in ("T", "R")
-                    or not imap.foes[left.index, other.index]):
-                continue
-            met = first_crossing(left.centre_line, other.centre_line)
-            if met is None:
-                continue
-            x, y = left.centre_line.point_at(met[0])
-            records.append({"left_link": left.index, "oncoming_link": other.index,
-                            "s_left": met[0], "s_oncoming": met[1], "x": float(x),
-                            "y": float(y)})
-    return pd.DataFrame.from_records(records, columns=["left_link", "oncoming_link", "s_left",
-                                                       "s_oncoming", "x", "y"])
+        x, y = left.centre_line.point_at(s_left)
+        records.append({"left_link": left.index, "oncoming_link": other.index,
+                        "s_left": s_left, "s_oncoming": s_oncoming, "x": float(x),
+                        "y": float(y)})
+    table = pd.DataFrame.from_records(records, columns=["left_link", "oncoming_link", "s_left",
+                                                        "s_oncoming", "x", "y"])
+    return table.sort_values(["left_link", "oncoming_link"], ignore_index=True)
 
 
 def _passage_times(values: np.ndarray, target: np.ndarray, time: np.ndarray,
