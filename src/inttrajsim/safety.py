@@ -59,6 +59,7 @@ from .driver_base import LiveScene
 from .features import HEADING_MIN_STEP
 from .footprints import conflict_areas
 from .geometry import project_point
+from .intersection_map import APPROACHES
 
 #: The layer's stages, in order (the module's docstring).
 STAGES = ("safe_speed", "braking", "backstop")
@@ -155,6 +156,16 @@ def _scale_to(step: np.ndarray, k: int, longest: float) -> bool:
 
 
 @numba.njit(cache=True)
+def _safe_step(gap: float, v_lead: float, v_own: float) -> float:
+    """The longest step (m) at SUMO's safe speed (Krauss, :data:`TAU_S`) ``gap`` m (net of any
+    minimum gap) behind a leader at ``v_lead``, from ``v_own``, braking no harder than SUMO's
+    deceleration."""
+    b = SUMO_DECEL
+    safe = v_lead + (gap - v_lead * TAU_S) / ((v_lead + v_own) / (2 * b) + TAU_S)
+    return max(max(safe, v_own - b * STEP_LENGTH), 0.0) * STEP_LENGTH
+
+
+@numba.njit(cache=True)
 def _kernel(now: np.ndarray, heading: np.ndarray, last: np.ndarray, approach: np.ndarray,
             actors: np.ndarray, planned: np.ndarray, fractions: np.ndarray
             ) -> tuple[np.ndarray, np.ndarray]:
@@ -186,9 +197,7 @@ def _kernel(now: np.ndarray, heading: np.ndarray, last: np.ndarray, approach: np
             if gap == math.inf:
                 continue
             v_lead = max(move[j, 0] * u[a, 0] + move[j, 1] * u[a, 1], 0.0) / dt
-            safe = v_lead + (gap - MIN_GAP_M - v_lead * TAU_S) / (
-                (v_lead + v_own[k]) / (2 * b) + TAU_S)
-            longest = min(longest, max(max(safe, v_own[k] - b * dt), 0.0) * dt)
+            longest = min(longest, _safe_step(gap - MIN_GAP_M, v_lead, v_own[k]))
         counts[0] += _scale_to(step, k, longest)
     for k in range(m):
         move[actors[k], 0], move[actors[k], 1] = step[k, 0], step[k, 1]
@@ -262,9 +271,8 @@ def _kernel(now: np.ndarray, heading: np.ndarray, last: np.ndarray, approach: np
 
 def approach_codes(imap) -> np.ndarray:
     """The approach of each movement code of ``imap`` (:meth:`.intersection_map.IntersectionMap.
-    movement_code`), as an index into its sorted approaches."""
-    approaches = sorted({a for a, _ in imap.movement_keys})
-    return np.array([approaches.index(a) for a, _ in imap.movement_keys], dtype=np.int64)
+    movement_code`), as an index into :data:`.intersection_map.APPROACHES`."""
+    return np.array([APPROACHES.index(a) for a, _ in imap.movement_keys], dtype=np.int64)
 
 
 class KeepClear:
@@ -353,6 +361,10 @@ def _give_way_kernel(front: np.ndarray, last: np.ndarray, link: np.ndarray,
                 continue  # it is in the conflict area or past it: it clears
             a_arrive = _earliest(enter - s_a, v_a, SUMO_ACCEL, turn_speed[i])
             a_clear = _earliest(leave - s_a, v_a, SUMO_ACCEL, turn_speed[i])
+            # the signals give j's cars the right of way over a
+            priority = state[j] != _STOP and (
+                (state[i] == _MINOR and state[j] == _PRIORITY)
+                or (state[i] != _PRIORITY and yields_to[i, j]))
             for f in range(n):
                 if f == a or link[f] != j or reached[f]:
                     continue
@@ -364,9 +376,6 @@ def _give_way_kernel(front: np.ndarray, last: np.ndarray, link: np.ndarray,
                 # towards it and there first
                 committed = s_f > stop_arc[j] and (
                     s_f >= conflicts[c, 4] or (v_f > MOVING_MPS and f_arrive < a_arrive))
-                priority = state[j] != _STOP and (
-                    (state[i] == _MINOR and state[j] == _PRIORITY)
-                    or (state[i] != _PRIORITY and yields_to[i, j]))
                 if not (priority or committed):
                     continue
                 f_leave = (conflicts[c, 5] - s_f) / max(v_f, 1e-3)
@@ -379,8 +388,7 @@ def _give_way_kernel(front: np.ndarray, last: np.ndarray, link: np.ndarray,
         if v_a * v_a / (2 * b) > gap + v_a * dt:
             continue  # too close to stop before the conflict at SUMO's deceleration: it goes
         # SUMO's safe speed (Krauss) behind a car standing at the hold point
-        safe = max(gap, 0.0) / (v_a / (2 * b) + TAU_S)
-        longest = min(max(max(safe, v_a - b * dt), 0.0) * dt, max(gap, 0.0))
+        longest = min(_safe_step(max(gap, 0.0), 0.0, v_a), max(gap, 0.0))
         along = step[k, 0] * tx[a] + step[k, 1] * ty[a]
         if along > longest + 1e-12:
             f = longest / along
