@@ -180,8 +180,8 @@ def _actor_signal(link: np.ndarray, reached_exit: np.ndarray, state: str) -> np.
 #: the junction where a car with the right of way would arrive before it has cleared it.
 RULES = ("decel_limit", "give_way", "hold_at_red", "keep_clear", "no_reverse")
 #: The rules' behaviour, in the sidecar's driver settings and a sweep's key, so that a rollout
-#: driven under older rules is not kept: 2 when ``give_way`` came and ``keep_clear`` began to keep a car clear of a turning car
-#: of its approach.
+#: driven under older rules is not kept: 2 when ``give_way`` came and ``keep_clear`` began to
+#: keep a car clear of a turning car of its approach.
 RULES_VERSION = 2
 #: Speed (m/s) below which ``hold_at_red`` holds a car still.
 HOLD_SPEED = 1.0

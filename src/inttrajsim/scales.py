@@ -31,9 +31,9 @@ class Scale:
     open_loop_exemplars: int | None = None
 
 
-#: ``ci`` training: 5,000 random exemplars an epoch (of about 36,000; 1,000 validate), enough to
-#: exercise every stage of every recipe; its models are not meant to drive well. ``paper`` training: the 6 h
-#: recording with the last 10 % of its time held out (an evenly
+#: ``ci`` training: 5,000 random exemplars an epoch (of about 36,000; 1,000 validate), enough
+#: to exercise every stage of every recipe; its models are not meant to drive well. ``paper``
+#: training: the 6 h recording with the last 10 % of its time held out (an evenly
 #: spaced 10,000 of its exemplars validate each epoch). An epoch presents a fresh random 700,000
 #: training exemplars (consecutive steps of one vehicle are nearly identical, so a subsample
 #: loses little and gives more frequent validation and checkpoints). Its speed on 2 cores is in

@@ -276,9 +276,9 @@ def _file_sha256(path: str | Path, what: str) -> str:
 
 def rollout_key(spec: RolloutSpec, scale: str, duration: float | None) -> dict:
     """What a rollout is made from, by content: the checkpoint's and the plan's sha256 (not
-    their paths), the driver and its settings (label, plan steps, rules and their version, sampling: how and with
-    which seed) and the scenario (scale, demand seed, duration, SUMO's seed of a repetition). A rollout folder whose key differs
-    is run again."""
+    their paths), the driver and its settings (label, plan steps, rules and their version,
+    sampling: how and with which seed) and the scenario (scale, demand seed, duration, SUMO's
+    seed of a repetition). A rollout folder whose key differs is run again."""
     from .model_driver import PLANNING, RULES_VERSION, SAMPLING
     from .registry import LEARNED_DRIVERS
     from .scenario import load_plan
