@@ -1,7 +1,7 @@
 """How a sampling driver should draw, chosen on the validation demands (issue 27).
 
-    python benchmarks/sampling.py [--seeds 7 8] [--repetitions 2] [--workers 2]
-        [--candidates T1 T1-top3 T0.5 T1-top2 T0.5-top3] [--duration S]
+    python benchmarks/sampling.py [--seeds 7 8] [--repetitions 2] [--first-repetition 0]
+        [--workers 2] [--candidates T1 T1-top3 T0.5 T1-top2 T0.5-top3] [--duration S]
         [--out results/paper/sampling/validation.csv]
 
 For every validation demand (paper scale, ``paper`` plan, seed + 1000) and repetition r (SUMO's
@@ -90,6 +90,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", nargs="+", type=int, default=[7, 8])
     parser.add_argument("--repetitions", type=int, default=2)
+    parser.add_argument("--first-repetition", type=int, default=0, help="number the "
+                        "repetitions from here (more draws than an earlier run; SUMO's "
+                        "repetition 0 still runs, as the travel times' reference)")
     parser.add_argument("--candidates", nargs="+", default=list(CANDIDATES))
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--duration", type=float, help="seconds of demand (default: the "
@@ -99,8 +102,12 @@ def main() -> None:
     unknown = sorted(set(args.candidates) - set(CANDIDATES))
     if unknown:
         parser.error(f"unknown candidates {unknown}: use {list(CANDIDATES)}")
+    if args.repetitions < 1 or args.first_repetition < 0:
+        parser.error("--repetitions must be at least 1 and --first-repetition at least 0")
+    reps = range(args.first_repetition, args.first_repetition + args.repetitions)
     jobs = [(name, seed, rep, args.duration) for seed in args.seeds
-            for rep in range(args.repetitions) for name in ("sumo", *args.candidates)]
+            for rep in reps for name in ("sumo", *args.candidates)]
+    jobs += [("sumo", seed, 0, args.duration) for seed in args.seeds if 0 not in reps]
     jobs += [("most likely", seed, 0, args.duration) for seed in args.seeds]
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         rows = pd.DataFrame.from_records(list(pool.map(run, jobs)))

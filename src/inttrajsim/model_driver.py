@@ -93,11 +93,12 @@ class Sampling:
                 "top_k": self.top_k}
 
 
-#: The sampling of ``--sample``: the model's own prior over its 3 most likely modes. Chosen on
-#: the validation demands (seeds 7, 8; benchmarks/sampling.py, docs/loop.md "Sampled
-#: rollouts") among the whole prior, its top 3 and temperature 0.5: all three drove every
-#: vehicle through an exit lane; the whole prior ran the most reds (1.0 % against 0.7 %).
-SAMPLING = Sampling(temperature=1.0, top_k=3)
+#: The sampling of ``--sample``: the model's prior over its 3 most likely modes at temperature
+#: 0.5. Chosen on the validation demands only (seeds 7, 8, 12 repetitions each;
+#: benchmarks/sampling.py, docs/loop.md "Sampled rollouts"): at temperature 1 the draws of
+#: less likely modes left queue start-ups standing short of the stop bar on green (11 of
+#: 24,960 vehicles; SUMO and temperature 0.5: 0), with the rest alike.
+SAMPLING = Sampling(temperature=0.5, top_k=3)
 
 
 class _Plan(torch.nn.Module):
