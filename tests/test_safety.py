@@ -243,20 +243,6 @@ def test_a_permissive_left_is_held_short_of_an_oncoming_car(imap):
     assert layer.held == 1
 
 
-def test_a_left_waits_short_of_the_first_lane_it_crosses_not_in_it(imap):
-    """The WB left must give way to a car on EB's outer lane (link 8) whose area starts inside
-    the one it shares with EB's inner lane (link 9), which has green: standing 0.4 m short of
-    the inner lane's area it is held there (0.04 m, as above), not 5 m on inside that lane.
-    Once in the inner lane's area it goes on to the outer lane's (a step the hold leaves)."""
-    inner, outer = area(imap, 3, 9)[2], area(imap, 3, 8)[2]
-    assert inner < outer < area(imap, 3, 9)[3]
-    foe = (8, area(imap, 3, 8)[4] - 24.0, 12.0, False)
-    for s, expected in ((inner - 0.4, 0.4 / TAU_S * STEP_LENGTH), (inner + 0.5, 0.3)):
-        live, link, reached = junction_scene(imap, [(3, s, 0.0, True), foe])
-        step = GiveWay(imap)(live, along_step(imap, 3, s, 0.3), link, reached)
-        assert np.hypot(*step[0]) == pytest.approx(expected, rel=1e-3), s
-
-
 @pytest.mark.parametrize("case", ["no foe", "far foe", "foe at red", "protected left",
                                   "too close to stop"])
 def test_a_car_with_the_right_of_way_or_a_clear_area_goes(imap, case):

@@ -330,23 +330,6 @@ def _earliest(distance: float, v: float, accel: float, v_max: float) -> float:
 
 
 @numba.njit(cache=True)
-def _outside_areas(hold: float, s: float, conflicts: np.ndarray, lo: int, hi: int,
-                   state: np.ndarray) -> float:
-    """``hold`` (m along a car's link, the car's front at ``s``) moved back to the start of
-    every conflict area (rows ``lo`` to ``hi`` of ``conflicts``) that it lies inside, that the
-    car has not entered, and whose foe's signal lets it go; until none holds it."""
-    moved = True
-    while moved:
-        moved = False
-        for c in range(lo, hi):
-            enter = conflicts[c, 2]
-            if (s <= enter < hold < conflicts[c, 3]
-                    and state[int(conflicts[c, 1])] != _STOP):
-                hold, moved = enter, True
-    return hold
-
-
-@numba.njit(cache=True)
 def _give_way_kernel(front: np.ndarray, last: np.ndarray, link: np.ndarray,
                      reached: np.ndarray, state: np.ndarray, actors: np.ndarray,
                      planned: np.ndarray, conflicts: np.ndarray, first: np.ndarray,
@@ -401,12 +384,6 @@ def _give_way_kernel(front: np.ndarray, last: np.ndarray, link: np.ndarray,
                 hold = min(hold, enter)
         if hold == math.inf:
             continue
-        # not where it would stand in the way of a foe free to go: a hold point inside another
-        # conflict area the car has not entered moves back to that area's start (SUMO's left
-        # turners wait short of the first lane they cross, not in it)
-        outer = _outside_areas(hold, s_a, conflicts, first[i], first[i + 1], state)
-        if v_a * v_a / (2 * b) <= outer - s_a + v_a * dt:
-            hold = outer
         gap = hold - s_a
         if v_a * v_a / (2 * b) > gap + v_a * dt:
             continue  # too close to stop before the conflict at SUMO's deceleration: it goes
