@@ -1,7 +1,7 @@
 """Benchmark of simulation-in-the-loop against the plain SUMO recording of the same demand.
 
     python benchmarks/closed_loop.py [--driver NAME] [--checkpoint CKPT] [--replan-steps N]
-        [--sample] [--rule R ...] [--duration S] [--seed N]
+        [--sample] [--rule R ...] [--duration S] [--seed N] [--repeat N] [--also-sample]
 
 Runs, in one process, the ground-truth recorder and the closed loop on the paper-scale
 evaluation demand (4000 s, seed 1042 unless --duration/--seed say otherwise) and prints both
@@ -11,12 +11,15 @@ where it reports them, the loop's own bookkeeping, the Recording's post-processi
 default driver is the recommended one: ``make_driver("inttrajsim")``, the recommended recipe's
 checkpoint driven as its recipe records (0.5 s plans). Goal (issue 29, idle 2-core machine): at
 least 120x real time and at most 6x plain SUMO. Both kernels' compilation (map matching,
-features) is done before either clock starts.
+features) is done before either clock starts. ``--repeat N`` interleaves N plain SUMO runs
+with N loops (``--also-sample``: and N sampled loops, in alternating order) and prints the
+medians: the speed of this machine's idle cores drifts by a third between runs.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 
 from inttrajsim.closed_loop import simulate
@@ -39,22 +42,58 @@ def main() -> None:
                         "(repeatable; default: as its checkpoint records)")
     parser.add_argument("--duration", type=float, default=SCALES["paper"].eval_duration)
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED)
+    parser.add_argument("--repeat", type=int, default=1, help="run plain SUMO and the loop N "
+                        "times, interleaved, and print the medians (this machine's speed drifts "
+                        "between runs)")
+    parser.add_argument("--also-sample", action="store_true", help="a learned driver: each "
+                        "repetition also runs it sampling, in alternating order")
     args = parser.parse_args()
+    learned = args.driver not in ("sumo", "constant-velocity")
+    if args.repeat < 1 or (args.also_sample and (args.sample or not learned)):
+        parser.error("--repeat must be at least 1; --also-sample needs a learned driver "
+                     "without --sample")
     imap = IntersectionMap()
     plan = load_plan("paper", n_links=imap.n_links)
     scenario = Scenario(plan, eval_seed(args.seed), args.duration)
     generate_demand(scenario.seed, scenario.duration)
-    learned = args.driver not in ("sumo", "constant-velocity")
-    options = dict(sample=args.sample, replan_steps=args.replan_steps,
+    options = dict(replan_steps=args.replan_steps,
                    rules=tuple(args.rule) if args.rule else None) if learned else {}
-    driver = make_driver(args.driver, args.checkpoint, imap=imap, **options)
-    # Compile the kernels and export the model outside the clocks: a short rollout first.
-    warm = make_driver(args.driver, args.checkpoint, imap=imap, **options)
-    simulate(Scenario(plan, eval_seed(args.seed), 60.0), warm, imap, progress=False)
+    kinds = [args.sample] + ([True] if args.also_sample else [])
 
-    start, start_cpu = time.perf_counter(), time.process_time()
-    truth = record_ground_truth(scenario, imap, progress=False).frame
-    plain, plain_cpu = time.perf_counter() - start, time.process_time() - start_cpu
+    def new_driver(sample: bool):
+        return make_driver(args.driver, args.checkpoint, imap=imap,
+                           **({**options, "sample": sample} if learned else {}))
+
+    # Compile the kernels and export the model outside the clocks: a short rollout first.
+    for sample in kinds:
+        simulate(Scenario(plan, eval_seed(args.seed), 60.0), new_driver(sample), imap,
+                 progress=False)
+    loops: dict[bool, list[tuple[float, float, float]]] = {k: [] for k in kinds}
+    for repetition in range(args.repeat):
+        start, start_cpu = time.perf_counter(), time.process_time()
+        truth = record_ground_truth(scenario, imap, progress=False).frame
+        plain, plain_cpu = time.perf_counter() - start, time.process_time() - start_cpu
+        for sample in kinds if repetition % 2 == 0 else kinds[::-1]:
+            driver = new_driver(sample)
+            loops[sample].append((*_one_loop(scenario, driver, imap, truth, plain, plain_cpu),
+                                  plain))
+    if args.repeat > 1 or args.also_sample:
+        print(f"\nmedians over {args.repeat} repetitions (each loop against the plain SUMO run "
+              f"of its own repetition):")
+        for sample, runs in loops.items():
+            print(f"  sample {sample}: loop {statistics.median([w for w, _, _ in runs]):.1f} s "
+                  f"wall, {statistics.median([t / w for w, t, _ in runs]):.0f}x real time, "
+                  f"{statistics.median([w / p for w, _, p in runs]):.2f}x plain SUMO")
+        if args.also_sample:
+            ratio = [s[0] / m[0] for s, m in zip(loops[True], loops[False])]
+            print(f"  sampled / most likely, per repetition: "
+                  f"{', '.join(f'{r:.3f}' for r in ratio)}; median {statistics.median(ratio):.3f}")
+
+
+def _one_loop(scenario, driver, imap, truth, plain: float, plain_cpu: float
+              ) -> tuple[float, float]:
+    """One closed loop of ``driver``, its breakdown printed beside the plain SUMO run; its
+    wall seconds and the seconds it simulated."""
     start, start_cpu = time.perf_counter(), time.process_time()
     rollout = simulate(scenario, driver, imap, progress=False)
     loop, loop_cpu = time.perf_counter() - start, time.process_time() - start_cpu
@@ -77,6 +116,7 @@ def main() -> None:
         print(f"  {name:28s} {wall[name]:7.1f} {100 * wall[name] / loop:5.1f}% {cpu[name]:7.1f}")
     for name, seconds in getattr(driver, "timing_s", {}).items():
         print(f"    driver: {name:20s} {seconds:7.1f}        {driver.cpu_s[name]:7.1f}")
+    return loop, simulated
 
 
 if __name__ == "__main__":
