@@ -8,15 +8,16 @@ SEED ?= 42
 
 .PHONY: test reproduce benchmark
 
-$(STAMP):
+$(STAMP): environment.lock
 	rm -rf $(VENV)
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install --quiet -r environment.lock
 	$(VENV)/bin/python -m pip install --quiet --no-deps -e .
 	touch $(STAMP)
 
+# Two pytest-xdist workers on the 2 cores, one thread each (the longest test starts first).
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest
+	OMP_NUM_THREADS=1 $(VENV)/bin/python -m pytest -n auto --dist worksteal
 
 # Every table and figure: the notebooks run with papermill (see README). Default: the paper-scale
 # evaluation from the committed checkpoints; FROM_SCRATCH=1 also generates the training data and

@@ -7,6 +7,12 @@ import os
 import pytest
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The ``longest`` tests first: pytest-xdist hands out tests in this order, so one worker
+    takes the ci-scale pipeline at once while the others share the rest."""
+    items.sort(key=lambda item: item.get_closest_marker("longest") is None)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def private_cache(tmp_path_factory):
     """Every test session compiles the network and demand afresh, in its own cache."""

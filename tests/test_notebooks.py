@@ -49,6 +49,7 @@ def test_every_figure_the_readme_links_exists():
         assert (REPO_ROOT / link).is_file(), link
 
 
+@pytest.mark.longest
 def test_ci_scale_pipeline_through_all_notebooks(tmp_path):
     """`inttrajsim reproduce --scale ci`: data, both models trained with the paper's recipe and
     every stage of the recommended one, three closed loops with the recommended pair, the
