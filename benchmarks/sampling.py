@@ -1,7 +1,8 @@
 """How a sampling driver should draw, chosen on the validation demands (issue 27).
 
     python benchmarks/sampling.py [--seeds 7 8] [--repetitions 2] [--first-repetition 0]
-        [--workers 2] [--candidates T1 T1-top3 T0.5 T1-top2 T0.5-top3] [--duration S]
+        [--workers 2] [--candidates T1 T1-top3 T0.5 T1-top2 T0.5-top3 "most likely"]
+        [--duration S]
         [--out results/paper/sampling/validation.csv]
 
 For every validation demand (paper scale, ``paper`` plan, seed + 1000) and repetition r (SUMO's
@@ -25,9 +26,10 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pandas as pd  # noqa: E402
 
-#: Candidate draws: name -> (temperature, top_k).
+#: Candidate draws: name -> (temperature, top_k); ``most likely`` is the mode itself, run at
+#: every repetition too (its rollouts then differ by SUMO's seed alone).
 CANDIDATES = {"T1": (1.0, None), "T1-top3": (1.0, 3), "T0.5": (0.5, None),
-              "T1-top2": (1.0, 2), "T0.5-top3": (0.5, 3)}
+              "T1-top2": (1.0, 2), "T0.5-top3": (0.5, 3), "most likely": None}
 SHARES = ("Red Light Violation", "Unsafe Deceleration", "Mid-Intersection Stoppage",
           "Pre-Stopbar Stoppage", "Reversing")
 
@@ -93,7 +95,8 @@ def main() -> None:
     parser.add_argument("--first-repetition", type=int, default=0, help="number the "
                         "repetitions from here (more draws than an earlier run; SUMO's "
                         "repetition 0 still runs, as the travel times' reference)")
-    parser.add_argument("--candidates", nargs="+", default=list(CANDIDATES))
+    parser.add_argument("--candidates", nargs="+",
+                        default=[c for c in CANDIDATES if c != "most likely"])
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--duration", type=float, help="seconds of demand (default: the "
                         "paper scale's 4000)")
@@ -108,7 +111,8 @@ def main() -> None:
     jobs = [(name, seed, rep, args.duration) for seed in args.seeds
             for rep in reps for name in ("sumo", *args.candidates)]
     jobs += [("sumo", seed, 0, args.duration) for seed in args.seeds if 0 not in reps]
-    jobs += [("most likely", seed, 0, args.duration) for seed in args.seeds]
+    jobs += [("most likely", seed, 0, args.duration) for seed in args.seeds
+             if not ("most likely" in args.candidates and 0 in reps)]
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         rows = pd.DataFrame.from_records(list(pool.map(run, jobs)))
     rows = with_worst_travel(rows, (rows["driver"] == "sumo") & (rows["repetition"] == 0))
