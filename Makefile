@@ -1,5 +1,5 @@
 # The two commands of the README. Both create .venv from environment.lock when it is missing
-# (and only then), then run.
+# or older than the lock (and only then), then run.
 PYTHON ?= python3.11
 VENV := .venv
 STAMP := $(VENV)/.installed

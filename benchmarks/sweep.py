@@ -11,15 +11,56 @@ worker processes, and prints both wall times, the speed-up (goal: at least 1.8x 
 rollouts per hour, and the sweep's overhead per rollout beyond the rollout itself (goal: under
 2 s): the workers' total busy time (sweep wall time x workers) minus the rollouts' own wall
 times (rollout and evaluation, measured inside each task), per rollout.
+
+Then the machine's own ceiling for that speed-up, without Dask: the first ``--workers``
+rollouts each alone in a fresh process, then all at once in as many processes, and the same for
+a pure-Python loop (no memory traffic, no libraries): the ratio of the summed lone times to the
+side-by-side wall time. On a virtual machine whose vCPUs share physical cores or a host with
+others, this is below the worker count, and no sweep can beat it.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import tempfile
 import time
 
 from inttrajsim.sweep import default_workers, plan_sweep, run_sweep
+
+
+def _rollout(job: tuple[str, int, float, str]) -> tuple[float, float]:
+    """When one rollout ``job`` = (driver, seed, duration, folder) began and ended (s)."""
+    driver, seed, duration, out = job
+    start = time.time()
+    _, lines = run_sweep(plan_sweep([driver], ["paper"], [seed]), out, scale="paper",
+                         duration=duration, workers=0, progress=False)
+    assert (lines["status"] == "finished").all(), lines
+    return start, time.time()
+
+
+def _python_loop(job: int) -> tuple[float, float]:
+    """When a pure-Python loop of ``job`` iterations began and ended (s)."""
+    start, total = time.time(), 0
+    for i in range(job):
+        total += i * i
+    return start, time.time()
+
+
+def ceiling(task, jobs: list) -> tuple[float, float]:
+    """The summed wall times of ``jobs`` run each alone in a fresh process, and the span from
+    the first start to the last end of all of them at once in as many processes (each timed
+    inside its process, after the processes have started)."""
+    context = multiprocessing.get_context("spawn")  # libsumo: one simulation per process
+    alone = 0.0
+    for job in jobs:
+        with context.Pool(1) as pool:
+            start, end = pool.apply(task, (job,))
+        alone += end - start
+    with context.Pool(len(jobs)) as pool:
+        pool.map(time.sleep, [1.0] * len(jobs), chunksize=1)  # every process up
+        spans = pool.map(task, jobs, chunksize=1)
+    return alone, max(e for _, e in spans) - min(s for s, _ in spans)
 
 
 def main() -> None:
@@ -46,6 +87,14 @@ def main() -> None:
               f"per rollout beyond the rollout itself {(wall * workers - busy) / n:5.2f} s")
     (serial, _, _), (parallel, _, _) = results.values()
     print(f"  speed-up: {serial / parallel:.2f}x (goal: at least 1.8x on 2 cores)")
+    with tempfile.TemporaryDirectory() as root:
+        jobs = [(args.driver, seed, args.duration, f"{root}/{seed}")
+                for seed in args.seeds[:args.workers]]
+        for name, (alone, together) in (("rollouts", ceiling(_rollout, jobs)),
+                                        ("pure-Python loop", ceiling(
+                                            _python_loop, [30_000_000] * args.workers))):
+            print(f"  the machine's ceiling, {name}: {args.workers} alone {alone:6.1f} s in all,"
+                  f" side by side {together:6.1f} s: {alone / together:.2f}x")
 
 
 if __name__ == "__main__":
