@@ -64,6 +64,11 @@ SWEEPS: dict[str, dict[str, dict]] = {
         "sampled": {"drivers": ["sumo", _SAMPLED],
                     "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
                     "seeds": _SEEDS, "repetitions": 8, "sample": True},
+        # The most likely mode under SUMO's 8 seeds (issue 27): the sampled rollouts' goals
+        # against the mode's at the same count of rollouts (its repetition 0 is what_if's).
+        "repeated": {"drivers": ["sumo", _REST[0]],
+                     "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
+                     "seeds": _SEEDS, "repetitions": 8},
     },
     "ci": {
         "paper": {"drivers": ["sumo", *(d.replace("/paper/", "/ci/") for d in _AS_SPECIFIED),
