@@ -222,6 +222,9 @@ def reproduce(scale: str = "paper", seed: int = 42, from_scratch: bool = False,
     run_notebook("05_sweep", {**shown, "run_sweep": sweep or scratch}, root, scale)
     run_notebook("06_what_if", {**shown, "run_sweep": sweep or scratch, "sweep": "what_if"},
                  root, scale)
-    if "sampled" in SWEEPS[scale]:  # the sampled rollouts (issue 27): paper scale only
-        run_notebook("06_what_if", {**shown, "run_sweep": sweep, "sweep": "sampled"}, root,
-                     scale, label="06_what_if_sampled")
+    # The sampled rollouts and the most likely mode's under SUMO's seeds (issue 27): paper
+    # scale only.
+    for name in ("sampled", "repeated"):
+        if name in SWEEPS[scale]:
+            run_notebook("06_what_if", {**shown, "run_sweep": sweep, "sweep": name}, root,
+                         scale, label=f"06_what_if_{name}")
