@@ -1,7 +1,7 @@
 """The sweep's speed-up: the same rollouts on the local Dask cluster and one after another.
 
     python benchmarks/sweep.py [--driver inttrajsim] [--seeds 101 ... 108] [--duration 600]
-        [--workers 2]
+        [--workers 2] [--only-ceiling]
 
 The default driver is the recommended one (``inttrajsim``: the recommended recipe's checkpoint,
 driven as it records, 0.5 s plans). Runs the rollouts (one plan, one seed each, paper-scale
@@ -30,8 +30,10 @@ from inttrajsim.sweep import default_workers, plan_sweep, run_sweep
 
 
 def _rollout(job: tuple[str, int, float, str]) -> tuple[float, float]:
-    """When one rollout ``job`` = (driver, seed, duration, folder) began and ended (s)."""
-    driver, seed, duration, out = job
+    """When one rollout ``job`` = (driver, seed, duration, root folder) began and ended (s),
+    run into a new folder under the root (never one a finished rollout would be kept from)."""
+    driver, seed, duration, root = job
+    out = tempfile.mkdtemp(dir=root)
     start = time.time()
     _, lines = run_sweep(plan_sweep([driver], ["paper"], [seed]), out, scale="paper",
                          duration=duration, workers=0, progress=False)
@@ -63,13 +65,8 @@ def ceiling(task, jobs: list) -> tuple[float, float]:
     return alone, max(e for _, e in spans) - min(s for s, _ in spans)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--driver", default="inttrajsim", help="a sweep's --driver spec")
-    parser.add_argument("--seeds", type=int, nargs="+", default=list(range(101, 109)))
-    parser.add_argument("--duration", type=float, default=600.0)
-    parser.add_argument("--workers", type=int, default=default_workers())
-    args = parser.parse_args()
+def sweep_speed_up(args: argparse.Namespace) -> None:
+    """The rollouts one by one and on Dask: wall times, rollouts per hour, overhead, speed-up."""
     specs = plan_sweep([args.driver], ["paper"], args.seeds)
     results = {}
     with tempfile.TemporaryDirectory() as root:
@@ -87,9 +84,21 @@ def main() -> None:
               f"per rollout beyond the rollout itself {(wall * workers - busy) / n:5.2f} s")
     (serial, _, _), (parallel, _, _) = results.values()
     print(f"  speed-up: {serial / parallel:.2f}x (goal: at least 1.8x on 2 cores)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--driver", default="inttrajsim", help="a sweep's --driver spec")
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(range(101, 109)))
+    parser.add_argument("--duration", type=float, default=600.0)
+    parser.add_argument("--workers", type=int, default=default_workers())
+    parser.add_argument("--only-ceiling", action="store_true",
+                        help="measure only the machine's ceiling, not the sweep")
+    args = parser.parse_args()
+    if not args.only_ceiling:
+        sweep_speed_up(args)
     with tempfile.TemporaryDirectory() as root:
-        jobs = [(args.driver, seed, args.duration, f"{root}/{seed}")
-                for seed in args.seeds[:args.workers]]
+        jobs = [(args.driver, seed, args.duration, root) for seed in args.seeds[:args.workers]]
         for name, (alone, together) in (("rollouts", ceiling(_rollout, jobs)),
                                         ("pure-Python loop", ceiling(
                                             _python_loop, [30_000_000] * args.workers))):
