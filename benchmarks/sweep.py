@@ -1,7 +1,7 @@
 """The sweep's speed-up: the same rollouts on the local Dask cluster and one after another.
 
     python benchmarks/sweep.py [--driver inttrajsim] [--seeds 101 ... 108] [--duration 600]
-        [--workers 2] [--only-ceiling]
+        [--workers 2] [--repeat 1] [--only-ceiling]
 
 The default driver is the recommended one (``inttrajsim``: the recommended recipe's checkpoint,
 driven as it records, 0.5 s plans). Runs the rollouts (one plan, one seed each, paper-scale
@@ -10,7 +10,9 @@ demand cut to ``--duration`` seconds) first one after another in this process
 worker processes, and prints both wall times, the speed-up (goal: at least 1.8x on 2 cores),
 rollouts per hour, and the sweep's overhead per rollout beyond the rollout itself (goal: under
 2 s): the workers' total busy time (sweep wall time x workers) minus the rollouts' own wall
-times (rollout and evaluation, measured inside each task), per rollout.
+times (rollout and evaluation, measured inside each task), per rollout. ``--repeat N`` runs
+both N times, in alternating order, and prints the median speed-up: the speed of this
+machine's idle cores drifts by a third between runs.
 
 Then the machine's own ceiling for that speed-up, without Dask: the first ``--workers``
 rollouts each alone in a fresh process, then all at once in as many processes, and the same for
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing
+import statistics
 import tempfile
 import time
 
@@ -66,24 +69,33 @@ def ceiling(task, jobs: list) -> tuple[float, float]:
 
 
 def sweep_speed_up(args: argparse.Namespace) -> None:
-    """The rollouts one by one and on Dask: wall times, rollouts per hour, overhead, speed-up."""
+    """The rollouts one by one and on Dask, ``args.repeat`` times in alternating order: wall
+    times, rollouts per hour, overhead and speed-up of each repetition, and the median
+    speed-up (this machine's speed drifts between runs)."""
     specs = plan_sweep([args.driver], ["paper"], args.seeds)
-    results = {}
-    with tempfile.TemporaryDirectory() as root:
-        for name, workers in (("one by one", 0), (f"Dask, {args.workers} workers", args.workers)):
-            start = time.perf_counter()
-            _, lines = run_sweep(specs, f"{root}/{workers}", scale="paper",
-                                 duration=args.duration, workers=workers, progress=False)
-            wall = time.perf_counter() - start
-            assert (lines["status"] == "finished").all(), lines
-            results[name] = (wall, float(lines["wall_s"].sum()), max(workers, 1))
     n = len(specs)
     print(f"{n} rollouts of {args.duration:g} s of paper-scale demand, driver {args.driver}")
-    for name, (wall, busy, workers) in results.items():
-        print(f"  {name:>18}: {wall:7.1f} s wall, {3600 * n / wall:6.1f} rollouts/h, overhead "
-              f"per rollout beyond the rollout itself {(wall * workers - busy) / n:5.2f} s")
-    (serial, _, _), (parallel, _, _) = results.values()
-    print(f"  speed-up: {serial / parallel:.2f}x (goal: at least 1.8x on 2 cores)")
+    ways = (("one by one", 0), (f"Dask, {args.workers} workers", args.workers))
+    speed_ups = []
+    with tempfile.TemporaryDirectory() as root:
+        for repetition in range(args.repeat):
+            results = {}
+            for name, workers in ways if repetition % 2 == 0 else ways[::-1]:
+                start = time.perf_counter()
+                _, lines = run_sweep(specs, f"{root}/{repetition}-{workers}", scale="paper",
+                                     duration=args.duration, workers=workers, progress=False)
+                wall = time.perf_counter() - start
+                assert (lines["status"] == "finished").all(), lines
+                results[name] = (wall, float(lines["wall_s"].sum()), max(workers, 1))
+            for name, _ in ways:
+                wall, busy, workers = results[name]
+                print(f"  {repetition + 1}: {name:>18}: {wall:7.1f} s wall, "
+                      f"{3600 * n / wall:6.1f} rollouts/h, overhead per rollout beyond the "
+                      f"rollout itself {(wall * workers - busy) / n:5.2f} s")
+            speed_ups.append(results[ways[0][0]][0] / results[ways[1][0]][0])
+            print(f"  {repetition + 1}: speed-up {speed_ups[-1]:.2f}x", flush=True)
+    print(f"  speed-up: median {statistics.median(speed_ups):.2f}x of {args.repeat} "
+          f"(goal: at least 1.8x on 2 cores)")
 
 
 def main() -> None:
@@ -92,9 +104,13 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(101, 109)))
     parser.add_argument("--duration", type=float, default=600.0)
     parser.add_argument("--workers", type=int, default=default_workers())
+    parser.add_argument("--repeat", type=int, default=1, help="run the sweep one by one and on "
+                        "Dask N times, in alternating order, and print the median speed-up")
     parser.add_argument("--only-ceiling", action="store_true",
                         help="measure only the machine's ceiling, not the sweep")
     args = parser.parse_args()
+    if args.repeat < 1:
+        parser.error("--repeat must be at least 1")
     if not args.only_ceiling:
         sweep_speed_up(args)
     with tempfile.TemporaryDirectory() as root:

@@ -371,6 +371,23 @@ def test_a_local_sweep_dashboard_listens_on_loopback_only(tmp_path, monkeypatch)
     assert seen["dashboard_address"].startswith("127.0.0.1:") and seen["host"] == "127.0.0.1"
 
 
+def test_a_local_clusters_servers_and_workers_run_with_the_quiet_settings():
+    """The scheduler and every worker process have :data:`LOCAL_CLUSTER_CONFIG` (a nanny
+    hands the config to the process it spawns), and this process's config is left as it was."""
+    import dask
+    from distributed import Client
+
+    from inttrajsim.sweep import LOCAL_CLUSTER_CONFIG, local_cluster
+
+    before = {key: dask.config.get(key) for key in LOCAL_CLUSTER_CONFIG}
+    assert before != LOCAL_CLUSTER_CONFIG  # else the test proves nothing
+    with local_cluster(1) as cluster, Client(cluster) as client:
+        seen = client.run(lambda: {key: dask.config.get(key) for key in LOCAL_CLUSTER_CONFIG})
+        assert cluster.scheduler.periodic_callbacks["monitor"].callback_time == 1000
+    assert list(seen.values()) == [LOCAL_CLUSTER_CONFIG]
+    assert {key: dask.config.get(key) for key in LOCAL_CLUSTER_CONFIG} == before
+
+
 def _lines(lines: pd.DataFrame) -> dict:
     return {r: (s, n) for r, s, n in zip(lines["rollout"], lines["status"], lines["note"])}
 

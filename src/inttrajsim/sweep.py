@@ -79,6 +79,16 @@ RULE_NAME = re.compile(r"[a-z][a-z0-9_]*")
 SCHEDULER_TIMEOUT_S = 10.0
 #: The dashboard of a local sweep's cluster: on loopback only, on a free port.
 LOCAL_DASHBOARD = "127.0.0.1:0"
+#: Dask settings of a local sweep's cluster: its servers' periodic work made rarer. With
+#: Dask's defaults the scheduler, the nannies and two workers waiting on their rollouts kept
+#: 0.15 of this 2-core machine's cores busy (mostly the 20 ms event-loop tick and the workers'
+#: 10 ms statistical profiler), taken from the rollouts; with these, 0.02 (docs/benchmarks.md).
+#: The tasks are whole rollouts, minutes long: a coarser tick, no profile and monitors once a
+#: second lose nothing a sweep uses.
+LOCAL_CLUSTER_CONFIG = {"distributed.admin.tick.interval": "1s",
+                        "distributed.worker.profile.enabled": False,
+                        "distributed.admin.system-monitor.interval": "1s",
+                        "distributed.worker.memory.monitor-interval": "1s"}
 #: Characters that :func:`parse_driver` reads as structure: a checkpoint path with one of them
 #: cannot be named in a --driver (link or copy it to a path without them).
 DRIVER_SPEC_CHARS = "=+@"
@@ -498,6 +508,19 @@ def default_workers() -> int:
     return len(os.sched_getaffinity(0))
 
 
+def local_cluster(workers: int):
+    """A :class:`distributed.LocalCluster` of ``workers`` single-threaded processes on
+    loopback, a free port each (so that sweeps side by side do not clash), its servers and
+    workers made with :data:`LOCAL_CLUSTER_CONFIG`."""
+    import dask
+    from distributed import LocalCluster
+
+    with dask.config.set(LOCAL_CLUSTER_CONFIG):  # a nanny hands its config to its worker
+        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                            host="127.0.0.1", dashboard_address=LOCAL_DASHBOARD,
+                            silence_logs=40)
+
+
 def run_sweep(specs: list[RolloutSpec], out: str | Path, scale: str = "paper",
               duration: float | None = None, workers: int | None = None,
               scheduler: str | None = None, progress: bool = True, name: str = DEFAULT_NAME
@@ -547,16 +570,12 @@ def run_sweep(specs: list[RolloutSpec], out: str | Path, scale: str = "paper",
                     record({**_line(spec), "status": "failed", "wall_s": float("nan"),
                             "error": _error_text(exc), "note": ""})
         else:
-            from distributed import Client, LocalCluster, as_completed
+            from distributed import Client, as_completed
 
             if scheduler is not None:
                 cluster, client = None, Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
             else:
-                n = workers or default_workers()
-                # loopback only; port 0: a free one, so that sweeps side by side do not clash
-                cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                       host="127.0.0.1", dashboard_address=LOCAL_DASHBOARD,
-                                       silence_logs=40)
+                cluster = local_cluster(workers or default_workers())
                 client = Client(cluster)
             try:
                 slots = max(1, sum(client.nthreads().values()))
