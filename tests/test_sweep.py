@@ -384,8 +384,21 @@ def test_a_local_clusters_servers_and_workers_run_with_the_quiet_settings():
     with local_cluster(1) as cluster, Client(cluster) as client:
         seen = client.run(lambda: {key: dask.config.get(key) for key in LOCAL_CLUSTER_CONFIG})
         assert cluster.scheduler.periodic_callbacks["monitor"].callback_time == 1000
+        assert cluster.scheduler.WORKER_SATURATION == 1.0  # one rollout per worker at a time
     assert list(seen.values()) == [LOCAL_CLUSTER_CONFIG]
     assert {key: dask.config.get(key) for key in LOCAL_CLUSTER_CONFIG} == before
+
+
+def test_a_cluster_is_given_the_learned_drivers_rollouts_first():
+    from inttrajsim.sweep import RolloutSpec, submission_order
+
+    def spec(label, checkpoint, rules=()):
+        return RolloutSpec(label, "x", checkpoint, "paper", 1, rules=rules)
+
+    specs = [spec("sumo", None), spec("mode", "a.pt"), spec("cv", None),
+             spec("layers", "a.pt", ("keep_clear",)), spec("mode2", "b.pt")]
+    assert [s.label for s in submission_order(specs)] == ["layers", "mode", "mode2", "sumo",
+                                                          "cv"]
 
 
 def _lines(lines: pd.DataFrame) -> dict:

@@ -84,11 +84,14 @@ LOCAL_DASHBOARD = "127.0.0.1:0"
 #: 0.15 of this 2-core machine's cores busy (mostly the 20 ms event-loop tick and the workers'
 #: 10 ms statistical profiler), taken from the rollouts; with these, 0.02 (docs/benchmarks.md).
 #: The tasks are whole rollouts, minutes long: a coarser tick, no profile and monitors once a
-#: second lose nothing a sweep uses.
+#: second lose nothing a sweep uses. A worker saturation of 1 gives a single-threaded worker
+#: one rollout at a time (Dask's 1.1 assigns it two), so each next rollout goes to the worker
+#: that frees up first.
 LOCAL_CLUSTER_CONFIG = {"distributed.admin.tick.interval": "1s",
                         "distributed.worker.profile.enabled": False,
                         "distributed.admin.system-monitor.interval": "1s",
-                        "distributed.worker.memory.monitor-interval": "1s"}
+                        "distributed.worker.memory.monitor-interval": "1s",
+                        "distributed.scheduler.worker-saturation": 1.0}
 #: Characters that :func:`parse_driver` reads as structure: a checkpoint path with one of them
 #: cannot be named in a --driver (link or copy it to a path without them).
 DRIVER_SPEC_CHARS = "=+@"
@@ -508,6 +511,14 @@ def default_workers() -> int:
     return len(os.sched_getaffinity(0))
 
 
+def submission_order(specs: list[RolloutSpec]) -> list[RolloutSpec]:
+    """``specs`` in the order a cluster is given them: the learned drivers' rollouts first,
+    those with safety rules first among them, the rest in their order. A learned driver's
+    rollout takes about six times as long as SUMO's (docs/benchmarks.md), so one started
+    last would be the sweep's tail, its other workers idle."""
+    return sorted(specs, key=lambda spec: (spec.checkpoint is None, not spec.rules))
+
+
 def local_cluster(workers: int):
     """A :class:`distributed.LocalCluster` of ``workers`` single-threaded processes on
     loopback, a free port each (so that sweeps side by side do not clash), its servers and
@@ -581,7 +592,7 @@ def run_sweep(specs: list[RolloutSpec], out: str | Path, scale: str = "paper",
                 slots = max(1, sum(client.nthreads().values()))
                 futures = {client.submit(run_one, spec, str(root), scale, duration,
                                          key=f"rollout-{spec.name}", pure=False): spec
-                           for spec in specs}
+                           for spec in submission_order(specs)}
                 for future in as_completed(futures):
                     spec = futures[future]
                     if future.status == "finished":
