@@ -732,6 +732,34 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
         assert message in err and (message == "unrecognized" or len(err.strip().splitlines()) == 1)
 
 
+def test_fine_tuning_may_add_recordings_after_its_parents_but_not_replace_them(
+        recordings, tmp_path, monkeypatch, capsys):
+    """A fine-tuning run on its parent's recording and then another trains on both (its
+    config lists them, the parent's first); one on another recording alone, or on both with
+    the parent's not first, is refused in one line before any training."""
+    import json
+
+    monkeypatch.setenv("INTTRAJSIM_CACHE", str(tmp_path / "cache"))
+    train_dir, other = str(recordings / "train"), str(recordings / "eval")
+    common = ["--model", "inttrajsim", "--scale", "ci", "--epochs", "1",
+              "--exemplars-per-epoch", "64", "--threads", "1", "--quiet"]
+    assert main(["train", *common, "--data", train_dir, "--out", str(tmp_path / "base")]) == 0
+    base = str(tmp_path / "base" / "best.pt")
+    assert main(["train", *common, "--data", train_dir, "--data", other, "--fine-tune", base,
+                 "--out", str(tmp_path / "more")]) == 0
+    assert json.loads((tmp_path / "more" / "config.json").read_text())["data"] == [
+        train_dir, other]
+    capsys.readouterr()
+    for data in ([other], [other, train_dir]):
+        argv = [*common, *(x for d in data for x in ("--data", d)), "--fine-tune", base,
+                "--out", str(tmp_path / "bad")]
+        assert main(["train", *argv]) == 2
+        err = capsys.readouterr().err
+        assert "trained on other recordings than the first of" in err
+        assert len(err.strip().splitlines()) == 1
+        assert not (tmp_path / "bad" / "best.pt").exists()
+
+
 @pytest.mark.parametrize("name", sorted(MODELS))
 def test_the_foe_branch_starts_at_zero_and_then_reads_the_foes(name, batch):
     """A model given the foe branch over another's weights predicts exactly what that one does

@@ -228,10 +228,16 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
     dirs = [Path(d) for d in (data_dir if isinstance(data_dir, (list, tuple)) else [data_dir])]
     sets = [load_exemplars(d, progress=progress) for d in dirs]
     sha = "+".join(ex.meta["parquet_sha256"] for ex in sets)
-    for source, trained in ((resume, ckpt), (init, start_weights)):
-        if trained is not None and trained["data_sha256"] != sha:
-            raise InputError(f"{source} was trained on other recordings than "
-                             f"{', '.join(map(str, dirs))}: pass the --data it was trained on")
+    if ckpt is not None and ckpt["data_sha256"] != sha:
+        raise InputError(f"{resume} was trained on other recordings than "
+                         f"{', '.join(map(str, dirs))}: pass the --data it was trained on")
+    # A fine-tuning run may add recordings after its parent's, never replace them (its
+    # validation, the first recording's, stays the parent's).
+    parent = start_weights["data_sha256"] if start_weights is not None else None
+    if parent is not None and sha != parent and not sha.startswith(parent + "+"):
+        raise InputError(f"{init} was trained on other recordings than the first of "
+                         f"{', '.join(map(str, dirs))}: pass the --data it was trained on "
+                         f"first, in its order, then any recordings to add")
     train_idx, val_idx = _split(config, dirs, sets)
     arrays = sets[0].arrays if len(sets) == 1 else {
         k: np.concatenate([ex.arrays[k] for ex in sets]) for k in sets[0].arrays}
