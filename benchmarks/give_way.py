@@ -2,17 +2,17 @@
 
     python benchmarks/give_way.py [--seeds 7 8] [--plan paper] [--workers 1]
         [--drivers sumo keep_clear give_way+keep_clear give_way] [--duration S]
-        [--out results/paper/give_way/validation.csv] [--recordings DIR]
+        [--out results/paper/give_way/validation.csv] [--recordings DIR] [--checkpoint CKPT]
 
 For every validation demand (paper scale, seed + 1000; the evaluation seeds 42-46 and the
 what-if plans are not used here) and driver: SUMO's recording, or the recommended checkpoint's
-most likely mode with the named rules (:data:`inttrajsim.model_driver.RULES`), each rollout in a
-process of its own (libsumo holds one simulation per process). One row per rollout: how the
-vehicles left, the paper's shares, footprint contact and its events by kind
-(:func:`inttrajsim.footprints.contact_events`), the median standstill gap and accepted interval
-of permissive lefts (:mod:`inttrajsim.macro`), control delay, the worst movement's mean travel
-time against SUMO's on the same demand, how often the rules acted (the sidecar) and the loop's
-CPU seconds.
+(or ``--checkpoint``'s) most likely mode without rules (``model``) or with the named rules
+(:data:`inttrajsim.model_driver.RULES`), each rollout in a process of its own (libsumo holds
+one simulation per process). One row per rollout: how the vehicles left, the paper's shares,
+footprint contact and its events by kind (:func:`inttrajsim.footprints.contact_events`), the
+median standstill gap and accepted interval of permissive lefts (:mod:`inttrajsim.macro`),
+control delay, the worst movement's mean travel time against SUMO's on the same demand, how
+often the rules acted (the sidecar) and the loop's CPU seconds.
 """
 
 from __future__ import annotations
@@ -33,9 +33,10 @@ SHARES = ("Red Light Violation", "Mid-Intersection Stoppage", "Pre-Stopbar Stopp
 DRIVERS = ("sumo", "keep_clear", "give_way+keep_clear", "give_way")
 
 
-def run(job: tuple[str, int, str, float | None, str | None]) -> dict:
-    """One rollout of ``job`` = (driver: ``sumo`` or rules joined by ``+``, demand seed, plan,
-    duration, folder to keep the recording in or None) and its row."""
+def run(job: tuple[str, int, str, float | None, str | None, str | None]) -> dict:
+    """One rollout of ``job`` = (driver: ``sumo``, ``model`` (no rule) or rules joined by
+    ``+``, demand seed, plan, duration, folder to keep the recording in or None, checkpoint
+    (None: the recommended one)) and its row."""
     import torch
 
     from inttrajsim.closed_loop import simulate
@@ -48,7 +49,7 @@ def run(job: tuple[str, int, str, float | None, str | None]) -> dict:
     from inttrajsim.scenario import Scenario, load_plan
 
     torch.set_num_threads(1)
-    name, seed, plan, duration, keep = job
+    name, seed, plan, duration, keep, checkpoint = job
     imap = IntersectionMap()
     scenario = Scenario(load_plan(plan, n_links=imap.n_links), eval_seed(seed),
                         duration or SCALES["paper"].eval_duration)
@@ -56,7 +57,8 @@ def run(job: tuple[str, int, str, float | None, str | None]) -> dict:
     if name == "sumo":
         recording = record_ground_truth(scenario, imap, progress=False)
     else:
-        driver = make_driver("inttrajsim", imap=imap, rules=tuple(name.split("+")))
+        driver = make_driver("inttrajsim", checkpoint, imap=imap,
+                             rules=() if name == "model" else tuple(name.split("+")))
         recording = simulate(scenario, driver, imap, progress=False)
     cpu = time.process_time() - cpu
     if keep:
@@ -102,11 +104,13 @@ def main() -> None:
                         "paper scale's 4000)")
     parser.add_argument("--out", default="results/paper/give_way/validation.csv")
     parser.add_argument("--recordings", help="a folder to keep each rollout's recording in")
+    parser.add_argument("--checkpoint", help="IntTrajSim checkpoint of the learned drivers "
+                        "(default: the recommended one)")
     args = parser.parse_args()
     if "sumo" not in args.drivers:
         parser.error("--drivers needs sumo: travel times are compared with its")
-    jobs = [(name, seed, args.plan, args.duration, args.recordings) for seed in args.seeds
-            for name in args.drivers]
+    jobs = [(name, seed, args.plan, args.duration, args.recordings, args.checkpoint)
+            for seed in args.seeds for name in args.drivers]
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         rows = pd.DataFrame.from_records(list(pool.map(run, jobs)))
     rows = with_worst_travel(rows, rows["driver"] == "sumo")
