@@ -3,6 +3,7 @@
     python benchmarks/give_way.py [--seeds 7 8] [--plan paper] [--workers 1]
         [--drivers sumo keep_clear give_way+keep_clear give_way] [--duration S]
         [--out results/paper/give_way/validation.csv] [--recordings DIR] [--checkpoint CKPT]
+        [--replan-steps N]
 
 For every validation demand (paper scale, seed + 1000; the evaluation seeds 42-46 and the
 what-if plans are not used here) and driver: SUMO's recording, or the recommended checkpoint's
@@ -33,10 +34,11 @@ SHARES = ("Red Light Violation", "Mid-Intersection Stoppage", "Pre-Stopbar Stopp
 DRIVERS = ("sumo", "keep_clear", "give_way+keep_clear", "give_way")
 
 
-def run(job: tuple[str, int, str, float | None, str | None, str | None]) -> dict:
+def run(job: tuple[str, int, str, float | None, str | None, str | None, int | None]) -> dict:
     """One rollout of ``job`` = (driver: ``sumo``, ``model`` (no rule) or rules joined by
     ``+``, demand seed, plan, duration, folder to keep the recording in or None, checkpoint
-    (None: the recommended one)) and its row."""
+    (None: the recommended one), replan steps (None: as the checkpoint records)) and its
+    row."""
     import torch
 
     from inttrajsim.closed_loop import simulate
@@ -49,7 +51,7 @@ def run(job: tuple[str, int, str, float | None, str | None, str | None]) -> dict
     from inttrajsim.scenario import Scenario, load_plan
 
     torch.set_num_threads(1)
-    name, seed, plan, duration, keep, checkpoint = job
+    name, seed, plan, duration, keep, checkpoint, replan_steps = job
     imap = IntersectionMap()
     scenario = Scenario(load_plan(plan, n_links=imap.n_links), eval_seed(seed),
                         duration or SCALES["paper"].eval_duration)
@@ -57,7 +59,7 @@ def run(job: tuple[str, int, str, float | None, str | None, str | None]) -> dict
     if name == "sumo":
         recording = record_ground_truth(scenario, imap, progress=False)
     else:
-        driver = make_driver("inttrajsim", checkpoint, imap=imap,
+        driver = make_driver("inttrajsim", checkpoint, imap=imap, replan_steps=replan_steps,
                              rules=() if name == "model" else tuple(name.split("+")))
         recording = simulate(scenario, driver, imap, progress=False)
     cpu = time.process_time() - cpu
@@ -106,11 +108,14 @@ def main() -> None:
     parser.add_argument("--recordings", help="a folder to keep each rollout's recording in")
     parser.add_argument("--checkpoint", help="IntTrajSim checkpoint of the learned drivers "
                         "(default: the recommended one)")
+    parser.add_argument("--replan-steps", type=int, help="steps the learned drivers drive of "
+                        "each plan (default: as the checkpoint records; a checkpoint trained "
+                        "outside a recipe records none and plans every step)")
     args = parser.parse_args()
     if "sumo" not in args.drivers:
         parser.error("--drivers needs sumo: travel times are compared with its")
-    jobs = [(name, seed, args.plan, args.duration, args.recordings, args.checkpoint)
-            for seed in args.seeds for name in args.drivers]
+    jobs = [(name, seed, args.plan, args.duration, args.recordings, args.checkpoint,
+             args.replan_steps) for seed in args.seeds for name in args.drivers]
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         rows = pd.DataFrame.from_records(list(pool.map(run, jobs)))
     rows = with_worst_travel(rows, rows["driver"] == "sumo")
