@@ -735,9 +735,14 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
 def test_fine_tuning_may_add_recordings_after_its_parents_but_not_replace_them(
         recordings, tmp_path, monkeypatch, capsys):
     """A fine-tuning run on its parent's recording and then another trains on both (its
-    config lists them, the parent's first); one on another recording alone, or on both with
-    the parent's not first, is refused in one line before any training."""
+    config lists them, the parent's first) and records its parent's plan steps and rules; one
+    on another recording alone, or on both with the parent's not first, is refused in one line
+    before any training."""
+    import hashlib
     import json
+    from pathlib import Path
+
+    from inttrajsim.checkpoint import stamp_recipe
 
     monkeypatch.setenv("INTTRAJSIM_CACHE", str(tmp_path / "cache"))
     train_dir, other = str(recordings / "train"), str(recordings / "eval")
@@ -745,10 +750,16 @@ def test_fine_tuning_may_add_recordings_after_its_parents_but_not_replace_them(
               "--exemplars-per-epoch", "64", "--threads", "1", "--quiet"]
     assert main(["train", *common, "--data", train_dir, "--out", str(tmp_path / "base")]) == 0
     base = str(tmp_path / "base" / "best.pt")
+    # as a recipe's stage records it: the fine-tuned checkpoint drives as its parent does
+    stamp_recipe(base, {"name": "rest", "stage": "rest", "parent_sha256": None,
+                        "replan_steps": 5, "rules": ["keep_clear"]})
     assert main(["train", *common, "--data", train_dir, "--data", other, "--fine-tune", base,
                  "--out", str(tmp_path / "more")]) == 0
     assert json.loads((tmp_path / "more" / "config.json").read_text())["data"] == [
         train_dir, other]
+    assert read_checkpoint(tmp_path / "more" / "best.pt")["recipe"] == {
+        "name": "rest", "stage": "fine-tune", "replan_steps": 5, "rules": ["keep_clear"],
+        "parent_sha256": hashlib.sha256(Path(base).read_bytes()).hexdigest()}
     capsys.readouterr()
     for data in ([other], [other, train_dir]):
         argv = [*common, *(x for d in data for x in ("--data", d)), "--fine-tune", base,

@@ -219,6 +219,12 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
     if ckpt is not None and recipe is None:
         recipe = ckpt.get("recipe")  # a resumed stage keeps its record
     start_weights = _checked_init(config, init) if ckpt is None else None
+    if start_weights is not None and recipe is None and start_weights.get("recipe"):
+        # A fine-tuning outside a recipe drives as its parent does (plan steps, rules).
+        parent = start_weights["recipe"]
+        recipe = {"name": parent["name"], "stage": "fine-tune",
+                  "parent_sha256": config.init_sha256, "replan_steps": parent["replan_steps"],
+                  "rules": list(parent["rules"])}
     if threads is not None:
         torch.set_num_threads(threads)
     if config.epochs < 1 or config.batch_size < 1:
