@@ -221,10 +221,8 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
     start_weights = _checked_init(config, init) if ckpt is None else None
     if start_weights is not None and recipe is None and start_weights.get("recipe"):
         # A fine-tuning outside a recipe drives as its parent does (plan steps, rules).
-        parent = start_weights["recipe"]
-        recipe = {"name": parent["name"], "stage": "fine-tune",
-                  "parent_sha256": config.init_sha256, "replan_steps": parent["replan_steps"],
-                  "rules": list(parent["rules"])}
+        recipe = {**start_weights["recipe"], "stage": "fine-tune",
+                  "parent_sha256": config.init_sha256}
     if threads is not None:
         torch.set_num_threads(threads)
     if config.epochs < 1 or config.batch_size < 1:
@@ -239,8 +237,8 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
                          f"{', '.join(map(str, dirs))}: pass the --data it was trained on")
     # A fine-tuning run may add recordings after its parent's, never replace them (its
     # validation, the first recording's, stays the parent's).
-    parent = start_weights["data_sha256"] if start_weights is not None else None
-    if parent is not None and sha != parent and not sha.startswith(parent + "+"):
+    parent_data = start_weights["data_sha256"] if start_weights is not None else None
+    if parent_data is not None and sha != parent_data and not sha.startswith(parent_data + "+"):
         raise InputError(f"{init} was trained on other recordings than the first of "
                          f"{', '.join(map(str, dirs))}: pass the --data it was trained on "
                          f"first, in its order, then any recordings to add")
