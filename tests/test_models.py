@@ -15,7 +15,7 @@ from inttrajsim.errors import InputError
 from inttrajsim.features import SIGNAL_CLASSES
 from inttrajsim.open_loop import exemplar_tensors, gather
 from inttrajsim.models import (FRAMES, MODELS, IntTrajSim, ModelConfig, build_model, rotate,
-                               to_batch)
+                               route_rotation, to_batch, to_route_frame)
 from inttrajsim.recording import Recording, write_recording
 from inttrajsim.checkpoint import (LAST_NAME, default_config, load_checkpoint,
                                    read_checkpoint, save_checkpoint)
@@ -417,6 +417,26 @@ def test_training_on_two_recordings_validates_on_the_first(recordings, tmp_path,
     assert config["train_exemplars"] == len(train_first) + len(train_second)
     assert config["val_exemplars"] == min(len(val_first),
                                           SCALES["ci"].training["val_exemplars"])
+
+
+def test_the_route_frame_turns_all_pairs_at_once_as_pair_by_pair(batch):
+    """The route frame turns every (x, y) pair of a feature in one go, with the same arithmetic
+    as :func:`rotate` pair by pair (bit for bit: the loop's rollouts stay as they were), and
+    turns each lane vector's direction (stored as sin, cos) by the frame's angle."""
+    rotation = route_rotation(batch)
+    framed = to_route_frame(batch, rotation)
+    for key, pairs in (("history", 3), ("neighbours", 3), ("foes", 3), ("signal", 2)):
+        x = batch[key]
+        expected = torch.cat([*(rotate(x[..., 2 * i:2 * i + 2], rotation) for i in range(pairs)),
+                              x[..., 2 * pairs:]], -1)
+        assert torch.equal(framed[key], expected), key
+    lanes, turned = batch["lanes"], framed["lanes"]
+    assert torch.equal(turned[..., :3], torch.cat([rotate(lanes[..., :2], rotation),
+                                                   lanes[..., 2:3]], -1))
+    frame_angle = torch.atan2(rotation[:, 1], rotation[:, 0]).view(-1, 1, 1)
+    angle = torch.atan2(lanes[..., 3], lanes[..., 4]) - frame_angle
+    torch.testing.assert_close(turned[..., 3:], torch.stack([angle.sin(), angle.cos()], -1)
+                               * torch.linalg.vector_norm(lanes[..., 3:], dim=-1, keepdim=True))
 
 
 def _rotated_scene(batch, angle):

@@ -46,6 +46,7 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
+import onnx
 import onnxruntime
 import torch
 
@@ -118,6 +119,31 @@ class _Plan(torch.nn.Module):
         return self.model.most_likely(batch, steps=self.steps)
 
 
+def _without_zero_states(graph: bytes) -> bytes:
+    """The exported graph with each LSTM's all-zero initial state left out: ONNX's LSTM then
+    starts from zeros itself (the same numbers), and the nodes that built the zeros from the
+    batch size (five per LSTM) fall away, each a fixed cost in every loop call."""
+    proto = onnx.load_from_string(graph)
+    made_by = {out: node for node in proto.graph.node for out in node.output}
+    for node in proto.graph.node:
+        if node.op_type != "LSTM":
+            continue
+        for i in (5, 6):  # initial_h, initial_c
+            source = made_by.get(node.input[i]) if i < len(node.input) else None
+            if source is not None and source.op_type == "ConstantOfShape" and all(
+                    not onnx.numpy_helper.to_array(a.t).any() for a in source.attribute):
+                node.input[i] = ""
+    graph_nodes = proto.graph.node
+    while True:  # drop the nodes whose outputs nothing reads any more (ONNX Runtime keeps them)
+        read = {name for node in graph_nodes for name in node.input}
+        read.update(out.name for out in proto.graph.output)
+        dead = [node for node in graph_nodes if not read.intersection(node.output)]
+        if not dead:
+            return proto.SerializeToString()
+        for node in dead:
+            graph_nodes.remove(node)
+
+
 class OnnxPlan:
     """A model's first ``steps`` predicted positions, most likely mode or a sampled mode's
     (``sampling``), exported to ONNX and run by ONNX Runtime with ``threads`` intra-op threads
@@ -148,8 +174,8 @@ class OnnxPlan:
         options.execution_mode = onnxruntime.ExecutionMode.ORT_SEQUENTIAL
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
-        self.session = onnxruntime.InferenceSession(graph.getvalue(), options,
-                                                    providers=["CPUExecutionProvider"])
+        self.session = onnxruntime.InferenceSession(_without_zero_states(graph.getvalue()),
+                                                    options, providers=["CPUExecutionProvider"])
         # The exporter drops the inputs a model does not use (the earlier model: the lanes).
         self.inputs = tuple(i.name for i in self.session.get_inputs())
 

@@ -165,14 +165,12 @@ def route_rotation(batch: Batch) -> torch.Tensor:
     """(B, 2) cos, sin of each actor's route direction at its projection on the route centre
     line: the direction of its first lane vector; where the actor has no lane (off every
     route), its heading (the ``position`` feature); where neither is known, the world's x."""
-    lane = batch["lanes"][:, 0, 0]
-    lane_dir = torch.stack([lane[:, 4], lane[:, 3]], dim=-1)  # the vector stores sin, cos
+    lane_dir = batch["lanes"][:, 0, 0, 3:5].flip(-1)  # the vector stores sin, cos
     heading = batch["position"][:, 2:4]
     has_lane = batch["lane_mask"][:, :1]
     direction = torch.where(has_lane, lane_dir, heading)
     norm = torch.linalg.vector_norm(direction, dim=-1, keepdim=True)
-    identity = torch.zeros_like(direction)
-    identity[:, 0] = 1.0
+    identity = direction.new_tensor([1.0, 0.0])  # a constant: no batch-sized graph nodes
     return torch.where(norm > 0.5, direction / norm.clamp(min=1e-6), identity)
 
 
@@ -187,23 +185,29 @@ def rotate(xy: torch.Tensor, rotation: torch.Tensor, inverse: bool = False) -> t
     return torch.stack([c * x + s * y, c * y - s * x], dim=-1)
 
 
-def _rotate_pairs(x: torch.Tensor, rotation: torch.Tensor, pairs: int) -> torch.Tensor:
-    """The first ``pairs`` (x, y) pairs of the last dimension of ``x`` rotated into the frames."""
-    parts = [rotate(x[..., 2 * i:2 * i + 2], rotation) for i in range(pairs)]
-    return torch.cat([*parts, x[..., 2 * pairs:]], dim=-1)
+def _rotate_pairs(x: torch.Tensor, rotation: torch.Tensor, pairs: int,
+                  inner: tuple[int, ...] = ()) -> torch.Tensor:
+    """The first ``pairs`` (x, y) pairs of the last dimension of ``x`` (B, *inner, F) rotated
+    into the frames, all pairs in one :func:`rotate`: the same arithmetic as pair by pair in
+    fewer graph nodes (the closed loop's exported graph pays a fixed cost per node), and the
+    fixed sizes ``inner`` keep the export from computing shapes."""
+    turned = rotate(x[..., :2 * pairs].reshape(-1, *inner, pairs, 2), rotation)
+    turned = turned.reshape(-1, *inner, 2 * pairs)
+    return turned if x.shape[-1] == 2 * pairs else torch.cat([turned, x[..., 2 * pairs:]], -1)
 
 
 def to_route_frame(batch: Batch, rotation: torch.Tensor) -> Batch:
     """The relative inputs of ``batch`` in each actor's frame (``future`` too, if present)."""
     out = dict(batch)
-    out["history"] = _rotate_pairs(batch["history"], rotation, 3)
-    out["neighbours"] = _rotate_pairs(batch["neighbours"], rotation, 3)
-    out["foes"] = _rotate_pairs(batch["foes"], rotation, 3)
+    out["history"] = _rotate_pairs(batch["history"], rotation, 3, (HISTORY_STEPS,))
+    out["neighbours"] = _rotate_pairs(batch["neighbours"], rotation, 3,
+                                      (N_NEIGHBOURS, HISTORY_STEPS))
+    out["foes"] = _rotate_pairs(batch["foes"], rotation, 3, (N_FOES, HISTORY_STEPS))
     lanes = batch["lanes"]
-    sin, cos = lanes[..., 3], lanes[..., 4]
-    c, s = rotation[:, 0].view(-1, 1, 1), rotation[:, 1].view(-1, 1, 1)
+    # A lane vector's direction is stored as (sin, cos): turned by the frame's angle it is
+    # (sin*c - cos*s, cos*c + sin*s), which is that pair turned the other way.
     out["lanes"] = torch.cat([rotate(lanes[..., :2], rotation), lanes[..., 2:3],
-                              torch.stack([sin * c - cos * s, cos * c + sin * s], dim=-1)], -1)
+                              rotate(lanes[..., 3:5], rotation, inverse=True)], -1)
     out["signal"] = _rotate_pairs(batch["signal"], rotation, 2)
     if "future" in batch:
         out["future"] = rotate(batch["future"], rotation)
@@ -279,17 +283,17 @@ class NeighbourEncoder(nn.Module):
 
 
 class MaskedMultiHeadAttention(nn.Module):
-    """Multi-head attention of one query over a set of keys, with a key mask.
+    """Multi-head attention of one query over a set of ``keys`` keys, with a key mask.
 
     Masked keys get exactly zero weight; a query with no valid key attends to nothing (all
     weights zero, output the projection's bias).
     """
 
-    def __init__(self, dim: int, heads: int) -> None:
+    def __init__(self, dim: int, heads: int, keys: int) -> None:
         super().__init__()
         if dim % heads:
             raise ValueError(f"embedding width {dim} is not divisible by {heads} heads")
-        self.heads, self.head_dim = heads, dim // heads
+        self.heads, self.head_dim, self.keys = heads, dim // heads, keys
         self.query, self.key = nn.Linear(dim, dim), nn.Linear(dim, dim)
         self.value = nn.Linear(dim, dim)
         self.out = nn.Linear(dim, dim)
@@ -300,10 +304,10 @@ class MaskedMultiHeadAttention(nn.Module):
 
         Returns the output (B, D) and the weights (B, heads, N).
         """
-        heads = (self.heads, self.head_dim)  # fixed sizes only: a small exported graph
+        heads = (-1, self.keys, self.heads, self.head_dim)  # fixed sizes: a small exported graph
         q = self.query(query).view(-1, self.heads, 1, self.head_dim)
-        k = self.key(keys).unflatten(-1, heads).transpose(1, 2)
-        v = self.value(keys).unflatten(-1, heads).transpose(1, 2)
+        k = self.key(keys).view(heads).transpose(1, 2)
+        v = self.value(keys).view(heads).transpose(1, 2)
         scores = (q @ k.transpose(-1, -2))[:, :, 0] / math.sqrt(self.head_dim)  # (B, H, N)
         keep = mask.unsqueeze(1)
         scores = scores.masked_fill(~keep, torch.finfo(scores.dtype).min)
@@ -561,7 +565,8 @@ class IntTrajSim(TrajectoryModel):
         self.neighbour_encoder = NeighbourEncoder(h)
         self.lane_encoder = SequenceEncoder(VECTOR_FEATURES, h)
         self.signal_encoder = _mlp(4 + len(SIGNAL_CLASSES), h, h)
-        self.attention = MaskedMultiHeadAttention(h, config.heads)
+        self.attention = MaskedMultiHeadAttention(h, config.heads,
+                                                  keys=N_NEIGHBOURS + N_POLYLINES + 1)
 
     def encode_with_attention(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         """h_enc (B, 128) and the attention weights (B, heads, 5) over the keys
