@@ -276,6 +276,25 @@ def _stalled(slots: np.ndarray, driven_of: np.ndarray, distance_of: np.ndarray,
     return verdict
 
 
+@numba.njit
+def _follow(own: np.ndarray, nxt: np.ndarray, heading: np.ndarray, distance: np.ndarray,
+            along: np.ndarray, route_distance: np.ndarray, xy_of: np.ndarray,
+            heading_of: np.ndarray, distance_of: np.ndarray, route_offset_of: np.ndarray
+            ) -> np.ndarray:
+    """:meth:`_Loop.place` for finite positions in one pass (numpy's arithmetic, element by
+    element): keep each driven vehicle's position ``nxt``, ``heading`` and distance to the
+    nearest lane in its slot of ``own``; the speed that brings SUMO's copy to the position's
+    distance ``along`` its route, never below 0 (``route_distance``: where SUMO has it)."""
+    speed = np.empty(len(own))
+    for i in range(len(own)):
+        slot = own[i]
+        xy_of[slot, 0], xy_of[slot, 1] = nxt[i, 0], nxt[i, 1]
+        heading_of[slot], distance_of[slot] = heading[i], distance[i]
+        v = (along[i] - (route_distance[i] - route_offset_of[slot])) / STEP_LENGTH
+        speed[i] = v if v >= 0.0 else 0.0  # np.maximum(v, 0.0), -0.0 included
+    return speed
+
+
 def _raw_frame(steps: list[tuple]) -> pd.DataFrame:
     """The raw rows (:data:`.sumo_run.RAW_COLUMNS`) of the loop's steps, each step given as
     (step, vehicle indices, positions (n, 2), SUMO angles, driven by the driver)."""
@@ -456,27 +475,27 @@ class _Loop:
                                                               fleet.movement[own[finite]])
         moved = nxt - fleet.xy[own]
         turned = np.hypot(moved[:, 0], moved[:, 1]) > HEADING_MIN_STEP
+        # numpy's arctan2, not libm's (which differs from it in the last bit now and then)
         new_heading = np.where(turned, np.arctan2(moved[:, 1], moved[:, 0]), fleet.heading[own])
-        if every:
-            fleet.xy[own], fleet.heading[own], fleet.distance[own] = nxt, new_heading, distance
-        else:
-            kept = own[finite]
-            fleet.xy[kept], fleet.heading[kept] = nxt[finite], new_heading[finite]
-            fleet.distance[kept] = distance[finite]
         if self.log is not None:
             self.log.record(step, vids, nxt)
         # SUMO's copy of each vehicle goes on along its route at the speed that brings it to
         # the driver's position along the route (never backwards; see the module docstring).
-        speed = np.maximum((along - (route_distance - fleet.route_offset[own])) / STEP_LENGTH,
-                           0.0)  # np.clip(..., 0.0, None), the ufunc it calls
         set_speed = libsumo.vehicle.setSpeed
         if every:
-            for vid, v in zip(vids, speed.tolist()):
+            for vid, v in zip(vids, _follow(own, nxt, new_heading, distance, along,
+                                            route_distance, fleet.xy, fleet.heading,
+                                            fleet.distance, fleet.route_offset).tolist()):
                 set_speed(vid, v)
             return
+        kept = own[finite]
+        fleet.xy[kept], fleet.heading[kept] = nxt[finite], new_heading[finite]
+        fleet.distance[kept] = distance[finite]
+        speed = np.maximum((along - (route_distance - fleet.route_offset[own])) / STEP_LENGTH,
+                           0.0)
         for vid, ok, v in zip(vids, finite.tolist(), speed.tolist()):
             if ok:
-                libsumo.vehicle.setSpeed(vid, v)
+                set_speed(vid, v)
             else:
                 self.remove(vid, "invalid_prediction")
 

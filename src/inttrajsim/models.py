@@ -399,18 +399,19 @@ class LatentDecoder(nn.Module):
         c = torch.cat([z, h_enc], dim=-1)
         gx_const = self.input_const(c)
         state = torch.tanh(self.init_state(c))
-        y = torch.zeros_like(h_enc[:, :2])  # not len(h_enc): the exported batch size varies
         means, log_sigmas, rhos = [], [], []
         hd = self.hidden
-        for _ in range(self.horizon if steps is None else steps):
-            gx = gx_const + self.input_y(y / POSITION_SCALE)
+        for t in range(self.horizon if steps is None else steps):
+            # y_0 = 0: the first step's input is the constant part alone; the reset and update
+            # gates in one sigmoid. The same numbers in fewer nodes of the loop's exported
+            # graph, where each node costs a fixed time.
+            gx = gx_const if t == 0 else gx_const + self.input_y(y / POSITION_SCALE)
             gh = self.recurrent(state)
-            r = torch.sigmoid(gx[:, :hd] + gh[:, :hd])
-            u = torch.sigmoid(gx[:, hd:2 * hd] + gh[:, hd:2 * hd])
+            r, u = torch.sigmoid(gx[:, :2 * hd] + gh[:, :2 * hd]).split(hd, dim=-1)
             n = torch.tanh(gx[:, 2 * hd:] + r * gh[:, 2 * hd:])
             state = (1.0 - u) * n + u * state
             out = self.head(state)
-            y = y + out[:, :2]
+            y = out[:, :2] if t == 0 else y + out[:, :2]
             means.append(y)
             log_sigmas.append(out[:, 2:4].clamp(self.log_sigma_min, LOG_SIGMA_MAX))
             rhos.append(RHO_LIMIT * torch.tanh(out[:, 4]))
