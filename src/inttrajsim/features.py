@@ -209,11 +209,15 @@ class Features:
 
     @staticmethod
     def names() -> tuple[str, ...]:
-        return tuple(f.name for f in fields(Features))
+        return _FEATURE_NAMES
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The arrays by name."""
-        return {name: getattr(self, name) for name in self.names()}
+        return {name: getattr(self, name) for name in _FEATURE_NAMES}
+
+
+#: The feature arrays' names, in order (computed once: the loop asks at every plan).
+_FEATURE_NAMES = tuple(f.name for f in fields(Features))
 
 
 def feature_shapes() -> dict[str, tuple[tuple[int, ...], type]]:
