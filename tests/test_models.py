@@ -530,7 +530,7 @@ def test_configs_of_older_checkpoints_load_and_removed_options_are_refused_unles
     old.update(REMOVED_OPTIONS)
     old["model"].update(REMOVED_MODEL_OPTIONS)
     config = TrainConfig.from_dict(old)
-    assert not config.drop_forced_stops and config.penalty_weights == (0.0, 0.0, 0.0, 0.0)
+    assert not config.drop_forced_stops and config.penalty_weights == (0.0,) * 5
     for key, value in (("leader_weight", 30.0), ("braking_limit", 4.0),
                        ("creep_min_speed", 0.001), ("braking_leader_repeats", 10)):
         with pytest.raises(ValueError, match=f"removed option {key}"):
@@ -584,15 +584,72 @@ def test_the_kinematic_penalty_counts_backward_millimetres_and_braking_beyond_su
     with torch.no_grad():
         plain, _ = route.loss(batch, 1.0, torch.Generator().manual_seed(0))
         weighted, stats = route.loss(batch, 1.0, torch.Generator().manual_seed(0),
-                                     RulePenalty((1.0, 1.0, 0.0, 0.0)))
+                                     RulePenalty((1.0, 1.0, 0.0, 0.0, 0.0)))
         backward_only, _ = route.loss(batch, 1.0, torch.Generator().manual_seed(0),
-                                      RulePenalty((1.0, 0.0, 0.0, 0.0)))
+                                      RulePenalty((1.0, 0.0, 0.0, 0.0, 0.0)))
     assert float(weighted) == pytest.approx(float(plain) + stats["feasibility"], rel=1e-4)
     assert float(plain) <= float(backward_only) <= float(weighted)
     with pytest.raises(ValueError, match="route frame"):
-        make("inttrajsim").loss(batch, 1.0, None, RulePenalty((1.0, 1.0, 0.0, 0.0)))
-    with pytest.raises(ValueError, match="5 penalty weights"):
-        RulePenalty((1.0,) * 5)
+        make("inttrajsim").loss(batch, 1.0, None, RulePenalty((1.0, 1.0, 0.0, 0.0, 0.0)))
+    with pytest.raises(ValueError, match="4 penalty weights"):
+        RulePenalty((1.0,) * 4)
+
+
+def test_the_contact_term_counts_footprint_penetration_along_the_plan():
+    """Known answers (route frame, 5 m x 1.8 m boxes behind the front bumper): a standing
+    leader whose front is 4 m ahead overlaps the standing actor by 1 m (paid 1 m plus the 0.3 m
+    margin at every step); 5.0 m ahead the boxes just touch (the margin alone); 5.5 m ahead,
+    beside in the next lane (3.2 m left) or unknown, nothing. A crossing foe at right angles
+    whose box covers the actor's front metre pays 1 m + margin. The gradient pushes the plan
+    back."""
+    from inttrajsim.penalties import CONTACT_MARGIN_M, contact_depth
+
+    def framed(partner_xy, partner_heading, known=True, mean=None):
+        t = 20
+        mean = torch.zeros(1, t, 2) if mean is None else mean
+        return {"history": torch.zeros(1, 20, 6),
+                "partner_future": torch.tensor(partner_xy).float().view(1, 1, 1, 2).expand(1, 4, t, 2),
+                "partner_heading": torch.tensor(partner_heading).float().view(1, 1, 1, 2).expand(1, 4, t, 2),
+                "partner_known": torch.tensor([[known, False, False, False]])}, mean
+
+    for xy, heading, known, paid in (((4.0, 0.0), (1.0, 0.0), True, 1.0 + CONTACT_MARGIN_M),
+                                     ((5.0, 0.0), (1.0, 0.0), True, CONTACT_MARGIN_M),
+                                     ((5.5, 0.0), (1.0, 0.0), True, 0.0),
+                                     ((4.0, 3.2), (1.0, 0.0), True, 0.0),
+                                     ((4.0, 0.0), (1.0, 0.0), False, 0.0),
+                                     ((-0.1, 3.5), (0.0, 1.0), True, 1.0 + CONTACT_MARGIN_M)):
+        batch, mean = framed(xy, heading, known)
+        assert float(contact_depth(batch, mean)[0]) == pytest.approx(paid, abs=1e-5), (xy, heading)
+    batch, mean = framed((4.0, 0.0), (1.0, 0.0), mean=torch.zeros(1, 20, 2, requires_grad=True))
+    contact_depth(batch, mean).sum().backward()
+    assert (mean.grad[0, :, 0] > 0).all() and (mean.grad[0, :, 1] == 0).all()
+
+
+def test_partners_are_the_exemplars_their_slots_show_at_the_same_step():
+    """Known answer: of three exemplars at one step and one at the next, the first shows the
+    second as its neighbour 4 m ahead and a vehicle that is no exemplar (none known); the
+    partner's logged future, relative to the actor, and its headings (the last one where it
+    stands) are the partner's own; the same position at another step is no partner."""
+    from inttrajsim.dataset import partner_futures
+    from inttrajsim.features import feature_shapes
+
+    arrays = {k: np.zeros((4, *shape), dtype) for k, (shape, dtype) in feature_shapes().items()}
+    arrays["step"] = np.array([7, 7, 7, 8])
+    arrays["position"][:, :2] = [[0.0, 0.0], [4.0, 0.0], [0.0, 20.0], [4.0, 0.0]]
+    arrays["position"][:, 2:] = [1.0, 0.0]
+    arrays["neighbours"][0, :, -1, :2] = [[4.0, 0.0], [9.0, 0.0]]
+    arrays["neighbour_mask"][0] = arrays["neighbour_step_mask"][0, :, -1] = True
+    arrays["neighbours"][3, 0, -1, :2] = [-4.0, 0.0]  # at step 8 nobody is there
+    arrays["neighbour_mask"][3, 0] = arrays["neighbour_step_mask"][3, 0, -1] = True
+    future = np.zeros((4, 20, 2), np.float32)
+    future[1, :10, 0] = np.arange(1, 11) * 0.5  # drives 5 m, then stands
+    future[1, 10:, 0] = 5.0
+    arrays["future"] = future
+    out = partner_futures(arrays)
+    assert out["partner_known"].tolist() == [[True, False, False, False]] + [[False] * 4] * 3
+    np.testing.assert_allclose(out["partner_future"][0, 0], future[1] + [4.0, 0.0])
+    np.testing.assert_allclose(out["partner_heading"][0, 0], np.tile([1.0, 0.0], (20, 1)))
+    assert not out["partner_future"][1:].any()
 
 
 def test_the_stop_line_term_counts_metres_a_plan_could_not_stop_by_a_holding_line():

@@ -21,14 +21,16 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
 from .errors import InputError
 from .fileio import build_cached, cache_dir, digest
-from .features import (EXTRA_PAST, FEATURE_VERSION, FUTURE_STEPS, WINDOW, FeatureMap, Features,
-                       Scene, build_features, feature_shapes, future_targets)
+from .features import (EXTRA_PAST, FEATURE_VERSION, FUTURE_STEPS, HEADING_MIN_STEP, N_FOES,
+                       N_NEIGHBOURS, WINDOW, FeatureMap, Features, Scene, build_features,
+                       feature_shapes, future_targets)
 from .intersection_map import IntersectionMap
 from .links import LinkRule, observed_links
 from .recording import Recording, check_data, read_metadata, read_recording, states_at
@@ -142,6 +144,72 @@ def recording_exemplars(recording: Recording, imap: IntersectionMap,
                 "network_hash": network_hash(), "rows": len(frame), "exemplars": n_ex,
                 "vehicle_ids": [str(v) for v in vehicle_ids]}
     return ExemplarSet(out, meta_out)
+
+
+#: The vehicles whose logged futures an exemplar's contact term reads (:mod:`.penalties`): its
+#: neighbours, then its foes.
+PARTNER_SLOTS = N_NEIGHBOURS + N_FOES
+#: A partner is the exemplar of the same step within this distance (m, each axis) of where the
+#: slot shows it: the features store both positions in float32, about 1e-5 m apart.
+PARTNER_MATCH_M = 0.05
+
+
+def partner_futures(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The logged futures of every exemplar's neighbours and foes, for the training's contact
+    term: ``partner_future`` (E, 4, 20, 2) float32, each partner's next positions relative to
+    the actor's current one (world axes); ``partner_heading`` (E, 4, 20, 2) float32, its unit
+    heading at each (its step's direction where longer than
+    :data:`.features.HEADING_MIN_STEP`, else the last one, starting from its own heading
+    feature); ``partner_known`` (E, 4) bool. A partner is known where it is itself an
+    exemplar of the same step (a vehicle that leaves within 2 s has no logged future here)."""
+    relative = np.concatenate([arrays["neighbours"][:, :, -1, :2], arrays["foes"][:, :, -1, :2]],
+                              axis=1).astype(np.float64)
+    shown = np.concatenate([arrays["neighbour_mask"] & arrays["neighbour_step_mask"][:, :, -1],
+                            arrays["foe_mask"] & arrays["foe_step_mask"][:, :, -1]], axis=1)
+    step = np.asarray(arrays["step"])
+    order = np.argsort(step, kind="stable")
+    bounds = np.flatnonzero(np.r_[True, step[order][1:] != step[order][:-1], True])
+    n = len(step)
+    out = {"partner_future": np.zeros((n, PARTNER_SLOTS, FUTURE_STEPS, 2), np.float32),
+           "partner_heading": np.zeros((n, PARTNER_SLOTS, FUTURE_STEPS, 2), np.float32),
+           "partner_known": np.zeros((n, PARTNER_SLOTS), bool)}
+    _match_partners(order, bounds, np.asarray(arrays["position"], np.float64), relative, shown,
+                    np.asarray(arrays["future"], np.float64), out["partner_future"],
+                    out["partner_heading"], out["partner_known"])
+    return out
+
+
+@numba.njit(cache=True)
+def _match_partners(order, bounds, position, relative, shown, future, out_future, out_heading,
+                    out_known) -> None:
+    """:func:`partner_futures` for the exemplars of each step, ``order[bounds[g]:bounds[g +
+    1]]``."""
+    for g in range(len(bounds) - 1):
+        group = order[bounds[g]:bounds[g + 1]]
+        for a in group:
+            for k in range(relative.shape[1]):
+                if not shown[a, k]:
+                    continue
+                tx, ty = position[a, 0] + relative[a, k, 0], position[a, 1] + relative[a, k, 1]
+                best, nearest = -1, PARTNER_MATCH_M
+                for c in group:
+                    gap = max(abs(position[c, 0] - tx), abs(position[c, 1] - ty))
+                    if c != a and gap < nearest:
+                        best, nearest = c, gap
+                if best < 0:
+                    continue
+                out_known[a, k] = True
+                hx, hy = position[best, 2], position[best, 3]
+                px, py = 0.0, 0.0
+                for t in range(future.shape[1]):
+                    fx, fy = future[best, t, 0], future[best, t, 1]
+                    length = np.hypot(fx - px, fy - py)
+                    if length > HEADING_MIN_STEP:
+                        hx, hy = (fx - px) / length, (fy - py) / length
+                    out_future[a, k, t, 0] = relative[a, k, 0] + fx
+                    out_future[a, k, t, 1] = relative[a, k, 1] + fy
+                    out_heading[a, k, t, 0], out_heading[a, k, t, 1] = hx, hy
+                    px, py = fx, fy
 
 
 def _tracks(frame: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray, pd.Index]:

@@ -81,23 +81,30 @@ def penetration(centre_a: np.ndarray, heading_a: np.ndarray, centre_b: np.ndarra
     the smallest overlap of their projections over the four edge normals (separating-axis
     test). Positive: the boxes overlap by that much; zero or negative: they do not (a negative
     value is the gap along the best separating axis, a lower bound on their distance)."""
-    half_length, half_width = _half_extents(shrink)
     d = np.asarray(centre_b, dtype=np.float64) - np.asarray(centre_a, dtype=np.float64)
     ha, hb = np.asarray(heading_a, dtype=np.float64), np.asarray(heading_b, dtype=np.float64)
     ua = np.column_stack([np.cos(ha), np.sin(ha)])
     ub = np.column_stack([np.cos(hb), np.sin(hb)])
-    va = np.column_stack([-ua[:, 1], ua[:, 0]])
-    vb = np.column_stack([-ub[:, 1], ub[:, 0]])
+    return np.minimum.reduce(axis_overlaps(d, ua, ub, *_half_extents(shrink)))
+
+
+def axis_overlaps(d, ua, ub, half_length: float, half_width: float) -> list:
+    """The separating-axis test's four overlaps (:func:`penetration` is their minimum) of boxes
+    A and B of the given half extents, ``d`` from A's centre to B's, ``ua``, ``ub`` their unit
+    headings (..., 2). Arithmetic on components only, so that numpy arrays and torch tensors
+    (the training's contact term, :mod:`.penalties`) share it."""
+    def dot(p, q):
+        return p[..., 0] * q[..., 0] + p[..., 1] * q[..., 1]
+
+    def cross(p, q):  # p's left normal dotted with q
+        return p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]
+
     # |cos| and |sin| of the relative heading: each box's extent projected on the other's axes
-    c = np.abs(np.einsum("ij,ij->i", ua, ub))
-    s = np.abs(np.einsum("ij,ij->i", ua, vb))
-    overlaps = np.stack([
-        half_length + half_length * c + half_width * s - np.abs(np.einsum("ij,ij->i", d, ua)),
-        half_width + half_length * s + half_width * c - np.abs(np.einsum("ij,ij->i", d, va)),
-        half_length + half_length * c + half_width * s - np.abs(np.einsum("ij,ij->i", d, ub)),
-        half_width + half_length * s + half_width * c - np.abs(np.einsum("ij,ij->i", d, vb)),
-    ])
-    return overlaps.min(axis=0)
+    c, s = abs(dot(ua, ub)), abs(cross(ub, ua))
+    long_side = half_length + half_length * c + half_width * s
+    short_side = half_width + half_length * s + half_width * c
+    return [long_side - abs(dot(d, ua)), short_side - abs(cross(ua, d)),
+            long_side - abs(dot(d, ub)), short_side - abs(cross(ub, d))]
 
 
 #: Two foe links whose centre lines meet at less than this angle (rad) merge rather than cross:

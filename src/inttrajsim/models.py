@@ -197,7 +197,8 @@ def _rotate_pairs(x: torch.Tensor, rotation: torch.Tensor, pairs: int,
 
 
 def to_route_frame(batch: Batch, rotation: torch.Tensor) -> Batch:
-    """The relative inputs of ``batch`` in each actor's frame (``future`` too, if present)."""
+    """The relative inputs of ``batch`` in each actor's frame (``future`` and the contact
+    term's partner futures too, if present)."""
     out = dict(batch)
     out["history"] = _rotate_pairs(batch["history"], rotation, 3, (HISTORY_STEPS,))
     out["neighbours"] = _rotate_pairs(batch["neighbours"], rotation, 3,
@@ -209,8 +210,9 @@ def to_route_frame(batch: Batch, rotation: torch.Tensor) -> Batch:
     out["lanes"] = torch.cat([rotate(lanes[..., :2], rotation), lanes[..., 2:3],
                               rotate(lanes[..., 3:5], rotation, inverse=True)], -1)
     out["signal"] = _rotate_pairs(batch["signal"], rotation, 2)
-    if "future" in batch:
-        out["future"] = rotate(batch["future"], rotation)
+    for key in ("future", "partner_future", "partner_heading"):  # targets (training only)
+        if key in batch:
+            out[key] = rotate(batch[key], rotation)
     return out
 
 
