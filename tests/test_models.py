@@ -732,7 +732,8 @@ def test_the_exemplars_repeated_for_yielding_are_permissive_greens_that_show_a_f
 
 def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordings, tmp_path,
                                                                          monkeypatch, capsys):
-    """`train --fine-tune best.pt --epochs 1 --feasibility-weight 1`: the recipe of the
+    """`train --fine-tune best.pt --epochs 1 --feasibility-weight 1 ...` (every penalty term,
+    contact too): the recipe of the
     checkpoint, its decayed learning rate, no annealing, the penalty in the metrics and the
     start checkpoint's sha256 in the config; another start checkpoint is refused."""
     import json
@@ -746,7 +747,7 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
                  str(tmp_path / "base")]) == 0
     base = tmp_path / "base" / "best.pt"
     assert main(["train", *common, "--fine-tune", str(base), "--feasibility-weight", "1",
-                 "--stop-line-weight", "30", "--yield-weight", "30",
+                 "--stop-line-weight", "30", "--yield-weight", "30", "--contact-weight", "30",
                  "--out", str(tmp_path / "tuned")]) == 0
     config = json.loads((tmp_path / "tuned" / "config.json").read_text())["train_config"]
     trained = read_checkpoint(base)["config"]
@@ -755,6 +756,7 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
     assert config["anneal_epochs"] == 0.0 and config["feasibility_weight"] == 1.0
     assert config["braking_weight"] is None
     assert config["stop_line_weight"] == 30.0 and config["yield_weight"] == 30.0
+    assert config["contact_weight"] == 30.0
     # What the stage does not set it inherits: the frame and the perturbation.
     assert config["model"]["frame"] == "route" and config["perturb_share"] == 0.3
     assert len(config["init_sha256"]) == 64
@@ -781,6 +783,7 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
                           ([*common, "--braking-weight", "30"], "need the route frame"),
                           ([*common, "--stop-line-weight", "1"], "need the route frame"),
                           ([*common, "--yield-weight", "1"], "need the route frame"),
+                          ([*common, "--contact-weight", "1"], "need the route frame"),
                           ([*common, "--yield-weight", "101"], "from 0 to 100"),
                           ([*common, "--permissive-foe-repeats", "0"], "from 1 to 100"),
                           ([*common, "--permissive-foe-repeats", "3"], "pass --foes too"),
