@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from inttrajsim.cli import main
-from inttrajsim.dataset import recording_exemplars
+from inttrajsim.dataset import partner_futures, recording_exemplars
 from inttrajsim.errors import InputError
 from inttrajsim.features import SIGNAL_CLASSES
 from inttrajsim.open_loop import exemplar_tensors, gather
@@ -530,7 +530,7 @@ def test_configs_of_older_checkpoints_load_and_removed_options_are_refused_unles
     old.update(REMOVED_OPTIONS)
     old["model"].update(REMOVED_MODEL_OPTIONS)
     config = TrainConfig.from_dict(old)
-    assert not config.drop_forced_stops and config.penalty_weights == (0.0,) * 5
+    assert not config.drop_forced_stops and config.penalty_weights == (0.0, 0.0, 0.0, 0.0)
     for key, value in (("leader_weight", 30.0), ("braking_limit", 4.0),
                        ("creep_min_speed", 0.001), ("braking_leader_repeats", 10)):
         with pytest.raises(ValueError, match=f"removed option {key}"):
@@ -584,32 +584,33 @@ def test_the_kinematic_penalty_counts_backward_millimetres_and_braking_beyond_su
     with torch.no_grad():
         plain, _ = route.loss(batch, 1.0, torch.Generator().manual_seed(0))
         weighted, stats = route.loss(batch, 1.0, torch.Generator().manual_seed(0),
-                                     RulePenalty((1.0, 1.0, 0.0, 0.0, 0.0)))
+                                     RulePenalty((1.0, 1.0, 0.0, 0.0)))
         backward_only, _ = route.loss(batch, 1.0, torch.Generator().manual_seed(0),
-                                      RulePenalty((1.0, 0.0, 0.0, 0.0, 0.0)))
+                                      RulePenalty((1.0, 0.0, 0.0, 0.0)))
     assert float(weighted) == pytest.approx(float(plain) + stats["feasibility"], rel=1e-4)
     assert float(plain) <= float(backward_only) <= float(weighted)
     with pytest.raises(ValueError, match="route frame"):
-        make("inttrajsim").loss(batch, 1.0, None, RulePenalty((1.0, 1.0, 0.0, 0.0, 0.0)))
-    with pytest.raises(ValueError, match="4 penalty weights"):
-        RulePenalty((1.0,) * 4)
+        make("inttrajsim").loss(batch, 1.0, None, RulePenalty((1.0, 1.0, 0.0, 0.0)))
+    with pytest.raises(ValueError, match="5 penalty weights"):
+        RulePenalty((1.0,) * 5)
 
 
-def test_the_contact_term_counts_footprint_penetration_along_the_plan():
+def test_contact_depth_counts_footprint_penetration_along_a_future():
     """Known answers (route frame, 5 m x 1.8 m boxes behind the front bumper): a standing
     leader whose front is 4 m ahead overlaps the standing actor by 1 m (paid 1 m plus the 0.3 m
     margin at every step); 5.0 m ahead the boxes just touch (the margin alone); 5.5 m ahead,
     beside in the next lane (3.2 m left) or unknown, nothing. A crossing foe at right angles
-    whose box covers the actor's front metre pays 1 m + margin. The gradient pushes the plan
-    back."""
-    from inttrajsim.penalties import CONTACT_MARGIN_M, contact_depth
+    whose box covers the actor's front metre pays 1 m + margin. Its gradient pushes the
+    future back."""
+    from inttrajsim.open_loop import CONTACT_MARGIN_M, contact_depth
 
     def framed(partner_xy, partner_heading, known=True, mean=None):
-        t = 20
-        mean = torch.zeros(1, t, 2) if mean is None else mean
-        return {"history": torch.zeros(1, 20, 6),
-                "partner_future": torch.tensor(partner_xy).float().view(1, 1, 1, 2).expand(1, 4, t, 2),
-                "partner_heading": torch.tensor(partner_heading).float().view(1, 1, 1, 2).expand(1, 4, t, 2),
+        def every_step(xy):
+            return torch.tensor(xy).float().view(1, 1, 1, 2).expand(1, 4, 20, 2)
+
+        mean = torch.zeros(1, 20, 2) if mean is None else mean
+        return {"history": torch.zeros(1, 20, 6), "partner_future": every_step(partner_xy),
+                "partner_heading": every_step(partner_heading),
                 "partner_known": torch.tensor([[known, False, False, False]])}, mean
 
     for xy, heading, known, paid in (((4.0, 0.0), (1.0, 0.0), True, 1.0 + CONTACT_MARGIN_M),
@@ -630,7 +631,6 @@ def test_partners_are_the_exemplars_their_slots_show_at_the_same_step():
     second as its neighbour 4 m ahead and a vehicle that is no exemplar (none known); the
     partner's logged future, relative to the actor, and its headings (the last one where it
     stands) are the partner's own; the same position at another step is no partner."""
-    from inttrajsim.dataset import partner_futures
     from inttrajsim.features import feature_shapes
 
     arrays = {k: np.zeros((4, *shape), dtype) for k, (shape, dtype) in feature_shapes().items()}
@@ -650,6 +650,19 @@ def test_partners_are_the_exemplars_their_slots_show_at_the_same_step():
     np.testing.assert_allclose(out["partner_future"][0, 0], future[1] + [4.0, 0.0])
     np.testing.assert_allclose(out["partner_heading"][0, 0], np.tile([1.0, 0.0], (20, 1)))
     assert not out["partner_future"][1:].any()
+
+
+def test_sumos_own_futures_never_drive_into_their_partners(short_recording, imap):
+    """SUMO's recording on the `paper` plan: no exemplar's logged future comes within the
+    0.3 m margin of a neighbour's or foe's logged future, though most partners are found; a
+    margin beyond SUMO's 2.5 m standstill gap sees its queues."""
+    from inttrajsim.open_loop import logged_contact
+
+    arrays = recording_exemplars(short_recording, imap).arrays
+    partners = partner_futures(arrays)
+    assert partners["partner_known"][:, 0].sum() > 0.8 * arrays["neighbour_mask"][:, 0].sum()
+    assert not logged_contact(arrays, partners=partners).any()
+    assert logged_contact(arrays, margin=3.0, partners=partners).any()
 
 
 def test_the_stop_line_term_counts_metres_a_plan_could_not_stop_by_a_holding_line():
@@ -732,8 +745,7 @@ def test_the_exemplars_repeated_for_yielding_are_permissive_greens_that_show_a_f
 
 def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordings, tmp_path,
                                                                          monkeypatch, capsys):
-    """`train --fine-tune best.pt --epochs 1 --feasibility-weight 1 ...` (every penalty term,
-    contact too): the recipe of the
+    """`train --fine-tune best.pt --epochs 1 --feasibility-weight 1`: the recipe of the
     checkpoint, its decayed learning rate, no annealing, the penalty in the metrics and the
     start checkpoint's sha256 in the config; another start checkpoint is refused."""
     import json
@@ -747,7 +759,7 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
                  str(tmp_path / "base")]) == 0
     base = tmp_path / "base" / "best.pt"
     assert main(["train", *common, "--fine-tune", str(base), "--feasibility-weight", "1",
-                 "--stop-line-weight", "30", "--yield-weight", "30", "--contact-weight", "30",
+                 "--stop-line-weight", "30", "--yield-weight", "30",
                  "--out", str(tmp_path / "tuned")]) == 0
     config = json.loads((tmp_path / "tuned" / "config.json").read_text())["train_config"]
     trained = read_checkpoint(base)["config"]
@@ -756,7 +768,6 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
     assert config["anneal_epochs"] == 0.0 and config["feasibility_weight"] == 1.0
     assert config["braking_weight"] is None
     assert config["stop_line_weight"] == 30.0 and config["yield_weight"] == 30.0
-    assert config["contact_weight"] == 30.0
     # What the stage does not set it inherits: the frame and the perturbation.
     assert config["model"]["frame"] == "route" and config["perturb_share"] == 0.3
     assert len(config["init_sha256"]) == 64
@@ -783,7 +794,6 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_is_recorded(recordi
                           ([*common, "--braking-weight", "30"], "need the route frame"),
                           ([*common, "--stop-line-weight", "1"], "need the route frame"),
                           ([*common, "--yield-weight", "1"], "need the route frame"),
-                          ([*common, "--contact-weight", "1"], "need the route frame"),
                           ([*common, "--yield-weight", "101"], "from 0 to 100"),
                           ([*common, "--permissive-foe-repeats", "0"], "from 1 to 100"),
                           ([*common, "--permissive-foe-repeats", "3"], "pass --foes too"),

@@ -67,7 +67,6 @@ class TrainConfig:
     stop_line_weight: float = 0.0
     yield_weight: float = 0.0
     yield_everywhere: bool = False
-    contact_weight: float = 0.0
     permissive_foe_repeats: int = 1
     # sha256 of the checkpoint whose weights a fine-tuning run started from; None for a run
     # from freshly initialised weights.
@@ -80,11 +79,10 @@ class TrainConfig:
             raise ValueError("; ".join(found))
 
     @property
-    def penalty_weights(self) -> tuple[float, float, float, float, float]:
+    def penalty_weights(self) -> tuple[float, float, float, float]:
         """The kinematic penalty's weights (:data:`.penalties.PENALTY_TERMS`)."""
         braking = self.feasibility_weight if self.braking_weight is None else self.braking_weight
-        return (self.feasibility_weight, braking, self.stop_line_weight, self.yield_weight,
-                self.contact_weight)
+        return (self.feasibility_weight, braking, self.stop_line_weight, self.yield_weight)
 
     def to_dict(self) -> dict:
         return asdict(self)

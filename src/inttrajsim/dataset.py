@@ -146,8 +146,8 @@ def recording_exemplars(recording: Recording, imap: IntersectionMap,
     return ExemplarSet(out, meta_out)
 
 
-#: The vehicles whose logged futures an exemplar's contact term reads (:mod:`.penalties`): its
-#: neighbours, then its foes.
+#: The vehicles whose logged futures an exemplar's contact is measured against
+#: (:func:`.open_loop.logged_contact`): its neighbours, then its foes.
 PARTNER_SLOTS = N_NEIGHBOURS + N_FOES
 #: A partner is the exemplar of the same step within this distance (m, each axis) of where the
 #: slot shows it: the features store both positions in float32, about 1e-5 m apart.
@@ -155,13 +155,13 @@ PARTNER_MATCH_M = 0.05
 
 
 def partner_futures(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The logged futures of every exemplar's neighbours and foes, for the training's contact
-    term: ``partner_future`` (E, 4, 20, 2) float32, each partner's next positions relative to
-    the actor's current one (world axes); ``partner_heading`` (E, 4, 20, 2) float32, its unit
-    heading at each (its step's direction where longer than
-    :data:`.features.HEADING_MIN_STEP`, else the last one, starting from its own heading
-    feature); ``partner_known`` (E, 4) bool. A partner is known where it is itself an
-    exemplar of the same step (a vehicle that leaves within 2 s has no logged future here)."""
+    """The logged futures of every exemplar's neighbours and foes, for
+    :func:`.open_loop.logged_contact`: ``partner_future`` (E, 4, 20, 2) float32, each
+    partner's next positions relative to the actor's current one (world axes);
+    ``partner_heading`` (E, 4, 20, 2) float32, its unit heading at each (its step's direction
+    where longer than :data:`.features.HEADING_MIN_STEP`, else the last one, starting from its
+    own heading feature); ``partner_known`` (E, 4) bool. A partner is known where it is itself
+    an exemplar of the same step (a vehicle that leaves within 2 s has no logged future here)."""
     relative = np.concatenate([arrays["neighbours"][:, :, -1, :2], arrays["foes"][:, :, -1, :2]],
                               axis=1).astype(np.float64)
     shown = np.concatenate([arrays["neighbour_mask"] & arrays["neighbour_step_mask"][:, :, -1],

@@ -92,7 +92,7 @@ def axis_overlaps(d, ua, ub, half_length: float, half_width: float) -> list:
     """The separating-axis test's four overlaps (:func:`penetration` is their minimum) of boxes
     A and B of the given half extents, ``d`` from A's centre to B's, ``ua``, ``ub`` their unit
     headings (..., 2). Arithmetic on components only, so that numpy arrays and torch tensors
-    (the training's contact term, :mod:`.penalties`) share it."""
+    (:func:`.open_loop.contact_depth`) share it."""
     def dot(p, q):
         return p[..., 0] * q[..., 0] + p[..., 1] * q[..., 1]
 

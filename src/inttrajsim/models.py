@@ -197,8 +197,8 @@ def _rotate_pairs(x: torch.Tensor, rotation: torch.Tensor, pairs: int,
 
 
 def to_route_frame(batch: Batch, rotation: torch.Tensor) -> Batch:
-    """The relative inputs of ``batch`` in each actor's frame (``future`` and the contact
-    term's partner futures too, if present)."""
+    """The relative inputs of ``batch`` in each actor's frame (``future`` and the partners'
+    futures and headings of :func:`.open_loop.logged_contact` too, if present)."""
     out = dict(batch)
     out["history"] = _rotate_pairs(batch["history"], rotation, 3, (HISTORY_STEPS,))
     out["neighbours"] = _rotate_pairs(batch["neighbours"], rotation, 3,
@@ -210,7 +210,7 @@ def to_route_frame(batch: Batch, rotation: torch.Tensor) -> Batch:
     out["lanes"] = torch.cat([rotate(lanes[..., :2], rotation), lanes[..., 2:3],
                               rotate(lanes[..., 3:5], rotation, inverse=True)], -1)
     out["signal"] = _rotate_pairs(batch["signal"], rotation, 2)
-    for key in ("future", "partner_future", "partner_heading"):  # targets (training only)
+    for key in ("future", "partner_future", "partner_heading"):  # not inputs: no graph node
         if key in batch:
             out[key] = rotate(batch[key], rotation)
     return out

@@ -13,6 +13,10 @@ are reported beside the closed-loop metrics. Definitions, per exemplar then aver
   (one hypothesis) and it has no NLL.
 
 The same :func:`open_loop_metrics` validates every training epoch.
+
+:func:`logged_contact` asks another open-loop question, for issue 26: does a future (the
+logged one, or a model's most likely mode) drive the vehicle's footprint into the footprint of
+a neighbour or foe along that vehicle's own logged future (:func:`contact_depth`)?
 """
 
 from __future__ import annotations
@@ -22,12 +26,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from tqdm import tqdm
 
-from .features import FUTURE_STEPS, Features
+from .dataset import partner_futures
+from .features import FUTURE_STEPS, HEADING_MIN_STEP, Features
 from .fileio import atomic_write
-from .models import Batch, TrajectoryModel
-from .constants import STEP_LENGTH
+from .footprints import axis_overlaps
+from .models import Batch, TrajectoryModel, rotate, route_rotation, to_route_frame
+from .constants import STEP_LENGTH, VEHICLE_LENGTH, VEHICLE_WIDTH
 from .registry import DRIVERS
 
 #: Exemplars per forward pass when all 25 modes are decoded (25 x this many sequences).
@@ -38,6 +45,11 @@ CONSTANT_VELOCITY = DRIVERS["constant-velocity"].name
 COLUMNS = ("predictor", "exemplars", "ade", "fde", "min_ade_25", "min_fde_25", "nll",
            "checkpoint", "data_sha256")
 _TENSOR_KEYS = (*Features.names(), "future")
+#: Footprints closer than this (m, along the separating axis) count as contact of a future
+#: with a partner's logged one: a margin for the loop's own errors.
+CONTACT_MARGIN_M = 0.3
+#: A history speed (m/s) below which the actor's current heading is its route's direction.
+_HEADING_SPEED = 0.5
 
 
 def exemplar_tensors(arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
@@ -99,3 +111,64 @@ def write_table(rows: list[dict], path: Path) -> Path:
                                      "" if isinstance(v, float) else v) for k, v in row.items()})
 
     return atomic_write(path, write)
+
+
+def mean_headings(mean: torch.Tensor, last_velocity: torch.Tensor) -> torch.Tensor:
+    """Unit headings (B, T, 2) along a future ``mean`` (B, T, 2, route frame): each step's
+    direction where longer than :data:`.features.HEADING_MIN_STEP`, else the last one,
+    starting from the direction of ``last_velocity`` (B, 2) or, slower than 0.5 m/s, the
+    route's (x)."""
+    speed = torch.linalg.vector_norm(last_velocity, dim=-1, keepdim=True)
+    heading = torch.where(speed > _HEADING_SPEED, last_velocity / speed.clamp(min=1e-6),
+                          last_velocity.new_tensor([1.0, 0.0]))
+    previous, out = torch.zeros_like(mean[:, 0]), []
+    for t in range(mean.shape[1]):
+        step = mean[:, t] - previous
+        length = torch.linalg.vector_norm(step, dim=-1, keepdim=True)
+        heading = torch.where(length > HEADING_MIN_STEP, step / length.clamp(min=1e-6), heading)
+        out.append(heading)
+        previous = mean[:, t]
+    return torch.stack(out, 1)
+
+
+def contact_depth(framed: Batch, mean: torch.Tensor, margin: float = CONTACT_MARGIN_M
+                  ) -> torch.Tensor:
+    """Per row (B,): over the steps of the future ``mean`` (B, T, 2, route frame), the mean of
+    the summed penetration depths plus ``margin`` (where positive) of the actor's footprint (a
+    :data:`.constants.VEHICLE_LENGTH` x :data:`.constants.VEHICLE_WIDTH` box behind its front
+    bumper, along :func:`mean_headings`) into each known partner's footprint along its logged
+    future (``partner_future``, ``partner_heading``, ``partner_known``: route frame)."""
+    half_length, half_width = VEHICLE_LENGTH / 2, VEHICLE_WIDTH / 2
+    heading = mean_headings(mean, framed["history"][:, -1, 2:4]).unsqueeze(1)  # (B, 1, T, 2)
+    other = framed["partner_heading"]  # (B, 4, T, 2)
+    d = ((framed["partner_future"] - half_length * other)
+         - (mean.unsqueeze(1) - half_length * heading))
+    depth = torch.stack(axis_overlaps(d, heading, other, half_length, half_width)).amin(0)
+    paid = F.relu(depth + margin) * framed["partner_known"].unsqueeze(-1)
+    return paid.sum(1).mean(-1)
+
+
+def logged_contact(arrays: dict[str, np.ndarray], model: TrajectoryModel | None = None,
+                   index: np.ndarray | None = None, margin: float = CONTACT_MARGIN_M,
+                   partners: dict[str, np.ndarray] | None = None, batch_size: int = EVAL_BATCH
+                   ) -> np.ndarray:
+    """:func:`contact_depth` (len(index),) of the exemplars ``index`` (default: all) of an
+    ExemplarSet's ``arrays``: of each one's logged future (``model`` None) or of ``model``'s
+    most likely mode, against its partners' logged futures (``partners``: those of
+    :func:`.dataset.partner_futures`, computed if not given)."""
+    partners = partner_futures(arrays) if partners is None else partners
+    index = np.arange(len(arrays["step"])) if index is None else np.asarray(index)
+    if model is not None:
+        model.eval()
+    out = []
+    with torch.no_grad():
+        for lo in range(0, len(index), batch_size):
+            rows = index[lo:lo + batch_size]
+            batch = {k: torch.from_numpy(np.asarray(arrays[k][rows])) for k in _TENSOR_KEYS}
+            batch.update({k: torch.from_numpy(v[rows]) for k, v in partners.items()})
+            rotation = route_rotation(batch)
+            framed = to_route_frame(batch, rotation)
+            future = (framed["future"] if model is None
+                      else rotate(model.most_likely(batch), rotation))
+            out.append(contact_depth(framed, future, margin).numpy())
+    return np.concatenate(out) if out else np.empty(0)

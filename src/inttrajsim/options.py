@@ -95,9 +95,6 @@ OPTIONS: tuple[Option, ...] = (
            **_WEIGHT),
     Option("yield_everywhere", "yield_everywhere", bool, "the yield term wherever the logged "
            "future rests, not only at a permissive green"),
-    Option("contact_weight", "contact_weight", help="weight of its contact term: the footprint "
-           "along the trained mode's mean stays clear of each neighbour's and foe's footprint "
-           "along its logged future (route frame)", **_WEIGHT),
     Option("permissive_foe_repeats", "permissive_foe_repeats", int, "times as often as the "
            "others an exemplar at a permissive green that shows a foe is drawn (needs --foes)",
            low=1, high=MAX_REPEATS),
@@ -117,8 +114,7 @@ def problems(config: Any) -> list[str]:
     found = [p for p in (o.check(get(config, o)) for o in OPTIONS) if p]
     if found:
         return found
-    weights = ("feasibility_weight", "braking_weight", "stop_line_weight", "yield_weight",
-               "contact_weight")
+    weights = ("feasibility_weight", "braking_weight", "stop_line_weight", "yield_weight")
     if any((get(config, BY_NAME[w]) or 0) > 0 for w in weights) and config.model.frame != "route":
         found.append(f"{', '.join('--' + w.replace('_', '-') for w in weights)} need the route "
                      f"frame: pass --frame route")

@@ -11,12 +11,9 @@ forward along the route, relative to the current position):
   at the limit from its last speed must still stop the vehicle by the line (or no later than
   the logged future would), so braking earlier than SUMO's late, hard-braking driver pays;
 * overrunning a yield point (:func:`held_yield_point`): where the logged future comes to rest
-  (at a permissive green, or wherever it rests), the mean must end able to stop there;
-* contact (:func:`contact_depth`): the actor's footprint along the mean must stay clear, by
-  :data:`CONTACT_MARGIN_M`, of each neighbour's and foe's footprint along its logged future
-  (:func:`.dataset.partner_futures`).
+  (at a permissive green, or wherever it rests), the mean must end able to stop there.
 
-:class:`RulePenalty` weighs the five terms; :meth:`.models.TrajectoryModel.loss` adds it to the
+:class:`RulePenalty` weighs the four terms; :meth:`.models.TrajectoryModel.loss` adds it to the
 CVAE objective. The recipes that use it are in docs/recipes.md.
 """
 
@@ -28,9 +25,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from .constants import STEP_LENGTH, SUMO_DECEL, VEHICLE_LENGTH, VEHICLE_WIDTH
-from .features import HEADING_MIN_STEP, PERMISSIVE_CLASS, SIGNAL_CLASSES
-from .footprints import axis_overlaps
+from .constants import STEP_LENGTH, SUMO_DECEL
+from .features import PERMISSIVE_CLASS, SIGNAL_CLASSES
 
 Batch = dict[str, torch.Tensor]
 
@@ -41,14 +37,8 @@ EXCESS_DECEL_SCALE = 1.0
 STOP_LINE_SCALE_M = 1.0
 #: A logged future whose last step's forward speed is below this (m/s) ends at rest.
 REST_SPEED = 0.3
-#: Footprints closer than this (m, along the separating axis) count as contact in training: a
-#: margin for the loop's own errors.
-CONTACT_MARGIN_M = 0.3
-#: A history speed (m/s) below which the actor's current heading is its route's direction.
-_HEADING_SPEED = 0.5
-#: The terms of :class:`RulePenalty`: backward travel, braking, stop-line and yield overruns
-#: (:func:`kinematic_penalty`) and contact (:func:`contact_depth`).
-PENALTY_TERMS = ("backward", "braking", "stop_line", "yield", "contact")
+#: Columns of :func:`kinematic_penalty`: backward travel, braking, stop-line and yield overruns.
+PENALTY_TERMS = ("backward", "braking", "stop_line", "yield")
 
 
 def stopping_point(future: torch.Tensor) -> torch.Tensor:
@@ -108,41 +98,6 @@ def kinematic_penalty(mean: torch.Tensor, last_velocity: torch.Tensor,
     return torch.stack([backward, excess / EXCESS_DECEL_SCALE, *overruns], dim=-1)
 
 
-def mean_headings(mean: torch.Tensor, last_velocity: torch.Tensor) -> torch.Tensor:
-    """Unit headings (B, T, 2) along a future ``mean`` (B, T, 2, route frame), no gradient:
-    each step's direction where longer than :data:`.features.HEADING_MIN_STEP`, else the last
-    one, starting from the direction of ``last_velocity`` (B, 2) or, slower than 0.5 m/s, the
-    route's (x)."""
-    mean = mean.detach()
-    speed = torch.linalg.vector_norm(last_velocity, dim=-1, keepdim=True)
-    heading = torch.where(speed > _HEADING_SPEED, last_velocity / speed.clamp(min=1e-6),
-                          last_velocity.new_tensor([1.0, 0.0]))
-    previous, out = torch.zeros_like(mean[:, 0]), []
-    for t in range(mean.shape[1]):
-        step = mean[:, t] - previous
-        length = torch.linalg.vector_norm(step, dim=-1, keepdim=True)
-        heading = torch.where(length > HEADING_MIN_STEP, step / length.clamp(min=1e-6), heading)
-        out.append(heading)
-        previous = mean[:, t]
-    return torch.stack(out, 1)
-
-
-def contact_depth(framed: Batch, mean: torch.Tensor) -> torch.Tensor:
-    """Per row (B,): over the steps of the future ``mean`` (B, T, 2, route frame), the mean of
-    the summed penetration depths plus :data:`CONTACT_MARGIN_M` (where positive) of the actor's
-    footprint (a :data:`.constants.VEHICLE_LENGTH` x :data:`.constants.VEHICLE_WIDTH` box behind
-    its front bumper, along :func:`mean_headings`) into each known partner's footprint along
-    its logged future (``partner_future``, ``partner_heading``, ``partner_known``)."""
-    half_length, half_width = VEHICLE_LENGTH / 2, VEHICLE_WIDTH / 2
-    heading = mean_headings(mean, framed["history"][:, -1, 2:4]).unsqueeze(1)  # (B, 1, T, 2)
-    other = framed["partner_heading"]  # (B, 4, T, 2)
-    d = ((framed["partner_future"] - half_length * other)
-         - (mean.unsqueeze(1) - half_length * heading))
-    depth = torch.stack(axis_overlaps(d, heading, other, half_length, half_width)).amin(0)
-    paid = F.relu(depth + CONTACT_MARGIN_M) * framed["partner_known"].unsqueeze(-1)
-    return paid.sum(1).mean(-1)
-
-
 @dataclass(frozen=True)
 class RulePenalty:
     """The weighted :func:`kinematic_penalty` of a training run (weights in the order of
@@ -150,7 +105,7 @@ class RulePenalty:
     rests). Called with a route-frame batch and the trained mode's mean, it gives the batch
     mean of the weighted sum and the unweighted sum for the training log."""
 
-    weights: tuple[float, float, float, float, float]
+    weights: tuple[float, float, float, float]
     yield_everywhere: bool = False
 
     def __post_init__(self) -> None:
@@ -167,9 +122,6 @@ class RulePenalty:
         yield_point = (held_yield_point(framed, self.yield_everywhere)
                        if self.weights[3] > 0 else None)
         terms = kinematic_penalty(mean, framed["history"][:, -1, 2:4], stop_line,
-                                  yield_point)
-        contact = (contact_depth(framed, mean) if self.weights[4] > 0
-                   else torch.zeros_like(terms[:, 0]))
-        terms = torch.cat([terms, contact.unsqueeze(1)], 1).mean(0)
+                                  yield_point).mean(0)
         weighted = (terms * torch.tensor(self.weights, device=terms.device)).sum()
         return weighted, float(terms.detach().sum())

@@ -91,6 +91,4 @@ def perturb(batch: Batch, share: float, generator: torch.Generator) -> Batch:
     horizon = batch["future"].shape[1]
     back = torch.arange(1, horizon + 1, device=device, dtype=torch.float32) / horizon
     out["future"] = batch["future"] - d[:, None] * back[None, :, None]
-    if "partner_future" in batch:  # the others' logged futures, seen from the drifted actor
-        out["partner_future"] = batch["partner_future"] - d[:, None, None]
     return out

@@ -212,7 +212,7 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
            device: str | torch.device,
            resume: str | Path | None, progress: bool, threads: int | None,
            init: str | Path | None, recipe: dict | None) -> dict:
-    from .dataset import load_exemplars, partner_futures
+    from .dataset import load_exemplars
 
     dev = resolve_device(device)
     ckpt, threads = _checked_resume(config, out, resume, threads)
@@ -243,8 +243,6 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
                          f"{', '.join(map(str, dirs))}: pass the --data it was trained on "
                          f"first, in its order, then any recordings to add")
     train_idx, val_idx = _split(config, dirs, sets)
-    # The contact term's partners, each recording's of its own scenes (before the joining).
-    partners = [partner_futures(ex.arrays) for ex in sets] if config.contact_weight > 0 else []
     # Each recording's copy of an array is let go as soon as it is joined: the peak memory of
     # several recordings stays near their joined size.
     arrays = sets[0].arrays if len(sets) == 1 else {
@@ -254,8 +252,6 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
         train_idx = np.concatenate([train_idx,
                                     np.repeat(chosen, config.permissive_foe_repeats - 1)])
     tensors = exemplar_tensors(arrays)
-    for key in list(partners[0]) if partners else ():
-        tensors[key] = torch.from_numpy(np.concatenate([p.pop(key) for p in partners]))
 
     torch.manual_seed(config.seed)
     model = build_model(config.model).to(dev)
