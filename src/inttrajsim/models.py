@@ -210,7 +210,7 @@ def to_route_frame(batch: Batch, rotation: torch.Tensor) -> Batch:
     out["lanes"] = torch.cat([rotate(lanes[..., :2], rotation), lanes[..., 2:3],
                               rotate(lanes[..., 3:5], rotation, inverse=True)], -1)
     out["signal"] = _rotate_pairs(batch["signal"], rotation, 2)
-    for key in ("future", "partner_future", "partner_heading"):  # not inputs: no graph node
+    for key in ("future", "partner_future", "partner_heading"):  # never in the loop's graph
         if key in batch:
             out[key] = rotate(batch[key], rotation)
     return out
