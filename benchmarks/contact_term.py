@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from inttrajsim.checkpoint import load_checkpoint
-from inttrajsim.dataset import load_exemplars, partner_futures
+from inttrajsim.dataset import load_exemplars, partner_futures, partners_shown
 from inttrajsim.open_loop import CONTACT_MARGIN_M, logged_contact
 
 
@@ -41,9 +41,7 @@ def main() -> None:
         depth = logged_contact(arrays, index=index, margin=margin, partners=partners)
         print(f"logged futures, margin {margin:g} m: {np.mean(depth > 0):.4%} of {len(index):,} "
               f"exemplars pay (mean {depth.mean():.5f}, max {depth.max():.3f})")
-    shown = np.concatenate([arrays["neighbour_mask"] & arrays["neighbour_step_mask"][:, :, -1],
-                            arrays["foe_mask"] & arrays["foe_step_mask"][:, :, -1]], axis=1)
-    print(f"partner slots shown {shown.sum(0).tolist()}, known "
+    print(f"partner slots shown {partners_shown(arrays).sum(0).tolist()}, known "
           f"{partners['partner_known'].sum(0).tolist()} (neighbours 1, 2, foes 1, 2; all "
           f"{n:,} exemplars)")
     if args.checkpoint:

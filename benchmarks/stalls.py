@@ -24,11 +24,12 @@ import numpy as np
 import torch
 
 from inttrajsim.closed_loop import simulate
+from inttrajsim.constants import STEP_LENGTH
 from inttrajsim.dataset import load_exemplars, recording_exemplars
 from inttrajsim.drivers import make_driver
 from inttrajsim.features import PERMISSIVE_CLASS, SIGNAL_CLASSES
 from inttrajsim.intersection_map import IntersectionMap
-from inttrajsim.models import to_batch
+from inttrajsim.open_loop import exemplar_tensors, gather
 from inttrajsim.scales import eval_seed
 from inttrajsim.scenario import Scenario, generate_demand, load_plan
 
@@ -81,6 +82,7 @@ def main() -> None:
         if not capped:
             continue
         ex = recording_exemplars(rollout, imap)
+        tensors, model = exemplar_tensors(ex.arrays), driver.model.eval()
         names = ex.meta["vehicle_ids"]
         frame = rollout.frame
         for vid in capped:
@@ -93,7 +95,7 @@ def main() -> None:
             others = frame[frame["step"].isin(own["step"][own["signal"].isin(["g", "G"])])
                            & (frame["vehicle_id"] != vid)]
             print(f"  {vid} ({own['approach'].iloc[0]} {own['maneuver'].iloc[0]}): "
-                  f"{len(own) / 10:.0f} s in the study area, lanes "
+                  f"{len(own) * STEP_LENGTH:.0f} s in the study area, lanes "
                   f"{' '.join(dict.fromkeys(own['lane_id']))}; stood from "
                   f"({own['x'].iloc[-1]:.1f}, {own['y'].iloc[-1]:.1f}) m, speed under "
                   f"{own['speed'].iloc[len(own) // 2:].max():.2f} m/s over its second half; "
@@ -102,11 +104,8 @@ def main() -> None:
                   f"{others['vehicle_id'].nunique()} other vehicles")
             if not len(rows):
                 continue
-            batch = to_batch({k: ex.arrays[k][rows] for k in ex.arrays
-                              if k not in ("future", "step", "vehicle", "movement")})
-            model = driver.model.eval()
             with torch.no_grad():
-                mixture = model.mixture(batch)
+                mixture = model.mixture(gather(tensors, rows, torch.device("cpu")))
             p = mixture.log_pi.exp()
             stays = torch.linalg.vector_norm(mixture.world_mean[:, :, -1], dim=-1) < STAYS_M
             best = p.argmax(-1)

@@ -488,14 +488,12 @@ class _Loop:
                                             fleet.distance, fleet.route_offset).tolist()):
                 set_speed(vid, v)
             return
-        kept = own[finite]
-        fleet.xy[kept], fleet.heading[kept] = nxt[finite], new_heading[finite]
-        fleet.distance[kept] = distance[finite]
-        speed = np.maximum((along - (route_distance - fleet.route_offset[own])) / STEP_LENGTH,
-                           0.0)
-        for vid, ok, v in zip(vids, finite.tolist(), speed.tolist()):
+        speed = iter(_follow(own[finite], nxt[finite], new_heading[finite], distance[finite],
+                             along[finite], route_distance[finite], fleet.xy, fleet.heading,
+                             fleet.distance, fleet.route_offset).tolist())
+        for vid, ok in zip(vids, finite.tolist()):
             if ok:
-                set_speed(vid, v)
+                set_speed(vid, next(speed))
             else:
                 self.remove(vid, "invalid_prediction")
 

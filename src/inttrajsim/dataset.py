@@ -154,6 +154,13 @@ PARTNER_SLOTS = N_NEIGHBOURS + N_FOES
 PARTNER_MATCH_M = 0.05
 
 
+def partners_shown(arrays: dict[str, np.ndarray]) -> np.ndarray:
+    """(E, 4) bool: which partner slots (neighbours, then foes) of each exemplar show a
+    vehicle present now."""
+    return np.concatenate([arrays["neighbour_mask"] & arrays["neighbour_step_mask"][:, :, -1],
+                           arrays["foe_mask"] & arrays["foe_step_mask"][:, :, -1]], axis=1)
+
+
 def partner_futures(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The logged futures of every exemplar's neighbours and foes, for
     :func:`.open_loop.logged_contact`: ``partner_future`` (E, 4, 20, 2) float32, each
@@ -164,8 +171,7 @@ def partner_futures(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     an exemplar of the same step (a vehicle that leaves within 2 s has no logged future here)."""
     relative = np.concatenate([arrays["neighbours"][:, :, -1, :2], arrays["foes"][:, :, -1, :2]],
                               axis=1).astype(np.float64)
-    shown = np.concatenate([arrays["neighbour_mask"] & arrays["neighbour_step_mask"][:, :, -1],
-                            arrays["foe_mask"] & arrays["foe_step_mask"][:, :, -1]], axis=1)
+    shown = partners_shown(arrays)
     step = np.asarray(arrays["step"])
     order = np.argsort(step, kind="stable")
     bounds = np.flatnonzero(np.r_[True, step[order][1:] != step[order][:-1], True])

@@ -157,15 +157,15 @@ def logged_contact(arrays: dict[str, np.ndarray], model: TrajectoryModel | None 
     most likely mode, against its partners' logged futures (``partners``: those of
     :func:`.dataset.partner_futures`, computed if not given)."""
     partners = partner_futures(arrays) if partners is None else partners
+    tensors = {**exemplar_tensors(arrays),
+               **{k: torch.from_numpy(v) for k, v in partners.items()}}
     index = np.arange(len(arrays["step"])) if index is None else np.asarray(index)
     if model is not None:
         model.eval()
     out = []
     with torch.no_grad():
         for lo in range(0, len(index), batch_size):
-            rows = index[lo:lo + batch_size]
-            batch = {k: torch.from_numpy(np.asarray(arrays[k][rows])) for k in _TENSOR_KEYS}
-            batch.update({k: torch.from_numpy(v[rows]) for k, v in partners.items()})
+            batch = gather(tensors, index[lo:lo + batch_size], torch.device("cpu"))
             rotation = route_rotation(batch)
             framed = to_route_frame(batch, rotation)
             future = (framed["future"] if model is None
