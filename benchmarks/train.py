@@ -85,7 +85,7 @@ def bench_model(name: str, tensors: dict, device: torch.device, steps: int) -> N
         modes_rate = 1024 / (time.perf_counter() - start)
         loop = gather(tensors, rng.integers(0, n, LOOP_ACTORS), device)
         torch_ms = _per_call_ms(lambda: model.most_likely(loop, steps=1), sync)
-    graph = OnnxPlan(model.cpu(), sample=False, threads=torch.get_num_threads())
+    graph = OnnxPlan(model.cpu(), None, threads=torch.get_num_threads())
     arrays = {k: v.cpu().numpy() for k, v in loop.items()}
     onnx_ms = _per_call_ms(lambda: graph(arrays), sync)
     print(f"{name}: training {train_rate:,.0f} exemplars/s (batch {config.batch_size}, "

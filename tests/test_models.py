@@ -317,6 +317,40 @@ def test_the_loops_onnx_graph_computes_what_the_pytorch_model_does(name, sample,
         np.testing.assert_allclose(graph(arrays), expected.numpy(), atol=1e-5, rtol=0)
 
 
+@pytest.mark.parametrize("sample", [False, True], ids=["most-likely", "sample"])
+def test_a_call_without_foes_runs_the_foe_free_graph_to_the_same_numbers(sample, batch):
+    """A model that reads foes has a second graph without the foe encoder: a call in which no
+    row shows a foe runs it, and gets the full graph's numbers bit for bit (and the PyTorch
+    model's); a call with a foe runs the full graph."""
+    from inttrajsim.model_driver import SAMPLING, OnnxPlan
+
+    model = make("inttrajsim", frame="route", foes=True)
+    with torch.no_grad():  # trained foe weights: the projection starts at zero
+        for parameter in model.foe_projection.parameters():
+            parameter.normal_(0.0, 0.1)
+    graph = OnnxPlan(model, SAMPLING if sample else None, threads=1, steps=5)
+    assert set(graph.sessions) == {False, True}
+    assert not {"foes", "foe_mask", "foe_step_mask"} & set(graph.inputs[True])
+    arrays = {k: v.numpy() for k, v in batch.items() if k != "future"}
+    shown = arrays["foe_mask"].any(1)
+    assert shown.any() and (~shown).sum() >= 2
+    arrays["uniform"] = np.random.default_rng(0).random(len(shown), dtype=np.float32)
+    alone = {k: v[~shown] for k, v in arrays.items()}
+    full = graph.sessions[False].run(None, {k: alone[k] for k in graph.inputs[False]})[0]
+    np.testing.assert_array_equal(graph(alone), full)
+    ran = []
+    for skip, session in graph.sessions.items():
+        session.run = lambda *a, skip=skip, run=session.run: ran.append(skip) or run(*a)
+    graph(alone), graph(arrays)
+    assert ran == [True, False]
+    with torch.no_grad():
+        part = {k: torch.from_numpy(v) for k, v in alone.items()}
+        expected = (model.sample_mode(part, part["uniform"], 5, SAMPLING.temperature,
+                                      SAMPLING.top_k) if sample
+                    else model.most_likely(part, steps=5))
+    np.testing.assert_allclose(full, expected.numpy(), atol=1e-5, rtol=0)
+
+
 def test_a_driver_with_plans_drives_each_plan_then_plans_again(imap, tmp_path):
     """``replan_steps`` N: the model is asked once per N steps for each vehicle, and the
     vehicle drives that plan's positions; N = 1 is the paper's loop; bad N is refused."""

@@ -27,7 +27,9 @@ first prediction, in float32 like all inference, on ONNX Runtime's CPU execution
 one intra-op thread (:data:`INFERENCE_THREADS`). A replanning step predicts a few to a few tens
 of vehicles; at such batch sizes PyTorch's per-call costs (oneDNN LSTM set-up, module dispatch)
 outweigh the arithmetic, and ONNX Runtime runs the same graph about twice as fast. Its fixed
-cost per call (about 0.7 ms for the graph's ~470 nodes) is why the vehicles plan together. No
+cost per call (about 0.55 ms at batch 1, most of it the LSTMs' per-step cost) is why the
+vehicles plan together; a call in which no row shows a foe, most calls on the shipped demands,
+runs the graph without the foe encoder (:func:`_without_foes`, the same numbers). No
 GPU provider is wired in: a CUDA path is untested on hardware. Sampling takes its random
 numbers as inputs (one uniform per planning vehicle, :meth:`.models.LatentDecoder.sample_mode`),
 drawn from the driver's seeded generator in the order of the scene's vehicles.
@@ -119,11 +121,28 @@ class _Plan(torch.nn.Module):
         return self.model.most_likely(batch, steps=self.steps)
 
 
-def _without_zero_states(graph: bytes) -> bytes:
-    """The exported graph with each LSTM's all-zero initial state left out: ONNX's LSTM then
-    starts from zeros itself (the same numbers), and the nodes that built the zeros from the
-    batch size (five per LSTM) fall away, each a fixed cost in every loop call."""
-    proto = onnx.load_from_string(graph)
+def _pruned(proto: onnx.ModelProto) -> bytes:
+    """``proto`` without the nodes, initializers and inputs that its outputs do not need (ONNX
+    Runtime would run such nodes all the same), serialised."""
+    graph = proto.graph
+    while True:
+        read = {name for node in graph.node for name in node.input}
+        read.update(out.name for out in graph.output)
+        dead = [node for node in graph.node if not read.intersection(node.output)]
+        if not dead:
+            break
+        for node in dead:
+            graph.node.remove(node)
+    for field in (graph.initializer, graph.input):
+        for unused in [item for item in field if item.name not in read]:
+            field.remove(unused)
+    return proto.SerializeToString()
+
+
+def _without_zero_states(proto: onnx.ModelProto) -> None:
+    """Leave each LSTM's all-zero initial state out (in place): ONNX's LSTM then starts from
+    zeros itself (the same numbers), and the nodes that built the zeros from the batch size
+    (five per LSTM) fall away in :func:`_pruned`, each a fixed cost in every loop call."""
     made_by = {out: node for node in proto.graph.node for out in node.output}
     for node in proto.graph.node:
         if node.op_type != "LSTM":
@@ -133,38 +152,59 @@ def _without_zero_states(graph: bytes) -> bytes:
             if source is not None and source.op_type == "ConstantOfShape" and all(
                     not onnx.numpy_helper.to_array(a.t).any() for a in source.attribute):
                 node.input[i] = ""
-    graph_nodes = proto.graph.node
-    while True:  # drop the nodes whose outputs nothing reads any more (ONNX Runtime keeps them)
-        read = {name for node in graph_nodes for name in node.input}
-        read.update(out.name for out in proto.graph.output)
-        dead = [node for node in graph_nodes if not read.intersection(node.output)]
-        if not dead:
-            return proto.SerializeToString()
-        for node in dead:
-            graph_nodes.remove(node)
+
+
+def _without_foes(proto: onnx.ModelProto) -> None:
+    """The graph for a batch in which no row shows a foe (in place): the foe projection's
+    output is then its bias (the foe encoder embeds empty slots as zeros, and W 0 + b is b
+    exactly), so the node that adds it reads the bias instead, and the foe encoder with its
+    20-step LSTM falls away in :func:`_pruned`."""
+    graph = proto.graph
+    projection = [node for node in graph.node if node.name.startswith("/foe_projection/")]
+    if [node.op_type for node in projection] != ["Gemm"] or len(projection[0].input) != 3:
+        raise RuntimeError("the exported graph's foe projection is not one Gemm with a bias: "
+                           "the foe-free graph cannot be cut from it")
+    output, bias = projection[0].output[0], projection[0].input[2]
+    for node in graph.node:
+        node.input[:] = [bias if name == output else name for name in node.input]
+
+
+def _graphs(model: TrajectoryModel, sampling: Sampling | None, steps: int
+            ) -> dict[bool, bytes]:
+    """The plan's ONNX graph (key False) and, for a model that reads foes, the graph without
+    the foe encoder (key True, :func:`_without_foes`), from one export."""
+    names = [*Features.names(), *(("uniform",) if sampling else ())]
+    shapes = [*feature_shapes().values(), *((((), np.float32),) if sampling else ())]
+    example = tuple(torch.from_numpy(np.zeros((2, *shape), dtype)) for shape, dtype in shapes)
+    buffer = io.BytesIO()
+    was_training = model.training
+    model.eval()
+    # torch's exporter keeps global state: one export at a time in a process (threaded
+    # callers such as the benchmark scripts make drivers side by side).
+    with _EXPORT_LOCK, torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
+        torch.onnx.export(_Plan(model, sampling, steps), example, buffer, dynamo=False,
+                          input_names=names, output_names=["plan"],
+                          dynamic_axes={name: {0: "batch"} for name in names})
+    model.train(was_training)
+    graphs = {}
+    for no_foes in (False, True) if model.config.foes else (False,):
+        proto = onnx.load_from_string(buffer.getvalue())
+        _without_zero_states(proto)
+        if no_foes:
+            _without_foes(proto)
+        graphs[no_foes] = _pruned(proto)
+    return graphs
 
 
 class OnnxPlan:
     """A model's first ``steps`` predicted positions, most likely mode or a sampled mode's
     (``sampling``), exported to ONNX and run by ONNX Runtime with ``threads`` intra-op threads
-    (float32, the batch dimension dynamic)."""
+    (float32, the batch dimension dynamic). A call in which no row shows a foe runs the graph
+    without the foe encoder (:func:`_graphs`): the same numbers, its LSTM's 20 steps saved."""
 
     def __init__(self, model: TrajectoryModel, sampling: Sampling | None, threads: int,
                  steps: int = 1) -> None:
-        names = [*Features.names(), *(("uniform",) if sampling else ())]
-        shapes = [*feature_shapes().values(), *((((), np.float32),) if sampling else ())]
-        example = tuple(torch.from_numpy(np.zeros((2, *shape), dtype)) for shape, dtype in shapes)
-        graph = io.BytesIO()
-        was_training = model.training
-        model.eval()
-        # torch's exporter keeps global state: one export at a time in a process (threaded
-        # callers such as the benchmark scripts make drivers side by side).
-        with _EXPORT_LOCK, torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
-            torch.onnx.export(_Plan(model, sampling, steps), example, graph, dynamo=False,
-                              input_names=names, output_names=["plan"],
-                              dynamic_axes={name: {0: "batch"} for name in names})
-        model.train(was_training)
         options = onnxruntime.SessionOptions()
         # Every graph optimisation (constant folding, node fusions; ONNX Runtime's default,
         # named on purpose: at the loop's batch sizes the levels measured within noise of each
@@ -174,16 +214,19 @@ class OnnxPlan:
         options.execution_mode = onnxruntime.ExecutionMode.ORT_SEQUENTIAL
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
-        self.session = onnxruntime.InferenceSession(_without_zero_states(graph.getvalue()),
-                                                    options, providers=["CPUExecutionProvider"])
+        self.sessions = {skip: onnxruntime.InferenceSession(graph, options,
+                                                            providers=["CPUExecutionProvider"])
+                         for skip, graph in _graphs(model, sampling, steps).items()}
         # The exporter drops the inputs a model does not use (the earlier model: the lanes).
-        self.inputs = tuple(i.name for i in self.session.get_inputs())
+        self.inputs = {skip: tuple(i.name for i in session.get_inputs())
+                       for skip, session in self.sessions.items()}
 
     def __call__(self, arrays: dict[str, np.ndarray]) -> np.ndarray:
         """The planned positions (B, steps, 2) float32 relative to each actor's position, from
         the feature arrays (and ``uniform`` (B,) in [0, 1) to sample)."""
-        feed = {name: np.ascontiguousarray(arrays[name]) for name in self.inputs}
-        return self.session.run(None, feed)[0]
+        skip = True in self.sessions and not arrays["foe_mask"].any()
+        feed = {name: np.ascontiguousarray(arrays[name]) for name in self.inputs[skip]}
+        return self.sessions[skip].run(None, feed)[0]
 
 
 def _actor_signal(link: np.ndarray, reached_exit: np.ndarray, state: str) -> np.ndarray:
