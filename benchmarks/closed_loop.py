@@ -5,13 +5,14 @@
 
 Runs, in one process, the ground-truth recorder and the closed loop on the paper-scale
 evaluation demand (4000 s, seed 1042 unless --duration/--seed say otherwise) and prints both
-wall times, the loop's multiple of real time, its ratio to plain SUMO of the same run, and where
-the loop's time goes, in wall and CPU seconds (SUMO stepping, the driver's features and model
-where it reports them, the loop's own bookkeeping, the Recording's post-processing). The
+wall and CPU times, the loop's multiple of real time, its ratio to plain SUMO of the same run,
+and where the loop's wall time goes (SUMO stepping, the driver's features and model where it
+reports them, the loop's own bookkeeping, the Recording's post-processing). The
 default driver is the recommended one: ``make_driver("inttrajsim")``, the recommended recipe's
 checkpoint driven as its recipe records (0.5 s plans). Goal (issue 29, idle 2-core machine): at
 least 120x real time and at most 6x plain SUMO. Both kernels' compilation (map matching,
-features) is done before either clock starts. ``--repeat N`` interleaves N plain SUMO runs
+features) and a first export of the model are done before either clock starts (each loop's
+driver still exports its own graph, about 0.6 s, inside the clock). ``--repeat N`` interleaves N plain SUMO runs
 with N loops (``--also-sample``: and N sampled loops, in alternating order) and prints the
 medians: the speed of this machine's idle cores drifts by a third between runs.
 """
@@ -100,9 +101,8 @@ def _one_loop(scenario, driver, imap, truth, plain: float, plain_cpu: float
     frame, meta = rollout.frame, rollout.meta
 
     simulated = meta["end_time_s"]
-    wall, cpu = dict(meta["loop"]["timing_s"]), dict(meta["loop"]["cpu_s"])
+    wall = dict(meta["loop"]["timing_s"])
     wall["post-processing"] = loop - sum(wall.values())
-    cpu["post-processing"] = loop_cpu - sum(cpu.values())
     print(f"plain SUMO recording: {simulated:g} s simulated in {plain:.1f} s wall, "
           f"{plain_cpu:.1f} s CPU ({simulated / plain:.0f}x real time, {len(truth):,} rows)")
     settings = getattr(driver, "settings", {})
@@ -111,11 +111,11 @@ def _one_loop(scenario, driver, imap, truth, plain: float, plain_cpu: float
           f"{loop:.1f} s wall, {loop_cpu:.1f} s CPU ({simulated / loop:.0f}x real time, "
           f"{loop / plain:.1f}x plain SUMO by wall time, {loop_cpu / plain_cpu:.1f}x by CPU "
           f"time; {meta['vehicles']['driven_by_driver']} vehicles driven, {len(frame):,} rows)")
-    print(f"  {'part':28s} {'wall s':>7s} {'share':>6s} {'CPU s':>7s}")
+    print(f"  {'part':28s} {'wall s':>7s} {'share':>6s}")
     for name in wall:
-        print(f"  {name:28s} {wall[name]:7.1f} {100 * wall[name] / loop:5.1f}% {cpu[name]:7.1f}")
+        print(f"  {name:28s} {wall[name]:7.1f} {100 * wall[name] / loop:5.1f}%")
     for name, seconds in getattr(driver, "timing_s", {}).items():
-        print(f"    driver: {name:20s} {seconds:7.1f}        {driver.cpu_s[name]:7.1f}")
+        print(f"    driver: {name:20s} {seconds:7.1f}")
     return loop, simulated
 
 

@@ -132,9 +132,12 @@ class PlacementLog:
 @numba.njit
 def _append(buffer: np.ndarray, count: np.ndarray, slots: np.ndarray, column: int,
             xy: np.ndarray) -> None:
-    """``buffer[slots, column] = xy; count[slots] += 1`` (slots distinct)."""
+    """``buffer[slots, column] = buffer[slots, column + steps] = xy; count[slots] += 1``
+    (slots distinct; the ring of ``steps`` columns is kept twice, :class:`_Fleet`)."""
+    steps = buffer.shape[1] // 2
     for i in range(len(slots)):
-        buffer[slots[i], column, 0], buffer[slots[i], column, 1] = xy[i, 0], xy[i, 1]
+        for c in (column, column + steps):
+            buffer[slots[i], c, 0], buffer[slots[i], c, 1] = xy[i, 0], xy[i, 1]
         count[slots[i]] += 1
 
 
@@ -148,8 +151,8 @@ def _due(slots: np.ndarray, driven: np.ndarray, count: np.ndarray, warmup: int) 
 class _Fleet:
     """The loop's per-vehicle state in arrays, one slot per vehicle inside the study area.
 
-    A slot holds the vehicle's positions there (a circular buffer of ``steps``), how many it
-    has, its movement code and, once the driver controls it, the position and heading the
+    A slot holds the vehicle's positions there (a circular buffer of ``steps``, written twice
+    side by side so that every window is one slice of it), how many it has, its movement code and, once the driver controls it, the position and heading the
     driver gave it, that position's distance to the nearest lane centre line and the step
     the driver took over.
     """
@@ -158,7 +161,7 @@ class _Fleet:
         self.steps = steps
         self.slot: dict[str, int] = {}
         self._free: list[int] = []
-        self.buffer = np.empty((0, steps, 2))
+        self.buffer = np.empty((0, 2 * steps, 2))
         self.count = np.empty(0, dtype=np.int64)
         self.movement = np.empty(0, dtype=np.int64)
         self.driven = np.empty(0, dtype=bool)
@@ -167,8 +170,6 @@ class _Fleet:
         self.distance = np.empty(0)
         self.since = np.empty(0, dtype=np.int64)
         self.route_offset = np.empty(0)
-        #: The ring's columns oldest first, for a window ending at a step of each residue.
-        self._orders = [(r + 1 + np.arange(steps)) % steps for r in range(steps)]
         self._grow(64)
 
     def _grow(self, extra: int) -> None:
@@ -211,23 +212,23 @@ class _Fleet:
         The NaN are the buffer's own: a slot is all NaN when a vehicle gets it, and a vehicle
         in the study area is pushed at every step, so the ring's cells it has not yet written
         are the ones before its entry."""
-        return self.buffer[slots[:, None], self._orders[step % self.steps]]
+        first = step % self.steps + 1  # the oldest column, in the ring's first copy
+        return self.buffer[slots, first:first + self.steps]
 
 
 class _Stopwatch:
-    """Wall and CPU time (of this process) per named part of the loop: each lap is charged to
-    the part it ends. On a loaded machine the CPU seconds are the steadier measure."""
+    """Wall time per named part of the loop: each lap is charged to the part it ends. (Wall
+    only: a CPU-time clock costs about 1 us a read here, 0.3 s of a paper-scale rollout's four
+    laps a step; the benchmark takes the whole loop's CPU time itself.)"""
 
     def __init__(self, *parts: str) -> None:
         self.totals = dict.fromkeys(parts, 0.0)
-        self.cpu_totals = dict.fromkeys(parts, 0.0)
-        self._last, self._last_cpu = time.perf_counter(), time.process_time()
+        self._last = time.perf_counter()
 
     def lap(self, part: str) -> None:
-        now, cpu = time.perf_counter(), time.process_time()
+        now = time.perf_counter()
         self.totals[part] += now - self._last
-        self.cpu_totals[part] += cpu - self._last_cpu
-        self._last, self._last_cpu = now, cpu
+        self._last = now
 
 
 @numba.njit
@@ -277,19 +278,34 @@ def _stalled(slots: np.ndarray, driven_of: np.ndarray, distance_of: np.ndarray,
 
 
 @numba.njit
-def _follow(own: np.ndarray, nxt: np.ndarray, heading: np.ndarray, distance: np.ndarray,
-            along: np.ndarray, route_distance: np.ndarray, xy_of: np.ndarray,
-            heading_of: np.ndarray, distance_of: np.ndarray, route_offset_of: np.ndarray
-            ) -> np.ndarray:
+def _moved(own: np.ndarray, nxt: np.ndarray, xy_of: np.ndarray, min_step: float
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Each driven vehicle's move from its kept position to ``nxt`` (n, 2), and whether it is
+    longer than ``min_step`` (``np.hypot``: libm's, as numpy's is, measured bit for bit)."""
+    moved, turned = np.empty((len(own), 2)), np.empty(len(own), dtype=np.bool_)
+    for i in range(len(own)):
+        moved[i, 0], moved[i, 1] = nxt[i, 0] - xy_of[own[i], 0], nxt[i, 1] - xy_of[own[i], 1]
+        turned[i] = np.hypot(moved[i, 0], moved[i, 1]) > min_step
+    return moved, turned
+
+
+@numba.njit
+def _follow(own: np.ndarray, nxt: np.ndarray, turned: np.ndarray, direction: np.ndarray,
+            distance: np.ndarray, along: np.ndarray, route_distance: np.ndarray,
+            xy_of: np.ndarray, heading_of: np.ndarray, distance_of: np.ndarray,
+            route_offset_of: np.ndarray) -> np.ndarray:
     """:meth:`_Loop.place` for finite positions in one pass (numpy's arithmetic, element by
-    element): keep each driven vehicle's position ``nxt``, ``heading`` and distance to the
-    nearest lane in its slot of ``own``; the speed that brings SUMO's copy to the position's
-    distance ``along`` its route, never below 0 (``route_distance``: where SUMO has it)."""
+    element): keep each driven vehicle's position ``nxt``, its heading (``direction`` of its
+    move where it ``turned``, else the one it had) and distance to the nearest lane in its
+    slot of ``own``; the speed that brings SUMO's copy to the position's distance ``along``
+    its route, never below 0 (``route_distance``: where SUMO has it)."""
     speed = np.empty(len(own))
     for i in range(len(own)):
         slot = own[i]
         xy_of[slot, 0], xy_of[slot, 1] = nxt[i, 0], nxt[i, 1]
-        heading_of[slot], distance_of[slot] = heading[i], distance[i]
+        if turned[i]:
+            heading_of[slot] = direction[i]
+        distance_of[slot] = distance[i]
         v = (along[i] - (route_distance[i] - route_offset_of[slot])) / STEP_LENGTH
         speed[i] = v if v >= 0.0 else 0.0  # np.maximum(v, 0.0), -0.0 included
     return speed
@@ -473,24 +489,23 @@ class _Loop:
             distance, along = np.full(len(nxt), np.inf), np.full(len(nxt), np.nan)
             distance[finite], along[finite] = imap.placements(nxt[finite],
                                                               fleet.movement[own[finite]])
-        moved = nxt - fleet.xy[own]
-        turned = np.hypot(moved[:, 0], moved[:, 1]) > HEADING_MIN_STEP
+        moved, turned = _moved(own, nxt, fleet.xy, HEADING_MIN_STEP)
         # numpy's arctan2, not libm's (which differs from it in the last bit now and then)
-        new_heading = np.where(turned, np.arctan2(moved[:, 1], moved[:, 0]), fleet.heading[own])
+        direction = np.arctan2(moved[:, 1], moved[:, 0])
         if self.log is not None:
             self.log.record(step, vids, nxt)
         # SUMO's copy of each vehicle goes on along its route at the speed that brings it to
         # the driver's position along the route (never backwards; see the module docstring).
         set_speed = libsumo.vehicle.setSpeed
         if every:
-            for vid, v in zip(vids, _follow(own, nxt, new_heading, distance, along,
+            for vid, v in zip(vids, _follow(own, nxt, turned, direction, distance, along,
                                             route_distance, fleet.xy, fleet.heading,
                                             fleet.distance, fleet.route_offset).tolist()):
                 set_speed(vid, v)
             return
-        speed = iter(_follow(own[finite], nxt[finite], new_heading[finite], distance[finite],
-                             along[finite], route_distance[finite], fleet.xy, fleet.heading,
-                             fleet.distance, fleet.route_offset).tolist())
+        speed = iter(_follow(own[finite], nxt[finite], turned[finite], direction[finite],
+                             distance[finite], along[finite], route_distance[finite], fleet.xy,
+                             fleet.heading, fleet.distance, fleet.route_offset).tolist())
         for vid, ok in zip(vids, finite.tolist()):
             if ok:
                 set_speed(vid, next(speed))
@@ -514,8 +529,7 @@ class _Loop:
         loop = {"warmup_steps": WARMUP_STEPS, "lifetime_cap_s": LIFETIME_CAP_S,
                 "off_map_distance_m": OFF_MAP_DISTANCE_M,
                 "placement": "speed along the route, speed mode 0",
-                "timing_s": {k: round(v, 3) for k, v in self.watch.totals.items()},
-                "cpu_s": {k: round(v, 3) for k, v in self.watch.cpu_totals.items()}}
+                "timing_s": {k: round(v, 3) for k, v in self.watch.totals.items()}}
         layer = getattr(driver, "keep_clear", None)
         if layer is not None:  # how often the safety layer acted (model_driver.RULES)
             loop["keep_clear_shortened"] = dict(layer.shortened)

@@ -326,10 +326,9 @@ class ModelDriver:
         self._pending: list[tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]] = []
         #: Each controlled vehicle's last plan: the step it was made at and its steps (N, 2).
         self._plans: dict[str, tuple[int, list[list[float]]]] = {}
-        #: Seconds spent building features and running the model (the closed-loop benchmark):
-        #: wall time, and this process's CPU time.
+        #: Wall seconds spent building features and running the model (the closed-loop
+        #: benchmark).
         self.timing_s = {"features": 0.0, "model": 0.0}
-        self.cpu_s = {"features": 0.0, "model": 0.0}
 
     @property
     def sample(self) -> bool:
@@ -414,7 +413,7 @@ class ModelDriver:
         they are needed); features are built only for the vehicles that plan, and only at the
         steps where one does.
         """
-        start, start_cpu = time.perf_counter(), time.process_time()
+        start = time.perf_counter()
         ids = [v for v, c in zip(scene.vehicle_ids, scene.controlled) if c]
         t, n = scene.step, self.replan_steps
         get = self._plans.get
@@ -436,9 +435,8 @@ class ModelDriver:
             live = Scene.single(positions, valid, scene.movement, link, reached,
                                 scene.signal_state)
             feats = build_features(self.fmap, live, actors[planners])
-        built, built_cpu = time.perf_counter(), time.process_time()
+        built = time.perf_counter()
         self.timing_s["features"] += built - start
-        self.cpu_s["features"] += built_cpu - start_cpu
         if len(ids) == 0:
             self._plans = {}
             return np.empty((0, 2))
@@ -468,7 +466,6 @@ class ModelDriver:
             if self.keep_clear is not None:
                 step = self.keep_clear(scene, step)
         self.timing_s["model"] += time.perf_counter() - built
-        self.cpu_s["model"] += time.process_time() - built_cpu
         return current + step
 
     def _apply_rules(self, step: np.ndarray, current: np.ndarray, previous: np.ndarray,
