@@ -54,6 +54,29 @@ def make(name, seed=0, **kw):
     return build_model(ModelConfig(model=name, **kw)).eval()
 
 
+def test_the_bfloat16_probe_picks_a_precision_that_trains_and_leaves_torchs_random_state(batch):
+    """bfloat16 autocast only where this machine's LSTM runs under it (oneDNN's needs AVX-512):
+    asking for it never breaks training, float32 stays float32, and the probe does not move a
+    seeded run's random numbers."""
+    from inttrajsim.models import bfloat16_lstm_runs, encoder_precision_used
+
+    bfloat16_lstm_runs.cache_clear()
+    torch.manual_seed(5)
+    expected = torch.rand(4)
+    torch.manual_seed(5)
+    runs = bfloat16_lstm_runs("cpu")
+    assert torch.equal(torch.rand(4), expected)
+    cpu = torch.device("cpu")
+    assert encoder_precision_used("bfloat16", cpu) == ("bfloat16" if runs else "float32")
+    assert encoder_precision_used("float32", cpu) == "float32"
+    with pytest.raises(ValueError, match="encoder precision"):
+        encoder_precision_used("float16", cpu)
+    model = make("inttrajsim").train()
+    loss, _ = model.loss(batch, beta=1.0, generator=torch.Generator().manual_seed(0))
+    loss.backward()
+    assert torch.isfinite(loss)
+
+
 @pytest.mark.parametrize("name", sorted(MODELS))
 def test_forward_shapes_and_mixture_weights(name, batch):
     model = make(name)

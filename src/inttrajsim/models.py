@@ -53,6 +53,7 @@ in world axes, so datasets, drivers and metrics do not know the frame.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -140,13 +141,38 @@ class ModelConfig:
             raise ValueError("; ".join(problems))
 
 
-def _encoder_autocast(precision: str, device: torch.device, training: bool) -> torch.autocast:
-    """Autocast context of the encoders (see :attr:`ModelConfig.encoder_precision`): bfloat16
-    only in training."""
+@functools.cache
+def bfloat16_lstm_runs(device_type: str) -> bool:
+    """Whether this machine trains an LSTM under bfloat16 autocast on ``device_type``: oneDNN's
+    bfloat16 LSTM needs AVX-512 on a CPU and refuses to run on an AVX2-only one ("could not
+    create a primitive descriptor"), so a tiny LSTM is tried once, forward and backward (with
+    torch's random state put back: the weights of a seeded run must not depend on it)."""
+    with torch.random.fork_rng(devices=[]):
+        try:
+            lstm = nn.LSTM(2, 4, batch_first=True).to(device_type)
+            with torch.autocast(device_type, dtype=torch.bfloat16):
+                out, _ = lstm(torch.ones(1, 3, 2, device=device_type))
+            out.float().sum().backward()
+        except RuntimeError:
+            return False
+    return True
+
+
+def encoder_precision_used(precision: str, device: torch.device) -> str:
+    """The precision the encoders train in, given :attr:`ModelConfig.encoder_precision`:
+    float32 where bfloat16 was asked for but the machine cannot run it
+    (:func:`bfloat16_lstm_runs`)."""
     if precision not in ENCODER_PRECISIONS:
         raise ValueError(f"encoder precision {precision!r}: one of {ENCODER_PRECISIONS}")
-    return torch.autocast(device.type, dtype=torch.bfloat16,
-                          enabled=training and precision == "bfloat16")
+    return ("bfloat16" if precision == "bfloat16" and bfloat16_lstm_runs(device.type)
+            else "float32")
+
+
+def _encoder_autocast(precision: str, device: torch.device, training: bool) -> torch.autocast:
+    """Autocast context of the encoders (:func:`encoder_precision_used`): bfloat16 only in
+    training."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=training and (
+        encoder_precision_used(precision, device) == "bfloat16"))
 
 
 def to_batch(features: Features | dict[str, np.ndarray], device: torch.device | str = "cpu",

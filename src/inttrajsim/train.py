@@ -40,7 +40,7 @@ from .errors import InputError
 from .open_loop import exemplar_tensors, gather, open_loop_metrics
 from .features import FEATURE_VERSION, PERMISSIVE_CLASS
 from .fileio import atomic_write
-from .models import FOE_BRANCH, build_model
+from .models import FOE_BRANCH, build_model, encoder_precision_used
 from .penalties import RulePenalty
 from .perturbation import perturb
 from .provenance import code_version
@@ -273,6 +273,7 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
         "train_config": config.to_dict(), "feature_version": FEATURE_VERSION,
         "data": [str(d) for d in dirs], "data_sha256": sha, "train_exemplars": len(train_idx),
         "val_exemplars": len(val_idx), "device": str(dev), "threads": torch.get_num_threads(),
+        "encoder_precision_used": encoder_precision_used(config.model.encoder_precision, dev),
         "torch_version": str(torch.__version__), "code_version": code_version()}, indent=1)))
 
     per_epoch = min(config.exemplars_per_epoch or len(train_idx), len(train_idx))
