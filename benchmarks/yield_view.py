@@ -1,0 +1,140 @@
+"""What SUMO's own permissive lefts wait for: the junction foes SUMO's drivers yield to.
+
+    python benchmarks/yield_view.py [--seeds 7 8 9 10] [--duration 4000] [--plan paper]
+        [--movement WB L]
+
+For each demand (paper scale, seed + 1000; the default seeds are the validation demands, which
+no table uses) one plain SUMO run, and at every step, for every vehicle of the movement that
+stands (under 0.1 m/s) within 3 m of its stop line while its link shows a permissive green
+(``g``): the junction foes SUMO itself lists for it (``vehicle.getJunctionFoes``, the vehicles
+whose paths cross or merge with its own beyond the stop line, with whether it has to yield to
+each), the straight-line distance from it to the nearest foe it has to yield to, and whether it
+starts (0.5 m or more) within the next 2 s. The learned drivers see foes only within
+:data:`inttrajsim.features.ATTENTION_RADIUS` of the vehicle; this says how often SUMO's wait at a
+permissive green is for a foe farther away than that, which the features cannot show
+(docs/recipes.md, "Permissive lefts that never start").
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import defaultdict
+
+import libsumo
+import numpy as np
+
+from inttrajsim.constants import STEP_LENGTH
+from inttrajsim.features import ATTENTION_RADIUS
+from inttrajsim.intersection_map import IntersectionMap
+from inttrajsim.scales import eval_seed
+from inttrajsim.scenario import Scenario, generate_demand, load_plan
+from inttrajsim.sumo_run import TRACKED_VARIABLES, SumoRun
+
+#: A vehicle slower than this (m/s) stands.
+STANDING_MPS = 0.1
+#: A standing vehicle this close (m) to its stop line is first in line there.
+AT_STOP_LINE_M = 3.0
+#: How far past the stop line (m) SUMO is asked for junction foes: the whole junction.
+FOE_LOOKAHEAD_M = 60.0
+#: A vehicle that moves this far (m) within :data:`START_WITHIN_S` has started.
+STARTS_M = 0.5
+START_WITHIN_S = 2.0
+#: Distance bins (m) of the nearest foe to yield to: none, then up to each bound.
+BINS_M = (ATTENTION_RADIUS, 100.0, 150.0, np.inf)
+
+
+def _waiting(vid: str) -> bool:
+    """Whether ``vid`` stands at its stop line while its next signal shows a permissive green."""
+    if libsumo.vehicle.getSpeed(vid) >= STANDING_MPS:
+        return False
+    signals = libsumo.vehicle.getNextTLS(vid)
+    return bool(signals) and signals[0][3] == "g" and signals[0][2] <= AT_STOP_LINE_M
+
+
+def _nearest_yield_foe(vid: str) -> float:
+    """Straight-line distance (m) to the nearest junction foe that ``vid`` has to yield to
+    (inf: none)."""
+    x, y = libsumo.vehicle.getPosition(vid)
+    # libsumo gives each foe as a tuple: (foe id, ego distance, foe distance, ego exit
+    # distance, foe exit distance, ego lane, foe lane, ego has to yield, foe has to yield)
+    distances = [np.hypot(*np.subtract(libsumo.vehicle.getPosition(foe[0]), (x, y)))
+                 for foe in libsumo.vehicle.getJunctionFoes(vid, FOE_LOOKAHEAD_M) if foe[7]]
+    return min(distances, default=np.inf)
+
+
+def one_demand(scenario: Scenario, imap: IntersectionMap, movement: tuple[str, str]
+               ) -> list[tuple[float, bool]]:
+    """(nearest foe to yield to, started within 2 s) for every waiting step of the movement's
+    vehicles in one SUMO run of ``scenario``."""
+    run = SumoRun(scenario, imap, TRACKED_VARIABLES, progress=False, label="yield view")
+    ahead = int(round(START_WITHIN_S / STEP_LENGTH))
+    waiting: dict[str, list[tuple[int, tuple[float, float], float]]] = defaultdict(list)
+    travelled: dict[str, dict[int, tuple[float, float]]] = defaultdict(dict)
+    chosen = set()
+    for step, results in run.steps():
+        for vid in results:
+            if vid not in chosen and run.movements[run.vehicle_index[vid]] == movement:
+                chosen.add(vid)
+        for vid in chosen & results.keys():
+            xy = results[vid][libsumo.constants.VAR_POSITION]
+            travelled[vid][step] = xy
+            if _waiting(vid):
+                waiting[vid].append((step, xy, _nearest_yield_foe(vid)))
+    cases = []
+    for vid, steps in waiting.items():
+        for step, xy, nearest in steps:
+            later = travelled[vid].get(step + ahead)
+            if later is None:  # left the network within 2 s: it went
+                started = True
+            else:
+                started = bool(np.hypot(*np.subtract(later, xy)) >= STARTS_M)
+            cases.append((nearest, started))
+    return cases
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[7, 8, 9, 10])
+    parser.add_argument("--duration", type=float, default=4000.0)
+    parser.add_argument("--plan", default="paper")
+    parser.add_argument("--movement", nargs=2, default=["WB", "L"], metavar=("APPROACH", "TURN"))
+    args = parser.parse_args()
+    imap = IntersectionMap()
+    movement = tuple(args.movement)
+    if movement not in imap.movements:
+        parser.error(f"movement {' '.join(movement)} is not one of the map's: "
+                     f"{', '.join(' '.join(m) for m in sorted(imap.movements))}")
+    plan = load_plan(args.plan, n_links=imap.n_links)
+    cases = []
+    for seed in args.seeds:
+        scenario = Scenario(plan, eval_seed(seed), args.duration)
+        generate_demand(scenario.seed, scenario.duration)
+        found = one_demand(scenario, imap, movement)
+        print(f"demand {scenario.seed}, plan {args.plan}: {len(found)} steps of a "
+              f"{' '.join(movement)} standing at its stop line at a permissive green", flush=True)
+        cases += found
+    nearest = np.array([c[0] for c in cases])
+    started = np.array([c[1] for c in cases])
+    print(f"\n{len(cases)} waiting steps in all; nearest junction foe SUMO's driver yields to "
+          f"(straight line from the waiting car), and the share that starts within "
+          f"{START_WITHIN_S:g} s:")
+    low = 0.0
+    for high in BINS_M:
+        inside = (nearest > low) & (nearest <= high) if np.isfinite(high) else (
+            np.isfinite(nearest) & (nearest > low))
+        label = f"{low:.0f}-{high:.0f} m" if np.isfinite(high) else f"over {low:.0f} m"
+        print(f"  {label:>12s}: {int(inside.sum()):6d} steps ({inside.mean():6.1%}), "
+              + (f"{started[inside].mean():.0%} start" if inside.any() else "-"))
+        low = high
+    none = ~np.isfinite(nearest)
+    print(f"  {'no foe':>12s}: {int(none.sum()):6d} steps ({none.mean():6.1%}), "
+          + (f"{started[none].mean():.0%} start" if none.any() else "-"))
+    beyond = np.isfinite(nearest) & (nearest > ATTENTION_RADIUS)
+    unseen = beyond | none
+    if unseen.any():
+        print(f"of the {int(unseen.sum())} steps with no foe to yield to within the features' "
+              f"{ATTENTION_RADIUS:g} m, {beyond[unseen].mean():.0%} have one farther away")
+
+
+if __name__ == "__main__":
+    main()
