@@ -152,9 +152,9 @@ class _Fleet:
     """The loop's per-vehicle state in arrays, one slot per vehicle inside the study area.
 
     A slot holds the vehicle's positions there (a circular buffer of ``steps``, written twice
-    side by side so that every window is one slice of it), how many it has, its movement code and, once the driver controls it, the position and heading the
-    driver gave it, that position's distance to the nearest lane centre line and the step
-    the driver took over.
+    side by side so that every window is one slice of it), how many it has, its movement code
+    and, once the driver controls it, the position and heading the driver gave it, that
+    position's distance to the nearest lane centre line and the step the driver took over.
     """
 
     def __init__(self, steps: int) -> None:
