@@ -8,8 +8,9 @@ no table uses) one plain SUMO run, and at every step, for every vehicle of the m
 stands (under 0.1 m/s) within 3 m of its stop line while its link shows a permissive green
 (``g``): the junction foes SUMO itself lists for it (``vehicle.getJunctionFoes``, the vehicles
 whose paths cross or merge with its own beyond the stop line, with whether it has to yield to
-each), the straight-line distance from it to the nearest foe it has to yield to, and whether it
-starts (0.5 m or more) within the next 2 s. The learned drivers see foes only within
+each), the straight-line distance from it to the nearest foe it has to yield to, the soonest
+such foe's time to its conflict point (SUMO's distance to it over the foe's speed), and whether
+it starts (0.5 m or more) within the next 2 s. The learned drivers see foes only within
 :data:`inttrajsim.features.ATTENTION_RADIUS` of the vehicle; this says how often SUMO's wait at a
 permissive green is for a foe farther away than that, which the features cannot show
 (docs/recipes.md, "Permissive lefts that never start").
@@ -39,8 +40,11 @@ FOE_LOOKAHEAD_M = 60.0
 #: A vehicle that moves this far (m) within :data:`START_WITHIN_S` has started.
 STARTS_M = 0.5
 START_WITHIN_S = 2.0
-#: Distance bins (m) of the nearest foe to yield to: none, then up to each bound.
+#: Distance bins (m) of the nearest foe to yield to, and time bins (s) of the soonest one.
 BINS_M = (ATTENTION_RADIUS, 100.0, 150.0, np.inf)
+BINS_S = (3.0, 6.0, 9.0, 12.0, np.inf)
+#: Below this speed (m/s) a foe's time to its conflict point is its distance over this speed.
+MIN_FOE_SPEED = 0.1
 
 
 def _waiting(vid: str) -> bool:
@@ -51,24 +55,28 @@ def _waiting(vid: str) -> bool:
     return bool(signals) and signals[0][3] == "g" and signals[0][2] <= AT_STOP_LINE_M
 
 
-def _nearest_yield_foe(vid: str) -> float:
-    """Straight-line distance (m) to the nearest junction foe that ``vid`` has to yield to
-    (inf: none)."""
+def _yield_foes(vid: str) -> tuple[float, float]:
+    """Straight-line distance (m) to the nearest junction foe that ``vid`` has to yield to, and
+    the soonest one's time (s) to its conflict point (inf, inf: none)."""
     x, y = libsumo.vehicle.getPosition(vid)
     # libsumo gives each foe as a tuple: (foe id, ego distance, foe distance, ego exit
     # distance, foe exit distance, ego lane, foe lane, ego has to yield, foe has to yield)
-    distances = [np.hypot(*np.subtract(libsumo.vehicle.getPosition(foe[0]), (x, y)))
-                 for foe in libsumo.vehicle.getJunctionFoes(vid, FOE_LOOKAHEAD_M) if foe[7]]
-    return min(distances, default=np.inf)
+    foes = [foe for foe in libsumo.vehicle.getJunctionFoes(vid, FOE_LOOKAHEAD_M) if foe[7]]
+    distance = min((np.hypot(*np.subtract(libsumo.vehicle.getPosition(foe[0]), (x, y)))
+                    for foe in foes), default=np.inf)
+    time = min((max(foe[2], 0.0) / max(libsumo.vehicle.getSpeed(foe[0]), MIN_FOE_SPEED)
+                for foe in foes), default=np.inf)
+    return distance, time
 
 
 def one_demand(scenario: Scenario, imap: IntersectionMap, movement: tuple[str, str]
-               ) -> list[tuple[float, bool]]:
-    """(nearest foe to yield to, started within 2 s) for every waiting step of the movement's
-    vehicles in one SUMO run of ``scenario``."""
+               ) -> list[tuple[float, float, bool]]:
+    """(nearest foe to yield to, soonest one's time to its conflict, started within 2 s) for
+    every waiting step of the movement's vehicles in one SUMO run of ``scenario``."""
     run = SumoRun(scenario, imap, TRACKED_VARIABLES, progress=False, label="yield view")
     ahead = int(round(START_WITHIN_S / STEP_LENGTH))
-    waiting: dict[str, list[tuple[int, tuple[float, float], float]]] = defaultdict(list)
+    waiting: dict[str, list[tuple[int, tuple[float, float], tuple[float, float]]]] = (
+        defaultdict(list))
     travelled: dict[str, dict[int, tuple[float, float]]] = defaultdict(dict)
     chosen = set()
     for step, results in run.steps():
@@ -79,16 +87,16 @@ def one_demand(scenario: Scenario, imap: IntersectionMap, movement: tuple[str, s
             xy = results[vid][libsumo.constants.VAR_POSITION]
             travelled[vid][step] = xy
             if _waiting(vid):
-                waiting[vid].append((step, xy, _nearest_yield_foe(vid)))
+                waiting[vid].append((step, xy, _yield_foes(vid)))
     cases = []
     for vid, steps in waiting.items():
-        for step, xy, nearest in steps:
+        for step, xy, (nearest, soonest) in steps:
             later = travelled[vid].get(step + ahead)
             if later is None:  # left the network within 2 s: it went
                 started = True
             else:
                 started = bool(np.hypot(*np.subtract(later, xy)) >= STARTS_M)
-            cases.append((nearest, started))
+            cases.append((nearest, soonest, started))
     return cases
 
 
@@ -113,28 +121,33 @@ def main() -> None:
         print(f"demand {scenario.seed}, plan {args.plan}: {len(found)} steps of a "
               f"{' '.join(movement)} standing at its stop line at a permissive green", flush=True)
         cases += found
-    nearest = np.array([c[0] for c in cases])
-    started = np.array([c[1] for c in cases])
-    print(f"\n{len(cases)} waiting steps in all; nearest junction foe SUMO's driver yields to "
-          f"(straight line from the waiting car), and the share that starts within "
-          f"{START_WITHIN_S:g} s:")
-    low = 0.0
-    for high in BINS_M:
-        inside = (nearest > low) & (nearest <= high) if np.isfinite(high) else (
-            np.isfinite(nearest) & (nearest > low))
-        label = f"{low:.0f}-{high:.0f} m" if np.isfinite(high) else f"over {low:.0f} m"
-        print(f"  {label:>12s}: {int(inside.sum()):6d} steps ({inside.mean():6.1%}), "
-              + (f"{started[inside].mean():.0%} start" if inside.any() else "-"))
-        low = high
-    none = ~np.isfinite(nearest)
-    print(f"  {'no foe':>12s}: {int(none.sum()):6d} steps ({none.mean():6.1%}), "
-          + (f"{started[none].mean():.0%} start" if none.any() else "-"))
+    nearest, soonest, started = (np.array(column) for column in zip(*cases))
+    print(f"\n{len(cases)} waiting steps in all, and the share of them that starts within "
+          f"{START_WITHIN_S:g} s, by the nearest junction foe SUMO's driver yields to (straight "
+          f"line from the waiting car):")
+    _table(nearest, started, BINS_M, "m")
     beyond = np.isfinite(nearest) & (nearest > ATTENTION_RADIUS)
-    unseen = beyond | none
+    unseen = beyond | ~np.isfinite(nearest)
     if unseen.any():
         print(f"of the {int(unseen.sum())} steps with no foe to yield to within the features' "
               f"{ATTENTION_RADIUS:g} m, {beyond[unseen].mean():.0%} have one farther away")
+    print("by the soonest such foe's time to its conflict point:")
+    _table(soonest, started, BINS_S, "s")
 
+
+def _table(value: np.ndarray, started: np.ndarray, bins: tuple[float, ...], unit: str) -> None:
+    """Waiting steps and the share that starts, per bin of ``value`` (the first bin from 0
+    inclusive: a foe at or past its conflict point has time 0; inf: no foe)."""
+    low = 0.0
+    for high in bins:
+        inside = np.isfinite(value) & ((value > low) | (low == 0.0)) & (value <= high)
+        label = f"{low:g}-{high:g} {unit}" if np.isfinite(high) else f"over {low:g} {unit}"
+        print(f"  {label:>12s}: {int(inside.sum()):6d} steps ({inside.mean():6.1%}), "
+              + (f"{started[inside].mean():.0%} start" if inside.any() else "-"))
+        low = high
+    none = ~np.isfinite(value)
+    print(f"  {'no foe':>12s}: {int(none.sum()):6d} steps ({none.mean():6.1%}), "
+          + (f"{started[none].mean():.0%} start" if none.any() else "-"))
 
 if __name__ == "__main__":
     main()
