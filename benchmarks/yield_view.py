@@ -5,12 +5,16 @@
 
 For each demand (paper scale, seed + 1000; the default seeds are the validation demands, which
 no table uses) one plain SUMO run, and at every step, for every vehicle of the movement that
-stands (under 0.1 m/s) within 3 m of its stop line while its link shows a permissive green
-(``g``): the junction foes SUMO itself lists for it (``vehicle.getJunctionFoes``, the vehicles
+stands (under 0.1 m/s) while its link shows a permissive green (``g``), either within 3 m of its
+stop line or inside the junction (SUMO's turners also wait at an internal stop point past the
+stop line): the junction foes SUMO itself lists for it (``vehicle.getJunctionFoes``, the vehicles
 whose paths cross or merge with its own beyond the stop line, with whether it has to yield to
 each), the straight-line distance from it to the nearest foe it has to yield to, the soonest
 such foe's time to its conflict point (SUMO's distance to it over the foe's speed), and whether
-it starts (0.5 m or more) within the next 2 s. The learned drivers see foes only within
+it starts (0.5 m or more) within the next 2 s; and, wherever it waits (libsumo lists no
+junction foes for a car already in the junction), the soonest car on the oncoming approach that
+does not turn left: its distance to the stop line and its time to it at its speed. The learned
+drivers see foes only within
 :data:`inttrajsim.features.ATTENTION_RADIUS` of the vehicle; this says how often SUMO's wait at a
 permissive green is for a foe farther away than that, which the features cannot show
 (docs/recipes.md, "Permissive lefts that never start").
@@ -28,7 +32,7 @@ from inttrajsim.constants import STEP_LENGTH
 from inttrajsim.features import ATTENTION_RADIUS
 from inttrajsim.intersection_map import IntersectionMap
 from inttrajsim.scales import eval_seed
-from inttrajsim.scenario import Scenario, generate_demand, load_plan
+from inttrajsim.scenario import TLS_ID, Scenario, generate_demand, load_plan
 from inttrajsim.sumo_run import TRACKED_VARIABLES, SumoRun
 
 #: A vehicle slower than this (m/s) stands.
@@ -45,14 +49,25 @@ BINS_M = (ATTENTION_RADIUS, 100.0, 150.0, np.inf)
 BINS_S = (3.0, 6.0, 9.0, 12.0, np.inf)
 #: Below this speed (m/s) a foe's time to its conflict point is its distance over this speed.
 MIN_FOE_SPEED = 0.1
+#: The approach whose cars a left turner of each approach meets head on.
+OPPOSITE = {"EB": "WB", "WB": "EB"}
 
 
-def _waiting(vid: str) -> bool:
-    """Whether ``vid`` stands at its stop line while its next signal shows a permissive green."""
-    if libsumo.vehicle.getSpeed(vid) >= STANDING_MPS:
-        return False
+def _waiting(vid: str, link_of: dict[str, int]) -> str | None:
+    """Where ``vid`` stands while its link shows a permissive green: "stop line" (within
+    :data:`AT_STOP_LINE_M` before it), "junction" (on an internal lane past it), or None.
+    ``link_of``: each vehicle's signal link as last seen before its stop line (updated)."""
     signals = libsumo.vehicle.getNextTLS(vid)
-    return bool(signals) and signals[0][3] == "g" and signals[0][2] <= AT_STOP_LINE_M
+    if signals:
+        link_of[vid] = signals[0][1]
+    if libsumo.vehicle.getSpeed(vid) >= STANDING_MPS:
+        return None
+    if signals:
+        return "stop line" if signals[0][3] == "g" and signals[0][2] <= AT_STOP_LINE_M else None
+    if vid in link_of and libsumo.vehicle.getLaneID(vid).startswith(":") and (
+            libsumo.trafficlight.getRedYellowGreenState(TLS_ID)[link_of[vid]] == "g"):
+        return "junction"
+    return None
 
 
 def _yield_foes(vid: str) -> tuple[float, float]:
@@ -69,34 +84,59 @@ def _yield_foes(vid: str) -> tuple[float, float]:
     return distance, time
 
 
+def _oncoming(lanes: list[tuple[str, float]], turn_of: dict[str, str]) -> tuple[float, float]:
+    """The soonest car on the oncoming approach's ``lanes`` (id, length) that does not turn
+    left (``turn_of``: each vehicle's turn): its distance (m) to the stop line and time (s) to
+    it at its present speed (inf, inf: none)."""
+    best = (np.inf, np.inf)
+    for lane, length in lanes:
+        for vid in libsumo.lane.getLastStepVehicleIDs(lane):
+            if turn_of.get(vid) == "L":
+                continue
+            distance = length - libsumo.vehicle.getLanePosition(vid)
+            time = distance / max(libsumo.vehicle.getSpeed(vid), MIN_FOE_SPEED)
+            best = min(best, (time, distance))
+    return best[1], best[0]
+
+
 def one_demand(scenario: Scenario, imap: IntersectionMap, movement: tuple[str, str]
-               ) -> list[tuple[float, float, bool]]:
-    """(nearest foe to yield to, soonest one's time to its conflict, started within 2 s) for
-    every waiting step of the movement's vehicles in one SUMO run of ``scenario``."""
+               ) -> list[tuple]:
+    """(where it waits, nearest foe to yield to, soonest one's time to its conflict, started
+    within 2 s, soonest oncoming car's distance and time to the stop line) for every waiting
+    step of the movement's vehicles in one SUMO run of ``scenario``."""
     run = SumoRun(scenario, imap, TRACKED_VARIABLES, progress=False, label="yield view")
     ahead = int(round(START_WITHIN_S / STEP_LENGTH))
-    waiting: dict[str, list[tuple[int, tuple[float, float], tuple[float, float]]]] = (
+    waiting: dict[str, list[tuple[int, tuple[float, float], str, tuple[float, ...]]]] = (
         defaultdict(list))
+    link_of: dict[str, int] = {}
+    opposite = OPPOSITE.get(movement[0])
+    lanes = [(lane.id, lane.centre_line.length) for lane in imap.lanes.values()
+             if opposite and lane.edge_id == f"{opposite}_in"]
+    turn_of: dict[str, str] = {}
     travelled: dict[str, dict[int, tuple[float, float]]] = defaultdict(dict)
     chosen = set()
     for step, results in run.steps():
         for vid in results:
-            if vid not in chosen and run.movements[run.vehicle_index[vid]] == movement:
-                chosen.add(vid)
+            if vid not in turn_of:
+                turn_of[vid] = run.movements[run.vehicle_index[vid]][1]
+                if run.movements[run.vehicle_index[vid]] == movement:
+                    chosen.add(vid)
         for vid in chosen & results.keys():
             xy = results[vid][libsumo.constants.VAR_POSITION]
             travelled[vid][step] = xy
-            if _waiting(vid):
-                waiting[vid].append((step, xy, _yield_foes(vid)))
+            where = _waiting(vid, link_of)
+            if where:
+                waiting[vid].append((step, xy, where, (*_yield_foes(vid),
+                                                       *_oncoming(lanes, turn_of))))
     cases = []
     for vid, steps in waiting.items():
-        for step, xy, (nearest, soonest) in steps:
+        for step, xy, where, (nearest, soonest, far, far_time) in steps:
             later = travelled[vid].get(step + ahead)
             if later is None:  # left the network within 2 s: it went
                 started = True
             else:
                 started = bool(np.hypot(*np.subtract(later, xy)) >= STARTS_M)
-            cases.append((nearest, soonest, started))
+            cases.append((where, nearest, soonest, started, far, far_time))
     return cases
 
 
@@ -119,10 +159,30 @@ def main() -> None:
         generate_demand(scenario.seed, scenario.duration)
         found = one_demand(scenario, imap, movement)
         print(f"demand {scenario.seed}, plan {args.plan}: {len(found)} steps of a "
-              f"{' '.join(movement)} standing at its stop line at a permissive green", flush=True)
+              f"{' '.join(movement)} standing at a permissive green ("
+              f"{sum(c[0] == 'junction' for c in found)} of them in the junction)", flush=True)
         cases += found
-    nearest, soonest, started = (np.array(column) for column in zip(*cases))
-    print(f"\n{len(cases)} waiting steps in all, and the share of them that starts within "
+    if not cases:
+        print("no such steps: nothing to show")
+        return
+    where, nearest, soonest, started, far, far_time = (np.array(column)
+                                                       for column in zip(*cases))
+    if OPPOSITE.get(movement[0]):
+        print(f"\nall {len(cases)} waiting steps, and the share that starts within "
+              f"{START_WITHIN_S:g} s, by the soonest oncoming car (not turning left) on "
+              f"{OPPOSITE[movement[0]]}_in: its distance to the stop line,")
+        _table(far, started, BINS_M, "m", "no car")
+        print("and its time to the stop line at its speed:")
+        _table(far_time, started, BINS_S, "s", "no car")
+    inside = where == "junction"
+    if inside.any():  # libsumo lists no junction foes for a car already on an internal lane
+        print(f"waiting inside the junction: {int(inside.sum())} steps, "
+              f"{started[inside].mean():.0%} start within {START_WITHIN_S:g} s (SUMO lists no "
+              f"junction foes for a car already in the junction: not in the tables below)")
+    if inside.all():
+        return
+    nearest, soonest, started = nearest[~inside], soonest[~inside], started[~inside]
+    print(f"\n{len(started)} steps waiting at the stop line, and the share of them that starts within "
           f"{START_WITHIN_S:g} s, by the nearest junction foe SUMO's driver yields to (straight "
           f"line from the waiting car):")
     _table(nearest, started, BINS_M, "m")
@@ -135,7 +195,8 @@ def main() -> None:
     _table(soonest, started, BINS_S, "s")
 
 
-def _table(value: np.ndarray, started: np.ndarray, bins: tuple[float, ...], unit: str) -> None:
+def _table(value: np.ndarray, started: np.ndarray, bins: tuple[float, ...], unit: str,
+           none_label: str = "no foe") -> None:
     """Waiting steps and the share that starts, per bin of ``value`` (the first bin from 0
     inclusive: a foe at or past its conflict point has time 0; inf: no foe)."""
     low = 0.0
@@ -146,7 +207,7 @@ def _table(value: np.ndarray, started: np.ndarray, bins: tuple[float, ...], unit
               + (f"{started[inside].mean():.0%} start" if inside.any() else "-"))
         low = high
     none = ~np.isfinite(value)
-    print(f"  {'no foe':>12s}: {int(none.sum()):6d} steps ({none.mean():6.1%}), "
+    print(f"  {none_label:>12s}: {int(none.sum()):6d} steps ({none.mean():6.1%}), "
           + (f"{started[none].mean():.0%} start" if none.any() else "-"))
 
 if __name__ == "__main__":
