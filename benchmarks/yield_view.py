@@ -14,10 +14,10 @@ such foe's time to its conflict point (SUMO's distance to it over the foe's spee
 it starts (0.5 m or more) within the next 2 s; and, wherever it waits (libsumo lists no
 junction foes for a car already in the junction), the soonest car on the oncoming approach that
 does not turn left: its distance to the stop line and its time to it at its speed. The learned
-drivers see foes only within
-:data:`inttrajsim.features.ATTENTION_RADIUS` of the vehicle; this says how often SUMO's wait at a
-permissive green is for a foe farther away than that, which the features cannot show
-(docs/recipes.md, "Permissive lefts that never start").
+drivers see foes only within :data:`inttrajsim.features.ATTENTION_RADIUS` of the vehicle; this
+says how often SUMO's wait at a permissive green is for a foe farther away than that, which the
+features cannot show (docs/recipes.md, "Permissive lefts that never start"). About 10 s of one
+core per 4000 s demand.
 """
 
 from __future__ import annotations
