@@ -16,8 +16,8 @@ junction foes for a car already in the junction), the soonest car on the oncomin
 does not turn left: its distance to the stop line and its time to it at its speed. The learned
 drivers see foes only within :data:`inttrajsim.features.ATTENTION_RADIUS` of the vehicle; this
 says how often SUMO's wait at a permissive green is for a foe farther away than that, which the
-features cannot show (docs/recipes.md, "Permissive lefts that never start"). About 10 s of one
-core per 4000 s demand.
+features cannot show (docs/recipes.md, "Permissive lefts that never start"). The default run
+takes about 17 s of one core.
 """
 
 from __future__ import annotations
