@@ -12,9 +12,10 @@ default driver is the recommended one: ``make_driver("inttrajsim")``, the recomm
 checkpoint driven as its recipe records (0.5 s plans). Goal (issue 29, idle 2-core machine): at
 least 120x real time and at most 6x plain SUMO. Both kernels' compilation (map matching,
 features) and a first export of the model are done before either clock starts (each loop's
-driver still exports its own graph, about 0.6 s, inside the clock). ``--repeat N`` interleaves N plain SUMO runs
-with N loops (``--also-sample``: and N sampled loops, in alternating order) and prints the
-medians: the speed of this machine's idle cores drifts by a third between runs.
+driver still exports its own graph, about 0.6 s, inside the clock). ``--repeat N``
+interleaves N plain SUMO runs with N loops (``--also-sample``: and N sampled loops, in
+alternating order) and prints the medians: the speed of this machine's idle cores drifts by a
+third between runs.
 """
 
 from __future__ import annotations

@@ -84,14 +84,14 @@ def _yield_foes(vid: str) -> tuple[float, float]:
     return distance, time
 
 
-def _oncoming(lanes: list[tuple[str, float]], turn_of: dict[str, str]) -> tuple[float, float]:
+def _oncoming(lanes: list[tuple[str, float]], run: SumoRun) -> tuple[float, float]:
     """The soonest car on the oncoming approach's ``lanes`` (id, length) that does not turn
-    left (``turn_of``: each vehicle's turn): its distance (m) to the stop line and time (s) to
-    it at its present speed (inf, inf: none)."""
+    left (its movement as ``run`` has it): its distance (m) to the stop line and time (s) to it
+    at its present speed (inf, inf: none)."""
     best = (np.inf, np.inf)
     for lane, length in lanes:
         for vid in libsumo.lane.getLastStepVehicleIDs(lane):
-            if turn_of.get(vid) == "L":
+            if run.movements[run.vehicle_index[vid]][1] == "L":
                 continue
             distance = length - libsumo.vehicle.getLanePosition(vid)
             time = distance / max(libsumo.vehicle.getSpeed(vid), MIN_FOE_SPEED)
@@ -112,22 +112,17 @@ def one_demand(scenario: Scenario, imap: IntersectionMap, movement: tuple[str, s
     opposite = OPPOSITE.get(movement[0])
     lanes = [(lane.id, lane.centre_line.length) for lane in imap.lanes.values()
              if opposite and lane.edge_id == f"{opposite}_in"]
-    turn_of: dict[str, str] = {}
     travelled: dict[str, dict[int, tuple[float, float]]] = defaultdict(dict)
-    chosen = set()
     for step, results in run.steps():
         for vid in results:
-            if vid not in turn_of:
-                turn_of[vid] = run.movements[run.vehicle_index[vid]][1]
-                if run.movements[run.vehicle_index[vid]] == movement:
-                    chosen.add(vid)
-        for vid in chosen & results.keys():
+            if run.movements[run.vehicle_index[vid]] != movement:
+                continue
             xy = results[vid][libsumo.constants.VAR_POSITION]
             travelled[vid][step] = xy
             where = _waiting(vid, link_of)
             if where:
                 waiting[vid].append((step, xy, where, (*_yield_foes(vid),
-                                                       *_oncoming(lanes, turn_of))))
+                                                       *_oncoming(lanes, run))))
     cases = []
     for vid, steps in waiting.items():
         for step, xy, where, (nearest, soonest, far, far_time) in steps:

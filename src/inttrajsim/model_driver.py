@@ -187,13 +187,12 @@ def _graphs(model: TrajectoryModel, sampling: Sampling | None, steps: int
                           input_names=names, output_names=["plan"],
                           dynamic_axes={name: {0: "batch"} for name in names})
     model.train(was_training)
-    graphs = {}
-    for no_foes in (False, True) if model.config.foes else (False,):
-        proto = onnx.load_from_string(buffer.getvalue())
-        _without_zero_states(proto)
-        if no_foes:
-            _without_foes(proto)
-        graphs[no_foes] = _pruned(proto)
+    exported = onnx.load_from_string(buffer.getvalue())
+    _without_zero_states(exported)
+    graphs = {False: _pruned(exported)}  # pruning leaves the foe encoder: the outputs read it
+    if model.config.foes:
+        _without_foes(exported)
+        graphs[True] = _pruned(exported)
     return graphs
 
 
