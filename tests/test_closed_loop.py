@@ -11,6 +11,7 @@ from inttrajsim.driver_base import WARMUP_STEPS, ConstantVelocityDriver, SumoDri
 from inttrajsim.drivers import make_driver
 from inttrajsim.model_driver import SAMPLING
 from inttrajsim.errors import InputError
+from inttrajsim.recording import states_at
 from inttrajsim.evaluation import evaluate
 from inttrajsim.scenario import Scenario
 
@@ -123,6 +124,45 @@ def test_recording_holds_exactly_what_the_driver_returned(scenario, imap):
     poisoned = driver.seen[3]
     assert meta["vehicles"]["removed"]["invalid_prediction"] == [poisoned]
     assert accounted(meta) == meta["vehicles"]["inserted"]
+
+
+def test_a_driver_that_reads_them_is_shown_the_approaching_vehicles_the_recording_keeps(
+        scenario, imap):
+    """The vehicles SUMO drives towards the study area, as the loop shows them live, are the
+    rows of the rollout's approaching table at that step (training reads that table), and a
+    driver that does not read them is shown none."""
+    class Watching(ConstantVelocityDriver):
+        reads_approaching = True
+
+        def __init__(self) -> None:
+            self.shown: dict[int, tuple] = {}
+
+        def predict(self, scene):
+            far = scene.approaching
+            self.shown[scene.step] = (far.xy.copy(), far.speed.copy(), far.movement.copy(),
+                                      "".join(far.signal[0]) if len(far.xy) else None)
+            return super().predict(scene)
+
+    driver = Watching()
+    rollout = simulate(scenario, driver, imap, progress=False)
+    table = rollout.approaching
+    assert len(driver.shown) > 500 and sum(len(v[0]) for v in driver.shown.values()) > 2000
+    for step, (xy, speed, movement, state) in driver.shown.items():
+        rows = table[table["step"] == step].sort_values(["x", "y"])
+        order = np.lexsort((xy[:, 1], xy[:, 0]))
+        np.testing.assert_array_equal(xy[order], rows[["x", "y"]].to_numpy())
+        np.testing.assert_allclose(speed[order], rows["speed"].to_numpy(), atol=1e-9)
+        codes = imap.movement_code(rows["approach"].to_numpy(), rows["maneuver"].to_numpy())
+        np.testing.assert_array_equal(movement[order], codes)
+        assert state in (None, "".join(states_at(rollout.timeline, [step])[0]))
+    assert not imap.in_study_area(table[["x", "y"]].to_numpy()).any()
+
+    class Blind(ConstantVelocityDriver):
+        def predict(self, scene):
+            assert scene.approaching is None
+            return super().predict(scene)
+
+    simulate(Scenario(scenario.plan, scenario.seed, 60.0), Blind(), imap, progress=False)
 
 
 def test_a_driver_that_returns_too_few_positions_is_named(scenario, imap):

@@ -87,7 +87,10 @@ def test_translating_the_whole_scene_changes_no_feature(short_recording, imap, f
     moved_map = dataclasses.replace(
         fmap, routes=tuple(Polyline(r.points + d) for r in fmap.routes),
         stop_lines=fmap.stop_lines + d, origin=fmap.origin + d)
-    other = recording_exemplars(Recording(moved, short_recording.meta), imap, moved_map)
+    far = short_recording.approaching.copy()
+    far["x"] += d[0]
+    far["y"] += d[1]
+    other = recording_exemplars(Recording(moved, short_recording.meta, far), imap, moved_map)
     assert len(other) == len(exemplars)
     for name, arr in exemplars.arrays.items():
         if arr.dtype == np.float32:
@@ -95,6 +98,7 @@ def test_translating_the_whole_scene_changes_no_feature(short_recording, imap, f
         else:
             np.testing.assert_array_equal(other.arrays[name], arr, err_msg=name)
     assert exemplars.arrays["neighbour_mask"][:, 0].mean() > 0.3  # real neighbours were compared
+    assert exemplars.arrays["approach_mask"][:, 1].any()  # and approaching streams
 
 
 def test_no_input_feature_sees_the_future(short_recording, imap, fmap, exemplars):
@@ -105,7 +109,11 @@ def test_no_input_feature_sees_the_future(short_recording, imap, fmap, exemplars
     rng = np.random.default_rng(0)
     changed.loc[later, "x"] += rng.normal(0, 5, later.sum())
     changed.loc[later, "y"] += rng.normal(0, 5, later.sum())
-    other = recording_exemplars(Recording(changed, short_recording.meta), imap, fmap)
+    far = short_recording.approaching.copy()
+    far_later = far["step"] > t0
+    for column in ("x", "y", "speed"):
+        far.loc[far_later, column] += rng.normal(0, 5, far_later.sum())
+    other = recording_exemplars(Recording(changed, short_recording.meta, far), imap, fmap)
     upto = exemplars.arrays["step"] <= t0
     assert upto.sum() > 1000
     for name in Features.names():

@@ -251,7 +251,7 @@ def test_model_driver_sees_what_training_saw(short_recording, imap, tmp_path):
     loop shows it the live scene, builds exactly the training exemplars' features."""
     from types import SimpleNamespace
 
-    from inttrajsim.features import WINDOW
+    from inttrajsim.features import WINDOW, Approaching
     from inttrajsim.model_driver import ModelDriver
     from inttrajsim.recording import states_at
 
@@ -272,14 +272,21 @@ def test_model_driver_sees_what_training_saw(short_recording, imap, tmp_path):
     heading[v, part["step"]] = part["heading"]
     movement = frame.groupby("vehicle_id")[["approach", "maneuver"]].first().loc[ids]
     codes = imap.movement_code(movement["approach"].to_numpy(), movement["maneuver"].to_numpy())
+    far = short_recording.approaching
     for step in steps:
         present = np.flatnonzero(np.isfinite(grid[:, step, 0]))
         window = grid[present, step - WINDOW + 1:step + 1]
+        state = "".join(states_at(short_recording.timeline, [step])[0])
+        now = far[far["step"] == step]  # as the loop shows them (test_closed_loop checks it)
         scene = SimpleNamespace(
-            step=step, signal_state="".join(states_at(short_recording.timeline, [step])[0]),
+            step=step, signal_state=state,
             vehicle_ids=tuple(ids[present]), movement=codes[present], history=window,
             heading=heading[present, step],
-            controlled=np.isfinite(window[:, -20:, 0]).all(axis=1))
+            controlled=np.isfinite(window[:, -20:, 0]).all(axis=1),
+            approaching=Approaching.single(
+                now[["x", "y"]].to_numpy(), now["speed"].to_numpy(),
+                imap.movement_code(now["approach"].to_numpy(), now["maneuver"].to_numpy()),
+                state))
         if step < steps[-1]:
             driver.features(scene)
     feats, current = driver.features(scene)

@@ -106,12 +106,24 @@ def test_sidecar_accounts_for_every_vehicle(short_recording, paper_plan):
 def test_write_read_roundtrip_and_corruption(short_recording, tmp_path):
     frame = short_recording.frame
     write_recording(short_recording, tmp_path)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["recording.json", "recording.parquet"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["approaching.parquet",
+                                                          "recording.json", "recording.parquet"]
     back = read_recording(tmp_path)
     expected = frame[list(COLUMNS)].sort_values(["step", "vehicle_id"]).reset_index(drop=True)
     pd.testing.assert_frame_equal(back.frame, expected, check_dtype=False)
     assert [f.name for f in SCHEMA] == list(back.frame.columns)
     assert back.meta["rows"] == len(frame)
+    pd.testing.assert_frame_equal(back.approaching, short_recording.approaching,
+                                  check_dtype=False)
+
+    extra = tmp_path / "approaching.parquet"
+    whole = extra.read_bytes()
+    extra.write_bytes(whole[:-10])
+    with pytest.raises(InputError, match="approaching.parquet does not match the checksum"):
+        read_recording(tmp_path)
+    extra.write_bytes(whole)
+    write_recording(Recording(frame, short_recording.meta), tmp_path)  # without the table
+    assert not extra.exists() and "approaching_sha256" not in read_recording(tmp_path).meta
 
     parquet = tmp_path / "recording.parquet"
     data = parquet.read_bytes()
@@ -124,6 +136,24 @@ def test_write_read_roundtrip_and_corruption(short_recording, tmp_path):
     (tmp_path / "recording.json").unlink()
     with pytest.raises(InputError, match="no complete recording"):
         read_recording(tmp_path)
+
+
+def test_the_approaching_table_holds_each_vehicle_until_it_enters(short_recording, imap):
+    """Every row of the approaching table lies outside the study area, and each vehicle that
+    entered has its rows up to the step before its first recorded one, with the Recording's
+    speed continuing from them."""
+    frame, far = short_recording.frame, short_recording.approaching
+    assert len(far) > 1000
+    assert not imap.in_study_area(far[["x", "y"]].to_numpy()).any()
+    last_far = far.groupby("vehicle_id")["step"].max()
+    first = frame.groupby("vehicle_id")["step"].min()
+    entered = last_far.index.intersection(first.index)
+    assert len(entered) > 0.9 * len(first)
+    assert (last_far[entered] + 1 == first[entered]).all()
+    steps = far.groupby("vehicle_id")["step"].agg(["min", "max", "count"])
+    assert (steps["max"] - steps["min"] + 1 == steps["count"]).all()  # every step, no gaps
+    moving = far[far["speed"] > 0]
+    assert 5.0 < moving["speed"].median() < 20.0
 
 
 def test_failed_write_leaves_no_partial_file(short_recording, tmp_path, monkeypatch):

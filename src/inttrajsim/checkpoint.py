@@ -222,9 +222,11 @@ def read_checkpoint(path: str | Path, expected_model: str | None = None) -> dict
                          f"{' ...' if len(bad) > 3 else ''}): it cannot drive; use another "
                          f"checkpoint or train again")
     version = ckpt.get("feature_version")
-    # An older version's model reads none of the arrays added since (features.FEATURE_VERSION).
-    if version not in READABLE_VERSIONS or (version != FEATURE_VERSION
-                                            and ckpt["config"]["model"].get("foes", False)):
+    # An older version's model must read none of the arrays added since
+    # (features.FEATURE_VERSION): the foes came with version 2, the approach with 3.
+    reads = [since for name, since in (("foes", 2), ("approach", 3))
+             if ckpt["config"]["model"].get(name, False)]
+    if version not in READABLE_VERSIONS or any(version < since for since in reads):
         raise InputError(f"checkpoint {path} was trained on feature version {version}, this "
                          f"code builds version {FEATURE_VERSION} and drives versions "
                          f"{', '.join(map(str, READABLE_VERSIONS))}: retrain the model")

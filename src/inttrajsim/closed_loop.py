@@ -49,11 +49,11 @@ import pandas as pd
 from .constants import STEP_LENGTH
 from .driver_base import WARMUP_STEPS, Driver, LiveScene
 from .errors import InputError
-from .features import HEADING_MIN_STEP
+from .features import HEADING_MIN_STEP, Approaching
 from .intersection_map import STUDY_HALF_WIDTH, IntersectionMap
 from .scenario import Scenario
 from .recording import Recording
-from .sumo_run import RAW_COLUMNS, SumoRun, recording_table
+from .sumo_run import RAW_COLUMNS, SumoRun, recording_tables
 
 #: A driver-controlled vehicle farther than this (m) from every lane centre line has left the map.
 OFF_MAP_DISTANCE_M = 5.0
@@ -347,6 +347,42 @@ class _Observed:
     route_distance: np.ndarray
     inside: np.ndarray  # in the study area
     any_left: bool  # a vehicle with a slot is outside the study area
+    vidx: np.ndarray  # each one's vehicle index (SumoRun.vehicle_index)
+
+
+class _Approaching:
+    """The vehicles on the network that have not entered the study area yet, as the
+    Recording's approaching table has them (:func:`.sumo_run.recording_tables`): each one's
+    position and causal speed (0 at its first step)."""
+
+    def __init__(self) -> None:
+        self.entered = np.zeros(0, dtype=bool)
+        self.xy = np.zeros((0, 2))
+        self.last_step = np.zeros(0, dtype=np.int64)
+        self.speed = np.zeros(0)
+        self.now = np.zeros(0, dtype=np.int64)  # the vehicle indices of the last step
+
+    def observe(self, step: int, vidx: np.ndarray, xy: np.ndarray, inside: np.ndarray,
+                known: int) -> None:
+        """Every vehicle on the network at ``step`` (``known``: vehicles indexed so far)."""
+        if known > len(self.entered):
+            extra = known - len(self.entered) + 256
+            self.entered = np.r_[self.entered, np.zeros(extra, dtype=bool)]
+            self.xy = np.r_[self.xy, np.zeros((extra, 2))]
+            self.last_step = np.r_[self.last_step, np.full(extra, -2, dtype=np.int64)]
+            self.speed = np.r_[self.speed, np.zeros(extra)]
+        followed = self.last_step[vidx] == step - 1
+        moved = np.hypot(*(xy - self.xy[vidx]).T) / STEP_LENGTH
+        self.speed[vidx] = np.where(followed, moved, 0.0)
+        self.xy[vidx], self.last_step[vidx] = xy, step
+        self.entered[vidx[inside]] = True
+        self.now = vidx[~self.entered[vidx]]
+
+    def scene(self, state: str, movement_codes: list[int]) -> Approaching:
+        """The approaching vehicles of the last step observed, for the driver's scene."""
+        now = self.now
+        codes = np.fromiter((movement_codes[k] for k in now.tolist()), np.int64, len(now))
+        return Approaching.single(self.xy[now], self.speed[now], codes, state)
 
 
 class _Loop:
@@ -362,6 +398,10 @@ class _Loop:
         self.outcome: dict[str, str] = {}
         self.raw: list[tuple] = []  # per step, its raw rows (:func:`_raw_frame`)
         self.lifetime_steps = int(round(LIFETIME_CAP_S / STEP_LENGTH))
+        # The vehicles not yet in the study area, for a driver that reads them: whether each
+        # (by vehicle index) has entered it, and its last position and step (its speed).
+        self.approaching = (_Approaching() if getattr(driver, "reads_approaching", False)
+                            else None)
         self.watch = _Stopwatch("sumo", "driver", "bookkeeping")
 
     def remove(self, vid: str, reason: str) -> None:
@@ -390,10 +430,13 @@ class _Loop:
             self.watch.lap("bookkeeping")
             return
         controlled = self.fleet.driven[scene_slots]
+        far = None
+        if self.approaching is not None:
+            far = self.approaching.scene(self.run.signal_state, self.run.movement_codes)
         live = LiveScene(step=step, signal_state=self.run.signal_state,
                          vehicle_ids=tuple(scene_ids), movement=self.fleet.movement[scene_slots],
                          history=self.fleet.window(scene_slots, step),
-                         heading=seen.heading[scene], controlled=controlled)
+                         heading=seen.heading[scene], controlled=controlled, approaching=far)
         self.watch.lap("bookkeeping")
         nxt = np.asarray(self.driver.predict(live), dtype=np.float64).reshape(-1, 2)
         self.watch.lap("driver")
@@ -421,9 +464,11 @@ class _Loop:
         driven, xy, heading, angle, inside, any_left = _merge(slots, fleet.driven, fleet.xy,
                                                               fleet.heading, sumo)
         index = self.run.vehicle_index
-        self.raw.append((step, np.fromiter(map(index.__getitem__, ids), np.int64, len(ids)), xy,
-                         angle, driven))
-        return _Observed(ids, slots, driven, xy, heading, sumo[:, 3], inside, any_left)
+        vidx = np.fromiter(map(index.__getitem__, ids), np.int64, len(ids))
+        self.raw.append((step, vidx, xy, angle, driven))
+        if self.approaching is not None:
+            self.approaching.observe(step, vidx, xy, inside, len(index))
+        return _Observed(ids, slots, driven, xy, heading, sumo[:, 3], inside, any_left, vidx)
 
     def retire_left(self, seen: _Observed) -> np.ndarray:
         """Remove the driver's vehicles that left the study area (``completed`` on an exit
@@ -515,8 +560,9 @@ class _Loop:
     def recording(self) -> Recording:
         """The run's Recording, its sidecar with the accounting of every inserted vehicle."""
         run, driver, outcome = self.run, self.driver, self.outcome
-        frame = recording_table(_raw_frame(self.raw), list(run.vehicle_index), run.movements,
-                                self.imap, run.timeline, ("sumo", driver.name))
+        frame, approaching = recording_tables(_raw_frame(self.raw), list(run.vehicle_index),
+                                              run.movements, self.imap, run.timeline,
+                                              ("sumo", driver.name))
         reasons = sorted(set(outcome.values()) - {"completed"})
         recorded = set(frame["vehicle_id"].unique())
         accounting = {
@@ -542,4 +588,4 @@ class _Loop:
                             checkpoint=getattr(driver, "checkpoint", None),
                             recipe=getattr(driver, "recipe", None), loop=loop,
                             vehicles=accounting)
-        return Recording(frame, meta)
+        return Recording(frame, meta, approaching)

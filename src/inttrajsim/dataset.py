@@ -29,8 +29,8 @@ from tqdm import tqdm
 from .errors import InputError
 from .fileio import build_cached, cache_dir, digest
 from .features import (EXTRA_PAST, FEATURE_VERSION, FUTURE_STEPS, HEADING_MIN_STEP, N_FOES,
-                       N_NEIGHBOURS, WINDOW, FeatureMap, Features, Scene, build_features,
-                       feature_shapes, future_targets)
+                       N_NEIGHBOURS, WINDOW, Approaching, FeatureMap, Features, Scene,
+                       build_features, feature_shapes, future_targets)
 from .intersection_map import IntersectionMap
 from .links import LinkRule, observed_links
 from .recording import Recording, check_data, read_metadata, read_recording, states_at
@@ -118,15 +118,24 @@ def recording_exemplars(recording: Recording, imap: IntersectionMap,
     if out is None:
         out = {k: np.empty((n_ex, *shape), dtype=dt) for k, (shape, dt) in shapes.items()}
     timeline = recording.timeline
+    far = _approaching_arrays(recording, imap)
     cuts = _step_chunks(step[by_time], CHUNK_ROWS)
     written = 0
     for lo, hi in tqdm(list(zip(cuts[:-1], cuts[1:])), desc="features", unit="chunk",
                        disable=not progress):
         rows = by_time[lo:hi]
         src = np.clip(rows[:, None] - np.arange(WINDOW - 1, -1, -1), 0, None)
+        approaching = None
+        if far is not None:  # the chunk's steps are one run of whole steps
+            far_step, far_xy, far_speed, far_movement = far
+            a = np.searchsorted(far_step, step[rows[0]], side="left")
+            b = np.searchsorted(far_step, step[rows[-1]], side="right")
+            approaching = Approaching(far_xy[a:b], far_speed[a:b], far_movement[a:b],
+                                      states_at(timeline, far_step[a:b]), far_step[a:b])
         scene = Scene(positions=xy[src], valid=past_ok[rows], movement=movement[rows],
                       link=link[rows], reached_exit=reached_exit[rows],
-                      signal=states_at(timeline, step[rows]), scene=step[rows])
+                      signal=states_at(timeline, step[rows]), scene=step[rows],
+                      approaching=approaching)
         actors = np.flatnonzero(is_exemplar[rows])
         feats = build_features(fmap, scene, actors)
         sl = slice(written, written + len(actors))
@@ -141,9 +150,23 @@ def recording_exemplars(recording: Recording, imap: IntersectionMap,
         written += len(actors)
     meta_out = {"feature_version": FEATURE_VERSION,
                 "parquet_sha256": recording.meta.get("parquet_sha256"),
+                "approaching": far is not None,
                 "network_hash": network_hash(), "rows": len(frame), "exemplars": n_ex,
                 "vehicle_ids": [str(v) for v in vehicle_ids]}
     return ExemplarSet(out, meta_out)
+
+
+def _approaching_arrays(recording: Recording, imap: IntersectionMap
+                        ) -> tuple[np.ndarray, ...] | None:
+    """The Recording's approaching vehicles in step order: step, position, speed, movement
+    code; None where the Recording did not keep them."""
+    table = recording.approaching
+    if table is None:
+        return None
+    table = table.sort_values(["step", "vehicle_id"], kind="stable")
+    return (table["step"].to_numpy(np.int64), table[["x", "y"]].to_numpy(np.float64),
+            table["speed"].to_numpy(np.float64),
+            imap.movement_code(table["approach"].to_numpy(), table["maneuver"].to_numpy()))
 
 
 #: The vehicles whose logged futures an exemplar's contact is measured against
@@ -249,8 +272,9 @@ def _step_chunks(sorted_steps: np.ndarray, rows: int) -> np.ndarray:
     return np.asarray(cuts if cuts[-1] == len(sorted_steps) else cuts + [len(sorted_steps)])
 
 
-def _cache_key(parquet_sha256: str) -> str:
-    key = digest(parquet_sha256, network_hash(), str(FEATURE_VERSION))
+def _cache_key(parquet_sha256: str, approaching_sha256: str | None) -> str:
+    key = digest(parquet_sha256, approaching_sha256 or "no approaching table", network_hash(),
+                 str(FEATURE_VERSION))
     return f"features-v{FEATURE_VERSION}-{key}"
 
 
@@ -271,7 +295,7 @@ def load_exemplars(rec_dir: str | Path, imap: IntersectionMap | None = None,
     """The exemplars of the Recording in ``rec_dir``, from the cache or built (and cached) now."""
     meta = read_metadata(rec_dir)
     check_data(rec_dir, meta)  # cached features must never stand in for a damaged recording
-    key = _cache_key(meta["parquet_sha256"])
+    key = _cache_key(meta["parquet_sha256"], meta.get("approaching_sha256"))
     folder = cache_dir() / key
     if folder.exists():
         try:

@@ -11,6 +11,8 @@ from typing import Protocol
 
 import numpy as np
 
+from .features import Approaching
+
 #: SUMO drives a vehicle for this many steps inside the study area before the driver takes
 #: over (the paper: "starting 20 timesteps"); it is also the history the models need.
 WARMUP_STEPS = 20
@@ -22,7 +24,9 @@ class LiveScene:
 
     ``history[i]`` holds vehicle i's last positions inside the study area, oldest first
     (the last one is its position now), NaN where it was not yet inside; ``controlled`` marks
-    the vehicles the driver must move, in the order its output must follow.
+    the vehicles the driver must move, in the order its output must follow. ``approaching``:
+    the vehicles SUMO drives towards the study area, given to a driver that reads them
+    (``reads_approaching``), else None.
     """
 
     step: int
@@ -32,6 +36,7 @@ class LiveScene:
     history: np.ndarray  # (n, history_steps, 2)
     heading: np.ndarray  # (n,) radians
     controlled: np.ndarray  # (n,) bool
+    approaching: Approaching | None = None
 
 
 class Driver(Protocol):

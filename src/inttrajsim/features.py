@@ -35,6 +35,14 @@ Features of actor i at time t (all float32, SI units, translation invariant):
   cars creep over the line at red: docs/recipes.md). This is what a permissive left turn
   yields to: the neighbours ahead in i's lane never include the oncoming traffic (version 2;
   see :data:`FEATURE_VERSION`).
+* ``approach`` (B, 2, 2): the stream i yields to, out to :data:`APPROACH_RANGE` m before the
+  stop lines, farther than the foes see: the two vehicles nearest their own stop line among
+  those still before it on links that are foes of i's and do not show ``r``, as (distance to
+  that stop line along their route, speed), for the same actors as ``foes`` (the scene's
+  vehicles, and :attr:`Scene.approaching`: the vehicles not yet in the study area, which SUMO
+  drives in the ground truth and in the loop alike). ``approach_mask`` (B, 2). SUMO's
+  permissive lefts wait for oncoming cars 50-150 m out (docs/recipes.md, "Permissive lefts
+  that never start"); version 3.
 * ``lanes`` (B, 2, 3, 5): the next two polylines of i's route, each 3 connected vectors of
   :data:`VECTOR_LENGTH` m starting at i's projection on the route centre line; a vector is
   (start x, start y relative to i, length, sin, cos of its direction). ``lane_mask`` (B, 2).
@@ -63,12 +71,13 @@ from .intersection_map import IntersectionMap
 
 #: Bumped whenever the meaning, order or computation of any feature changes; caches and
 #: checkpoints built for another version are refused, with one exception: version 2 added the
-#: foe arrays and left every array of version 1 as it was, so a model that reads no foes
-#: (:attr:`.models.ModelConfig.foes` false) trained on version 1 drives unchanged
+#: foe arrays and version 3 the approach arrays, each leaving every earlier array as it was, so
+#: a model that reads neither (:attr:`.models.ModelConfig.foes`, ``approach``) trained on
+#: version 1, or one that reads no approach trained on version 2, drives unchanged
 #: (:data:`READABLE_VERSIONS`).
-FEATURE_VERSION = 2
+FEATURE_VERSION = 3
 #: Feature versions whose checkpoints this code still drives (see :data:`FEATURE_VERSION`).
-READABLE_VERSIONS = (1, 2)
+READABLE_VERSIONS = (1, 2, 3)
 #: Steps of history per vehicle (2 s), the current step included.
 HISTORY_STEPS = 20
 #: Steps predicted (2 s).
@@ -83,6 +92,12 @@ N_NEIGHBOURS = 2
 N_FOES = 2
 #: Attention radius (m): farther vehicles are never neighbours (docs/DESIGN.md section 5).
 ATTENTION_RADIUS = 50.0
+#: Slots of the approaching stream (module docstring), and how far before its stop line (m) a
+#: vehicle of it may be: SUMO's turners wait for cars 9-12 s away, 125-170 m at 13.9 m/s.
+N_APPROACH = 2
+APPROACH_RANGE = 200.0
+#: Width of one approach slot: distance to the stop line, speed.
+APPROACH_FEATURES = 2
 #: Route polylines per actor and vectors per polyline (paper section IV).
 N_POLYLINES = 2
 VECTORS_PER_POLYLINE = 3
@@ -129,6 +144,7 @@ class FeatureMap:
     origin: np.ndarray  # (2,): the intersection frame's origin, the junction centre
     lane_half_width: float  # half the lane width: the neighbour corridor around the actor
     foes: np.ndarray  # (n_links, n_links) bool: the links cross or merge in the junction
+    movement_links: np.ndarray  # (n_movements, n_links) bool: the link is one of the movement's
     route_set: PolylineSet = field(init=False, repr=False)  # the routes, projected onto at once
     stop_s: np.ndarray = field(init=False, repr=False)  # (n_links,): stop line along its route
 
@@ -149,7 +165,9 @@ class FeatureMap:
             routes=tuple(link.centre_line for link in imap.links),
             stop_lines=np.stack([imap.stop_lines[link.from_lane] for link in imap.links]),
             origin=np.zeros(2),  # the network is built with the junction centre at (0, 0)
-            lane_half_width=widths.pop() / 2.0, foes=imap.foes)
+            lane_half_width=widths.pop() / 2.0, foes=imap.foes,
+            movement_links=np.array([[link.index in imap.movements[key] for link in imap.links]
+                                     for key in imap.movement_keys]))
 
     @property
     def n_links(self) -> int:
@@ -157,6 +175,27 @@ class FeatureMap:
 
 
 # --------------------------------------------------------------------------- scene and output
+
+
+@dataclass(frozen=True)
+class Approaching:
+    """The vehicles of a scene not yet in the study area (the ``approach`` features' far part):
+    ``xy`` (M, 2) front-bumper centres at t, ``speed`` (M,) m/s (causal, from positions, as
+    the Recording's), ``movement`` (M,) movement codes, ``signal`` (M, n_links) the state
+    characters of each one's scene, ``scene`` (M,) scene ids (None: one scene)."""
+
+    xy: np.ndarray
+    speed: np.ndarray
+    movement: np.ndarray
+    signal: np.ndarray
+    scene: np.ndarray | None = None
+
+    @classmethod
+    def single(cls, xy: np.ndarray, speed: np.ndarray, movement: np.ndarray,
+               state: str) -> Approaching:
+        """The vehicles approaching one scene whose state string is ``state``."""
+        return cls(xy, speed, movement,
+                   np.broadcast_to(np.array(list(state)), (len(xy), len(state))))
 
 
 @dataclass(frozen=True)
@@ -169,7 +208,9 @@ class Scene:
     ``link``, ``reached_exit`` (N,): the tracked link state (:func:`carry_links`);
     ``signal`` (N, n_links) str: the state characters in force at each vehicle's scene time
     (:meth:`single` broadcasts one state string); ``scene`` (N,) int64 scene ids, or None for
-    one scene. Neighbours are only looked for within a vehicle's own scene.
+    one scene. Neighbours are only looked for within a vehicle's own scene. ``approaching``:
+    the vehicles not yet in the study area (None: none known, the approach features then show
+    only the scene's own vehicles).
     """
 
     positions: np.ndarray
@@ -179,14 +220,17 @@ class Scene:
     reached_exit: np.ndarray
     signal: np.ndarray
     scene: np.ndarray | None = None
+    approaching: Approaching | None = None
 
     @classmethod
     def single(cls, positions: np.ndarray, valid: np.ndarray, movement: np.ndarray,
-               link: np.ndarray, reached_exit: np.ndarray, state: str) -> Scene:
+               link: np.ndarray, reached_exit: np.ndarray, state: str,
+               approaching: Approaching | None = None) -> Scene:
         """One scene whose signal state string at t is ``state`` (the closed loop's case)."""
         n = len(positions)
         return cls(positions, valid, movement, link, reached_exit,
-                   np.broadcast_to(np.array(list(state)), (n, len(state))))
+                   np.broadcast_to(np.array(list(state)), (n, len(state))),
+                   approaching=approaching)
 
 
 @dataclass(frozen=True)
@@ -206,6 +250,8 @@ class Features:
     foes: np.ndarray  # (B, 2, 20, 6) float32
     foe_mask: np.ndarray  # (B, 2) bool
     foe_step_mask: np.ndarray  # (B, 2, 20) bool
+    approach: np.ndarray  # (B, 2, 2) float32
+    approach_mask: np.ndarray  # (B, 2) bool
 
     @staticmethod
     def names() -> tuple[str, ...]:
@@ -237,6 +283,8 @@ def feature_shapes() -> dict[str, tuple[tuple[int, ...], type]]:
         "foes": ((N_FOES, HISTORY_STEPS, STEP_FEATURES), f32),
         "foe_mask": ((N_FOES,), b),
         "foe_step_mask": ((N_FOES, HISTORY_STEPS), b),
+        "approach": ((N_APPROACH, APPROACH_FEATURES), f32),
+        "approach_mask": ((N_APPROACH,), b),
     }
 
 
@@ -244,6 +292,10 @@ def feature_shapes() -> dict[str, tuple[tuple[int, ...], type]]:
 # The kernels compile when first called in a process (about 2 s for these and the map's). They
 # are not cached on disk: numba's cache would not notice a change in the other modules they
 # use (the map's projections, STEP_LENGTH) and would run stale code.
+
+
+#: An empty slot of the stream (:func:`_stream`: scene vehicles are 0.., approaching ones -1..).
+_NONE = np.iinfo(np.int64).min
 
 
 @numba.njit
@@ -338,6 +390,71 @@ def _foes(a: int, candidates: np.ndarray, link: np.ndarray, eligible: np.ndarray
 
 
 @numba.njit
+def _far_places(xy: np.ndarray, movement: np.ndarray, movement_links: np.ndarray,
+                routes: tuple, stop_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The link of each approaching vehicle (the nearest centre line among its movement's
+    links, as :meth:`.IntersectionMap.route_projection` picks it; -1 for an unknown movement)
+    and its distance to that link's stop line along the link's route."""
+    link = np.full(len(xy), -1, dtype=np.int64)
+    distance = np.full(len(xy), np.inf)
+    for k in range(len(xy)):
+        if movement[k] < 0:
+            continue
+        best = np.inf
+        for line in range(len(stop_s)):
+            if not movement_links[movement[k], line]:
+                continue
+            s, offset, _, _ = project_point(xy[k, 0], xy[k, 1], line, routes)
+            if _rounded(abs(offset)) < best:
+                best, link[k], distance[k] = _rounded(abs(offset)), line, stop_s[line] - s
+    return link, distance
+
+
+@numba.njit
+def _stream(a: int, candidates: np.ndarray, link: np.ndarray, approaching: np.ndarray,
+            distance: np.ndarray, far: np.ndarray, far_link: np.ndarray,
+            far_distance: np.ndarray, far_red: np.ndarray, foe_links: np.ndarray
+            ) -> tuple[int, int, float, float]:
+    """The two vehicles of actor ``a``'s stream nearest their stop lines (module docstring),
+    with those distances: a scene vehicle as its index ``j`` (among ``candidates`` that are
+    ``approaching``: eligible and before their line), a vehicle not yet in the study area as
+    ``-1 - k`` (``k`` among ``far``), an empty slot as :data:`_NONE`; ties keep the earlier."""
+    first, second, d_first, d_second = _NONE, _NONE, np.inf, np.inf
+    for j in candidates:
+        if j == a or not approaching[j] or not foe_links[link[j]]:
+            continue
+        d = _rounded(distance[j])
+        if d <= APPROACH_RANGE:
+            first, second, d_first, d_second = _two_smallest(j, d, first, second, d_first,
+                                                             d_second)
+    for k in far:
+        if far_link[k] < 0 or far_red[k] or not foe_links[far_link[k]]:
+            continue
+        d = _rounded(far_distance[k])
+        if 0.0 < d <= APPROACH_RANGE:
+            first, second, d_first, d_second = _two_smallest(-1 - k, d, first, second, d_first,
+                                                             d_second)
+    return first, second, d_first, d_second
+
+
+@numba.njit
+def _fill_stream(b: int, slot: int, j: int, distance: float, velocity: np.ndarray,
+                 far_speed: np.ndarray, approach: np.ndarray, approach_mask: np.ndarray) -> None:
+    """Actor b's approach ``slot``: vehicle ``j`` of :func:`_stream` at ``distance`` from its
+    stop line, with its speed (a scene vehicle's from its last step); an empty slot stays zero
+    and masked."""
+    if j == _NONE:
+        return
+    approach_mask[b, slot] = True
+    approach[b, slot, 0] = distance
+    if j >= 0:
+        approach[b, slot, 1] = np.hypot(velocity[j, HISTORY_STEPS - 1, 0],
+                                        velocity[j, HISTORY_STEPS - 1, 1])
+    else:
+        approach[b, slot, 1] = far_speed[-1 - j]
+
+
+@numba.njit
 def _fill_others(b: int, a: int, chosen: tuple[int, int], cx: float, cy: float,
                  xy: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray,
                  mask: np.ndarray, values: np.ndarray, slot_mask: np.ndarray,
@@ -367,14 +484,20 @@ def _build(positions: np.ndarray, valid: np.ndarray, link: np.ndarray, actors: n
            candidate_order: np.ndarray, candidate_start: np.ndarray,
            candidate_count: np.ndarray, routes: tuple, stop_lines: np.ndarray,
            origin: np.ndarray, half_width: float, foe_matrix: np.ndarray, stop_s: np.ndarray,
-           out: tuple) -> None:
+           far_link: np.ndarray, far_distance: np.ndarray, far_speed: np.ndarray,
+           far_red: np.ndarray, far_order: np.ndarray, far_start: np.ndarray,
+           far_count: np.ndarray, out: tuple) -> None:
     """Fill the feature arrays ``out`` (in :class:`Features` order) of every actor; actor b's
     neighbour and foe candidates are ``candidate_order[candidate_start[b]:][:candidate_count
     [b]]``, ``signal_class[b]`` its link's state class, -1 where none is shown; per vehicle,
     ``red``: its link shows r, ``on_route``: on a known link and not yet on its exit lane;
-    ``stop_s``: each link's stop line along its route (:attr:`FeatureMap.stop_s`)."""
+    ``stop_s``: each link's stop line along its route (:attr:`FeatureMap.stop_s`); the
+    vehicles not yet in the study area by their link, distance to its stop line, speed and
+    whether that link shows r (:func:`_far_places`), actor b's among them
+    ``far_order[far_start[b]:][:far_count[b]]``."""
     (history, history_mask, neighbours, neighbour_mask, neighbour_step_mask, lanes, lane_mask,
-     signal, signal_mask, position, foes, foe_mask, foe_step_mask) = out
+     signal, signal_mask, position, foes, foe_mask, foe_step_mask, approach,
+     approach_mask) = out
     n_links = len(routes[-1])
     xy, velocity, acceleration = _kinematics(positions, valid)
     mask = valid[:, EXTRA_PAST:]
@@ -387,11 +510,14 @@ def _build(positions: np.ndarray, valid: np.ndarray, link: np.ndarray, actors: n
             s[i, line], offset[i, line], _, _ = project_point(current[i, 0], current[i, 1], line,
                                                               routes)
     past_line = np.zeros(len(positions), dtype=np.bool_)
+    to_line = np.full(len(positions), np.inf)  # distance to the own stop line along the route
     for j in range(len(positions)):
         if on_route[j]:
             past_line[j] = s[j, link[j]] >= stop_s[link[j]]
+            to_line[j] = stop_s[link[j]] - s[j, link[j]]
     # A foe still before its stop line at red waits there: it is no foe of anyone yet.
     eligible = present & on_route & ~(red & ~past_line)
+    approaching = eligible & ~past_line
     points = np.empty((N_POLYLINES * VECTORS_PER_POLYLINE + 1, 2))
     for b in range(len(actors)):
         a = actors[b]
@@ -416,6 +542,13 @@ def _build(positions: np.ndarray, valid: np.ndarray, link: np.ndarray, actors: n
             nearest = _neighbours(a, candidates, la, present, current, s, offset, half_width)
             if on_route[a] and (signal_class[b] == PERMISSIVE_CLASS or past_line[a]):
                 nearest_foes = _foes(a, candidates, link, eligible, current, foe_matrix[la])
+                far = far_order[far_start[b]:far_start[b] + far_count[b]]
+                first, second, d_first, d_second = _stream(
+                    a, candidates, link, approaching, to_line, far, far_link, far_distance,
+                    far_red, foe_matrix[la])
+                _fill_stream(b, 0, first, d_first, velocity, far_speed, approach, approach_mask)
+                _fill_stream(b, 1, second, d_second, velocity, far_speed, approach,
+                             approach_mask)
         _fill_others(b, a, nearest, cx, cy, xy, velocity, acceleration, mask, neighbours,
                      neighbour_mask, neighbour_step_mask)
         _fill_others(b, a, nearest_foes, cx, cy, xy, velocity, acceleration, mask, foes, foe_mask,
@@ -516,12 +649,55 @@ def build_features(fmap: FeatureMap, scene: Scene, actors: np.ndarray | None = N
         ids, first, counts = np.unique(scene_id[order], return_index=True, return_counts=True)
         group = np.searchsorted(ids, scene_id[actors])
         start, count = first[group].astype(np.int64), counts[group].astype(np.int64)
+    far = _far_arrays(fmap, scene, actors)
     out = Features(**{name: np.zeros((b, *shape), dtype)
                       for name, (shape, dtype) in feature_shapes().items()})
     _build(positions, valid, link, actors, signal_class, red, on_route, order, start, count,
            fmap.route_set.arrays, fmap.stop_lines, fmap.origin, fmap.lane_half_width,
-           np.ascontiguousarray(fmap.foes, dtype=bool), fmap.stop_s, tuple(out.arrays().values()))
+           np.ascontiguousarray(fmap.foes, dtype=bool), fmap.stop_s, *far,
+           tuple(out.arrays().values()))
     return out
+
+
+def _far_arrays(fmap: FeatureMap, scene: Scene, actors: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The scene's approaching vehicles as :func:`_build` takes them: link, distance to its
+    stop line, speed, whether the link shows r, then each actor's among them (order, start,
+    count: those of its own scene)."""
+    b = len(actors)
+    far = scene.approaching
+    if far is None or len(far.xy) == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return (empty, np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool), empty,
+                np.zeros(b, dtype=np.int64), np.zeros(b, dtype=np.int64))
+    xy = np.ascontiguousarray(far.xy, dtype=np.float64)
+    m = len(xy)
+    speed = np.ascontiguousarray(far.speed, dtype=np.float64)
+    movement = np.ascontiguousarray(far.movement, dtype=np.int64)
+    n_movements = len(fmap.movement_links)
+    if (xy.shape != (m, 2) or speed.shape != (m,) or movement.shape != (m,)
+            or ((movement < -1) | (movement >= n_movements)).any()):
+        raise ValueError(f"approaching vehicles: positions (M, 2), speeds (M,) and movement "
+                         f"codes (M,) from -1 to {n_movements - 1}, one each")
+    if not (np.isfinite(xy).all() and np.isfinite(speed).all()):
+        raise ValueError("an approaching vehicle's position or speed is not finite")
+    link, distance = _far_places(xy, movement, np.ascontiguousarray(fmap.movement_links),
+                                 fmap.route_set.arrays, fmap.stop_s)
+    red = np.zeros(m, dtype=bool)
+    placed = link >= 0
+    red[placed] = np.asarray(far.signal)[placed.nonzero()[0], link[placed]] == "r"
+    if scene.scene is None or far.scene is None:
+        if (scene.scene is None) != (far.scene is None):
+            raise ValueError("stacked scenes need their approaching vehicles' scene ids too")
+        return (link, distance, speed, red, np.arange(m), np.zeros(b, dtype=np.int64),
+                np.full(b, m, dtype=np.int64))
+    far_scene = np.asarray(far.scene)
+    order = np.argsort(far_scene, kind="stable")
+    sorted_ids = far_scene[order]
+    own = np.asarray(scene.scene)[actors]
+    lo = np.searchsorted(sorted_ids, own, side="left")
+    hi = np.searchsorted(sorted_ids, own, side="right")
+    return (link, distance, speed, red, order.astype(np.int64), lo.astype(np.int64),
+            (hi - lo).astype(np.int64))
 
 
 def future_targets(current: np.ndarray, future: np.ndarray) -> np.ndarray:

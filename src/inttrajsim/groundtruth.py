@@ -15,7 +15,7 @@ from .intersection_map import IntersectionMap
 from .recording import Recording
 from .scenario import Scenario
 from .sumo_run import (DIAGNOSTIC_COLUMNS, DIAGNOSTIC_VARIABLES, RAW_COLUMNS, TRACKED_VARIABLES,
-                       SumoRun, recording_table)
+                       SumoRun, recording_tables)
 
 
 @dataclass(frozen=True)
@@ -90,9 +90,9 @@ def record_ground_truth(scenario: Scenario, imap: IntersectionMap | None = None,
                          *(values[v] for v in variables[2:])))
     raw = pd.DataFrame.from_records(
         rows, columns=[*RAW_COLUMNS, *(DIAGNOSTIC_COLUMNS if diagnostics else ())])
-    frame = recording_table(raw, list(run.vehicle_index), run.movements, imap, run.timeline,
-                            ("sumo",), diagnostics)
+    frame, approaching = recording_tables(raw, list(run.vehicle_index), run.movements, imap,
+                                          run.timeline, ("sumo",), diagnostics)
     extra = {"forced_stops": dict(sorted(forced.items()))} if stops is not None else {}
     return Recording(frame, run.metadata("ground_truth", "sumo", frame, checkpoint_sha256=None,
                                          random_stops=stops.to_json() if stops else None,
-                                         **extra))
+                                         **extra), approaching)

@@ -305,6 +305,8 @@ class ModelDriver:
         self.name = name
         self.checkpoint_sha256 = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()
         self.imap, self.fmap = imap, FeatureMap.from_map(imap)
+        #: The loop shows this driver the vehicles approaching the study area (LiveScene).
+        self.reads_approaching = self.model.config.approach
         self.link_rule = LinkRule.from_map(imap)
         #: How the driver samples (None: it drives the most likely mode).
         self.sampling = sampling if sample else None
@@ -397,7 +399,8 @@ class ModelDriver:
         """
         link, reached = self._track_links(scene)
         positions, valid = self._positions(scene)
-        live = Scene.single(positions, valid, scene.movement, link, reached, scene.signal_state)
+        live = Scene.single(positions, valid, scene.movement, link, reached, scene.signal_state,
+                            scene.approaching)
         actors = np.flatnonzero(scene.controlled)
         chosen = actors if replanned is None else actors[replanned]
         return build_features(self.fmap, live, chosen), live.positions[actors, -1]
@@ -432,7 +435,7 @@ class ModelDriver:
         if len(planners):
             positions, valid = self._positions(scene)
             live = Scene.single(positions, valid, scene.movement, link, reached,
-                                scene.signal_state)
+                                scene.signal_state, scene.approaching)
             feats = build_features(self.fmap, live, actors[planners])
         built = time.perf_counter()
         self.timing_s["features"] += built - start

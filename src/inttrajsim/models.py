@@ -38,6 +38,12 @@ the two nearest vehicles on crossing or merging links (the ``foes`` features), s
 projected by a Linear initialised to zero, so that a model fine-tuned with the branch starts
 from exactly the predictions of the checkpoint it starts from.
 
+Approach (:attr:`ModelConfig.approach`): the foes are the nearest vehicles within 50 m, and
+SUMO's permissive turners wait for oncoming cars 50-150 m out. With ``approach`` both models
+add a second branch to h_enc: an MLP over the two slots of the approaching stream (the
+``approach`` features: distance to their stop line and speed, scaled, with the slot mask), projected
+by a Linear initialised to zero, for the same reason as the foes'.
+
 Inputs are the :mod:`.features` arrays as torch tensors (:func:`to_batch`), in SI units; the
 models scale them by the fixed constants below.
 
@@ -63,7 +69,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .features import (FUTURE_STEPS, HISTORY_STEPS, N_FOES, N_NEIGHBOURS, N_POLYLINES,
+from .features import (APPROACH_FEATURES, FUTURE_STEPS, HISTORY_STEPS, N_APPROACH, N_FOES,
+                       N_NEIGHBOURS, N_POLYLINES,
                        POSITION_FEATURES, SIGNAL_CLASSES, STEP_FEATURES,
                        VECTOR_FEATURES, VECTOR_LENGTH, VECTORS_PER_POLYLINE, Features)
 from .constants import STEP_LENGTH
@@ -93,6 +100,10 @@ Batch = dict[str, torch.Tensor]
 #: Prefixes of the foe branch's weights (:attr:`ModelConfig.foes`): the weights a fine-tuning
 #: run that adds the branch does not find in its start checkpoint.
 FOE_BRANCH = ("foe_encoder.", "foe_projection.")
+#: The same for the approach branch (:attr:`ModelConfig.approach`).
+APPROACH_BRANCH = ("approach_encoder.", "approach_projection.")
+#: Scales of the approach slots: distance to the stop line (m), speed (m/s).
+APPROACH_SCALE = (50.0, 10.0)
 
 
 @dataclass(frozen=True)
@@ -116,6 +127,8 @@ class ModelConfig:
     frame: str = "world"
     # Read the foe features (module docstring); checkpoints from before the option have none.
     foes: bool = False
+    # Read the approaching stream (module docstring); checkpoints from before have none.
+    approach: bool = False
 
     def __post_init__(self) -> None:
         """The whole architecture checked before any model is built (ValueError)."""
@@ -135,8 +148,9 @@ class ModelConfig:
             problems.append(f"hidden {self.hidden} is not divisible by heads {self.heads}")
         if not problems and self.horizon > FUTURE_STEPS:
             problems.append(f"horizon {self.horizon} exceeds the {FUTURE_STEPS} future steps")
-        if not isinstance(self.foes, bool):
-            problems.append(f"foes {self.foes!r} is not true or false")
+        for name in ("foes", "approach"):
+            if not isinstance(getattr(self, name), bool):
+                problems.append(f"{name} {getattr(self, name)!r} is not true or false")
         if problems:
             raise ValueError("; ".join(problems))
 
@@ -262,6 +276,12 @@ def _scale_lanes(x: torch.Tensor) -> torch.Tensor:
 def _scale_signal(x: torch.Tensor) -> torch.Tensor:
     scale = x.new_tensor([POSITION_SCALE] * 4 + [1.0] * len(SIGNAL_CLASSES))
     return x / scale
+
+
+def _scale_approach(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The approach slots (B, 2, 2) scaled, each with its mask, flattened (B, 6)."""
+    scaled = torch.cat([x / x.new_tensor(APPROACH_SCALE), mask.unsqueeze(-1).to(x.dtype)], -1)
+    return scaled.flatten(1)
 
 
 def _scale_position(x: torch.Tensor) -> torch.Tensor:
@@ -516,6 +536,12 @@ class TrajectoryModel(nn.Module):
             self.foe_projection = nn.Linear(config.hidden, enc_dim)
             nn.init.zeros_(self.foe_projection.weight)  # see the module docstring
             nn.init.zeros_(self.foe_projection.bias)
+        if config.approach:
+            self.approach_encoder = _mlp(N_APPROACH * (APPROACH_FEATURES + 1), config.hidden,
+                                         config.hidden)
+            self.approach_projection = nn.Linear(config.hidden, enc_dim)
+            nn.init.zeros_(self.approach_projection.weight)  # see the module docstring
+            nn.init.zeros_(self.approach_projection.bias)
 
     def encode(self, batch: Batch) -> torch.Tensor:
         """The scene encoding h_enc (B, enc_dim) of each model, in the autocast of ``h_enc``."""
@@ -538,6 +564,9 @@ class TrajectoryModel(nn.Module):
                 h_foes = self.foe_encoder(batch["foes"], batch["foe_step_mask"],
                                           batch["foe_mask"]).sum(dim=1)
                 h = h + self.foe_projection(h_foes)
+            if self.config.approach:
+                h = h + self.approach_projection(self.approach_encoder(_scale_approach(
+                    batch["approach"], batch["approach_mask"])))
             return h.float()
 
     def loss(self, batch: Batch, beta: float, generator: torch.Generator | None = None,

@@ -74,6 +74,10 @@ OPTIONS: tuple[Option, ...] = (
            "each vehicle's route frame (x along its route)", choices=FRAMES, fine_tune="fixed"),
     Option("foes", "model.foes", bool, "the model also reads the two nearest vehicles on "
            "crossing or merging links (a fine-tuning stage may add the branch)", fine_tune="add"),
+    Option("approach", "model.approach", bool, "the model also reads the approaching stream "
+           "a yielding vehicle faces, out to 200 m before the stop lines (a fine-tuning stage "
+           "may add the branch; its recordings must keep the approaching vehicles)",
+           fine_tune="add"),
     Option("epochs", "epochs", int, "epochs of this run or stage (default: the scale's)",
            low=1, high=MAX_EPOCHS),
     Option("seed", "seed", int, "weights, data order, latent noise", low=0, high=MAX_SEED),

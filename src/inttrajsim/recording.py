@@ -23,6 +23,12 @@ signal     str     state of the vehicle's link (r/y/g/G) at this step; "" once t
                    is on its exit lane (no link ahead)
 controller str     "sumo" or the name of the driver that produced the position
 ========== ======= =================================================================
+
+``approaching.parquet`` (:data:`APPROACHING_SCHEMA`, written where the run kept it; its rows
+and checksum in the sidecar) holds the vehicles on the network that have not yet entered the
+study area, one row per vehicle per step: ``step``, ``vehicle_id``, ``x``, ``y``, ``speed``
+(the same causal speed), ``approach``, ``maneuver``. SUMO drives them in the ground truth and in
+the loop alike; the features' approaching stream reads them (:class:`.features.Approaching`).
 """
 
 from __future__ import annotations
@@ -60,6 +66,13 @@ SCHEMA = pa.schema([
 ])
 COLUMNS = tuple(SCHEMA.names)
 _FLOAT_COLUMNS = tuple(f.name for f in SCHEMA if pa.types.is_floating(f.type))
+APPROACHING_NAME = "approaching.parquet"
+APPROACHING_SCHEMA = pa.schema([
+    ("step", pa.int64()), ("vehicle_id", pa.string()), ("x", pa.float64()),
+    ("y", pa.float64()), ("speed", pa.float64()), ("approach", pa.string()),
+    ("maneuver", pa.string()),
+])
+APPROACHING_COLUMNS = tuple(APPROACHING_SCHEMA.names)
 
 
 @dataclass(frozen=True)
@@ -69,6 +82,8 @@ class Recording:
 
     frame: pd.DataFrame
     meta: dict
+    #: The vehicles not yet in the study area (module docstring); None where not kept.
+    approaching: pd.DataFrame | None = None
 
     @property
     def timeline(self) -> list[list]:
@@ -92,7 +107,7 @@ class Recording:
 
     def with_meta(self, **extra) -> Recording:
         """The same table with ``extra`` added to (or replacing keys of) the sidecar."""
-        return Recording(self.frame, {**self.meta, **extra})
+        return Recording(self.frame, {**self.meta, **extra}, self.approaching)
 
 
 # --------------------------------------------------------------------------- signal timeline
@@ -182,8 +197,19 @@ def write_recording(recording: Recording, out_dir: str | Path) -> Path:
     parquet, sidecar = out / PARQUET_NAME, out / SIDECAR_NAME
     sidecar.unlink(missing_ok=True)  # an old sidecar must never vouch for a new parquet
     atomic_write(parquet, lambda tmp: pq.write_table(table, tmp, compression="zstd"))
-    meta = {**recording.meta, "recording_version": RECORDING_VERSION, "rows": table.num_rows,
-            "parquet_sha256": _sha256(parquet)}
+    meta = {key: value for key, value in recording.meta.items()
+            if key not in ("approaching_rows", "approaching_sha256")}
+    meta.update(recording_version=RECORDING_VERSION, rows=table.num_rows,
+                parquet_sha256=_sha256(parquet))
+    extra = out / APPROACHING_NAME
+    extra.unlink(missing_ok=True)
+    if recording.approaching is not None:
+        far = pa.Table.from_pandas(
+            recording.approaching.loc[:, list(APPROACHING_COLUMNS)].sort_values(
+                ["step", "vehicle_id"], kind="stable"),
+            schema=APPROACHING_SCHEMA, preserve_index=False)
+        atomic_write(extra, lambda tmp: pq.write_table(far, tmp, compression="zstd"))
+        meta.update(approaching_rows=far.num_rows, approaching_sha256=_sha256(extra))
     atomic_write_text(sidecar, json.dumps(meta, indent=1))
     return parquet
 
@@ -217,12 +243,16 @@ def read_metadata(rec_dir: str | Path) -> dict:
 
 def check_data(rec_dir: str | Path, meta: dict) -> None:
     """:class:`InputError` unless the folder's parquet exists and has its sidecar's checksum."""
-    parquet = Path(rec_dir) / PARQUET_NAME
-    if not parquet.is_file():
-        raise InputError(f"{parquet} is missing: {_REGENERATE}")
-    if _sha256(parquet) != meta["parquet_sha256"]:
-        raise InputError(f"{parquet} does not match the checksum in its sidecar (truncated, "
-                         f"corrupted or modified): {_REGENERATE}")
+    files = [(PARQUET_NAME, meta["parquet_sha256"])]
+    if "approaching_sha256" in meta:
+        files.append((APPROACHING_NAME, meta["approaching_sha256"]))
+    for name, checksum in files:
+        parquet = Path(rec_dir) / name
+        if not parquet.is_file():
+            raise InputError(f"{parquet} is missing: {_REGENERATE}")
+        if _sha256(parquet) != checksum:
+            raise InputError(f"{parquet} does not match the checksum in its sidecar "
+                             f"(truncated, corrupted or modified): {_REGENERATE}")
 
 
 #: The characters of a SUMO signal state (one per link); "" once past the links.
@@ -321,4 +351,47 @@ def read_recording(rec_dir: str | Path, verify: bool = True,
     except (pa.ArrowException, OSError) as exc:
         raise InputError(f"{parquet} cannot be read ({exc}): "
                          f"{_remedy(rec_dir, meta)}") from None
-    return Recording(check_table(table, meta, imap, parquet).to_pandas(), meta)
+    frame = check_table(table, meta, imap, parquet).to_pandas()
+    approaching = None
+    if "approaching_sha256" in meta:
+        extra = Path(rec_dir) / APPROACHING_NAME
+        try:
+            far = pq.read_table(extra)
+        except (pa.ArrowException, OSError) as exc:
+            raise InputError(f"{extra} cannot be read ({exc}): "
+                             f"{_remedy(rec_dir, meta)}") from None
+        approaching = _check_approaching(far, meta, imap, extra).to_pandas()
+    return Recording(frame, meta, approaching)
+
+
+def _check_approaching(table: pa.Table, meta: dict, imap: IntersectionMap | None,
+                       where: Path) -> pa.Table:
+    """The approaching table as stored, cast to :data:`APPROACHING_SCHEMA` and checked: every
+    column with its type and no missing value, numbers finite, its sidecar's row count, and
+    movements the map has; :class:`InputError` naming the problem otherwise."""
+    def bad(problem: str) -> InputError:
+        return InputError(f"{where}: {problem}: {_remedy(where.parent, meta)}")
+
+    for field in APPROACHING_SCHEMA:
+        if field.name not in table.column_names:
+            raise bad(f"has no column {field.name}")
+        if not _SAME_KIND[field.type](table.schema.field(field.name).type):
+            raise bad(f"column {field.name} is {table.schema.field(field.name).type}, not "
+                      f"{field.type}")
+    table = table.select(list(APPROACHING_COLUMNS)).cast(APPROACHING_SCHEMA)
+    for name in APPROACHING_COLUMNS:
+        column = table.column(name)
+        if column.null_count:
+            raise bad(f"column {name} has missing values ({column.null_count} rows)")
+        if pa.types.is_floating(column.type) and not np.isfinite(
+                column.to_numpy(zero_copy_only=False)).all():
+            raise bad(f"column {name} has NaN or infinite values")
+    if table.num_rows != meta.get("approaching_rows"):
+        raise bad(f"has {table.num_rows} rows, its sidecar says {meta.get('approaching_rows')}")
+    movements = {(m["approach"], m["maneuver"]) for m in pa.table(
+        {"approach": table.column("approach"), "maneuver": table.column("maneuver")}).group_by(
+        ["approach", "maneuver"]).aggregate([]).to_pylist()}
+    unknown = sorted(movements - set((imap or IntersectionMap()).movements))
+    if unknown:
+        raise bad(f"has the movement {''.join(unknown[0])}, which the map does not have")
+    return table

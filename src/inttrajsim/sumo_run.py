@@ -1,5 +1,5 @@
 """The SUMO engine shared by the ground truth and the loop: one libsumo run of a scenario
-(:class:`SumoRun`), read every step, and the Recording table it becomes (:func:`recording_table`).
+(:class:`SumoRun`), read every step, and the Recording tables it becomes (:func:`recording_tables`).
 
 Every vehicle is followed from its departure, so ``speed`` and ``accel`` (causal differences
 of positions, docs/DESIGN.md section 2) are defined on its first row in the study area; rows are
@@ -33,7 +33,7 @@ TRACKED_VARIABLES = (libsumo.constants.VAR_POSITION, libsumo.constants.VAR_ANGLE
 DIAGNOSTIC_VARIABLES = (libsumo.constants.VAR_SPEED, libsumo.constants.VAR_ACCELERATION,
                libsumo.constants.VAR_LANE_ID, libsumo.constants.VAR_LANEPOSITION_LAT)
 DIAGNOSTIC_COLUMNS = ("sumo_speed", "sumo_accel", "sumo_lane_id", "sumo_lateral")
-#: Columns of a run's raw rows (:func:`recording_table`).
+#: Columns of a run's raw rows (:func:`recording_tables`).
 RAW_COLUMNS = ("vidx", "step", "x", "y", "angle", "ctrl")
 
 
@@ -155,16 +155,18 @@ class SumoRun:
         }
 
 
-def recording_table(raw: pd.DataFrame, ids: list[str], movements: list[tuple[str, str]],
-                 imap: IntersectionMap, timeline: list[list], controllers: Sequence[str],
-                 diagnostics: bool = False) -> pd.DataFrame:
-    """The Recording table of a SUMO run from its raw per-step rows.
+def recording_tables(raw: pd.DataFrame, ids: list[str], movements: list[tuple[str, str]],
+                     imap: IntersectionMap, timeline: list[list], controllers: Sequence[str],
+                     diagnostics: bool = False) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The Recording table of a SUMO run from its raw per-step rows, and its approaching table
+    (:data:`.recording.APPROACHING_SCHEMA`).
 
     ``raw`` has a row for every vehicle on the network at every step, columns
     :data:`RAW_COLUMNS` (vehicle index, step, x, y, SUMO angle in degrees, controller index)
     and, with ``diagnostics``, :data:`DIAGNOSTIC_COLUMNS`; ``controllers`` names the controller
     indices. Kinematics come from the positions over the whole trajectory; rows are kept from
-    the vehicle's entry into the study area until it leaves.
+    the vehicle's entry into the study area until it leaves, and the rows before its entry
+    make the approaching table.
     """
     no_vehicle = ("the run recorded no vehicle in the study area (its demand is too short to "
                   "bring one there): pass a longer --duration")
@@ -186,6 +188,13 @@ def recording_table(raw: pd.DataFrame, ids: list[str], movements: list[tuple[str
 
     approach = np.array([m[0] for m in movements], dtype=object)
     maneuver = np.array([m[1] for m in movements], dtype=object)
+    before = ~entered
+    approaching = pd.DataFrame({
+        "step": raw["step"].to_numpy(np.int64)[before],
+        "vehicle_id": np.array(ids, dtype=object)[vidx[before]],
+        "x": x[before], "y": y[before], "speed": speed[before],
+        "approach": approach[vidx[before]], "maneuver": maneuver[vidx[before]],
+    }).sort_values(["step", "vehicle_id"], kind="stable").reset_index(drop=True)
     heading = np.angle(np.exp(1j * np.radians(90.0 - raw["angle"].to_numpy())))
     frame = pd.DataFrame({
         "step": raw["step"].to_numpy(np.int64),
@@ -198,4 +207,5 @@ def recording_table(raw: pd.DataFrame, ids: list[str], movements: list[tuple[str
     })[keep].reset_index(drop=True)
     frame = annotate(frame, imap, timeline)
     columns = [*COLUMNS, *(DIAGNOSTIC_COLUMNS if diagnostics else ())]
-    return frame[columns].sort_values(["step", "vehicle_id"], kind="stable").reset_index(drop=True)
+    frame = frame[columns].sort_values(["step", "vehicle_id"], kind="stable")
+    return frame.reset_index(drop=True), approaching

@@ -40,7 +40,7 @@ from .errors import InputError
 from .open_loop import exemplar_tensors, gather, open_loop_metrics
 from .features import FEATURE_VERSION, PERMISSIVE_CLASS
 from .fileio import atomic_write
-from .models import FOE_BRANCH, build_model, encoder_precision_used
+from .models import APPROACH_BRANCH, FOE_BRANCH, build_model, encoder_precision_used
 from .penalties import RulePenalty
 from .perturbation import perturb
 from .provenance import code_version
@@ -137,10 +137,32 @@ def _checked_init(config: TrainConfig, init: str | Path | None) -> dict | None:
     if hashlib.sha256(Path(init).read_bytes()).hexdigest() != config.init_sha256:
         raise InputError(f"{init} is not the checkpoint this fine-tuning configuration was "
                          f"made from: pass that one")
-    start = TrainConfig.from_dict(ckpt["config"]).model  # the foe branch may be added
-    if replace(start, foes=config.model.foes) != config.model:
+    start = TrainConfig.from_dict(ckpt["config"]).model  # the foe and approach branches
+    if replace(start, foes=config.model.foes, approach=config.model.approach) != config.model:
         raise InputError(f"{init} is of another architecture than the configuration")
     return ckpt
+
+
+#: A fine-tuning run's recordings whose bytes differ from its parent's (regenerated on another
+#: CPU, whose floating point SUMO's positions follow in the last bits) are the parent's when the
+#: parent, before any step, gives its recorded validation numbers on them within these.
+REGENERATED_NLL_TOLERANCE = 0.05
+REGENERATED_ADE_TOLERANCE_M = 1e-3
+
+
+def _same_validation_as_parent(model: torch.nn.Module, parent: dict,
+                               tensors: dict[str, torch.Tensor], val_idx: np.ndarray,
+                               dev: torch.device) -> dict | None:
+    """The parent's recorded validation at its saved epoch and the same numbers on this run's
+    validation split with the parent's weights (``model`` just loaded from them: an added
+    branch adds exactly nothing yet), if they agree within the tolerances; else None."""
+    recorded = parent["metrics"][parent["epoch"] - 1]
+    here = open_loop_metrics(model, tensors, val_idx, dev)
+    check = {"parent_val_nll": recorded["val_nll"], "val_nll": here["nll"],
+             "parent_val_ade": recorded["val_ade"], "val_ade": here["ade"]}
+    same = (abs(here["nll"] - recorded["val_nll"]) <= REGENERATED_NLL_TOLERANCE
+            and abs(here["ade"] - recorded["val_ade"]) <= REGENERATED_ADE_TOLERANCE_M)
+    return check if same else None
 
 
 def _split(config: TrainConfig, dirs: list[Path], sets: list) -> tuple[np.ndarray, np.ndarray]:
@@ -166,11 +188,15 @@ def _split(config: TrainConfig, dirs: list[Path], sets: list) -> tuple[np.ndarra
         0, len(val_idx) - 1, min(config.val_exemplars, len(val_idx))).astype(int))]
 
 
-def permissive_with_foes(arrays: dict[str, np.ndarray]) -> np.ndarray:
+def permissive_with_foes(arrays: dict[str, np.ndarray], approach: bool = False) -> np.ndarray:
     """Mask of the exemplars whose actor's link shows a permissive green and that show at
-    least one foe: the left turns that may have to yield (:attr:`.checkpoint.TrainConfig.
+    least one foe (with ``approach``, for a model that reads the approaching stream: or a
+    vehicle of it): the left turns that may have to yield (:attr:`.checkpoint.TrainConfig.
     permissive_foe_repeats`)."""
-    return (arrays["signal"][:, 4 + PERMISSIVE_CLASS] > 0) & arrays["foe_mask"].any(axis=1)
+    shown = arrays["foe_mask"].any(axis=1)
+    if approach:
+        shown = shown | arrays["approach_mask"].any(axis=1)
+    return (arrays["signal"][:, 4 + PERMISSIVE_CLASS] > 0) & shown
 
 
 def _train_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
@@ -231,6 +257,11 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
 
     dirs = [Path(d) for d in (data_dir if isinstance(data_dir, (list, tuple)) else [data_dir])]
     sets = [load_exemplars(d, progress=progress) for d in dirs]
+    lacking = [str(d) for d, ex in zip(dirs, sets) if not ex.meta.get("approaching")]
+    if config.model.approach and lacking:
+        raise InputError(f"--approach reads the vehicles approaching the study area, and "
+                         f"{', '.join(lacking)} did not keep them: regenerate with `inttrajsim "
+                         f"generate ... --force`")
     sha = "+".join(ex.meta["parquet_sha256"] for ex in sets)
     if ckpt is not None and ckpt["data_sha256"] != sha:
         raise InputError(f"{resume} was trained on other recordings than "
@@ -238,17 +269,20 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
     # A fine-tuning run may add recordings after its parent's, never replace them (its
     # validation, the first recording's, stays the parent's).
     parent_data = start_weights["data_sha256"] if start_weights is not None else None
-    if parent_data is not None and sha != parent_data and not sha.startswith(parent_data + "+"):
-        raise InputError(f"{init} was trained on other recordings than the first of "
-                         f"{', '.join(map(str, dirs))}: pass the --data it was trained on "
-                         f"first, in its order, then any recordings to add")
+    other_data = (f"{init} was trained on other recordings than the first of "
+                  f"{', '.join(map(str, dirs))}: pass the --data it was trained on first, in "
+                  f"its order, then any recordings to add")
+    regenerated = (parent_data is not None and sha != parent_data
+                   and not sha.startswith(parent_data + "+"))
+    if regenerated and len(sets) < len(parent_data.split("+")):
+        raise InputError(other_data)
     train_idx, val_idx = _split(config, dirs, sets)
     # Each recording's copy of an array is let go as soon as it is joined: the peak memory of
     # several recordings stays near their joined size.
     arrays = sets[0].arrays if len(sets) == 1 else {
         k: np.concatenate([ex.arrays.pop(k) for ex in sets]) for k in list(sets[0].arrays)}
     if config.permissive_foe_repeats > 1:
-        chosen = train_idx[permissive_with_foes(arrays)[train_idx]]
+        chosen = train_idx[permissive_with_foes(arrays, config.model.approach)[train_idx]]
         train_idx = np.concatenate([train_idx,
                                     np.repeat(chosen, config.permissive_foe_repeats - 1)])
     tensors = exemplar_tensors(arrays)
@@ -262,11 +296,16 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
         optimizer.load_state_dict(ckpt["optimizer"])
         metrics = list(ckpt["metrics"])
     elif start_weights is not None:
-        # A fine-tuning run that adds the foe branch keeps that branch's fresh weights.
+        # A fine-tuning run that adds the foe or approach branch keeps its fresh weights.
         missing, unexpected = model.load_state_dict(start_weights["state_dict"], strict=False)
-        if unexpected or any(not k.startswith(FOE_BRANCH) for k in missing):
+        if unexpected or any(not k.startswith(FOE_BRANCH + APPROACH_BRANCH) for k in missing):
             raise InputError(f"{init} does not fit the configuration's architecture "
                              f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
+    parent_check = None
+    if regenerated:  # the same recordings, regenerated, or others?
+        parent_check = _same_validation_as_parent(model, start_weights, tensors, val_idx, dev)
+        if parent_check is None:
+            raise InputError(other_data)
     start = len(metrics)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / CONFIG_NAME, lambda tmp: tmp.write_text(json.dumps({
@@ -274,7 +313,8 @@ def _train(config: TrainConfig, data_dir: str | Path | list, out: Path,
         "data": [str(d) for d in dirs], "data_sha256": sha, "train_exemplars": len(train_idx),
         "val_exemplars": len(val_idx), "device": str(dev), "threads": torch.get_num_threads(),
         "encoder_precision_used": encoder_precision_used(config.model.encoder_precision, dev),
-        "torch_version": str(torch.__version__), "code_version": code_version()}, indent=1)))
+        "torch_version": str(torch.__version__), "code_version": code_version(),
+        **({"parent_data_regenerated": parent_check} if parent_check else {})}, indent=1)))
 
     per_epoch = min(config.exemplars_per_epoch or len(train_idx), len(train_idx))
     steps_per_epoch = math.ceil(per_epoch / config.batch_size)
