@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from inttrajsim.dataset import count_exemplars, load_exemplars, recording_exemplars, time_split
-from inttrajsim.features import (ATTENTION_RADIUS, FUTURE_STEPS, HISTORY_STEPS, SIGNAL_CLASSES,
-                                 WINDOW, FeatureMap, Features, Scene, build_features,
-                                 feature_shapes)
+from inttrajsim.features import (APPROACH_RANGE, ATTENTION_RADIUS, FUTURE_STEPS, HISTORY_STEPS,
+                                 SIGNAL_CLASSES, WINDOW, Approaching, FeatureMap, Features,
+                                 Scene, build_features, feature_shapes)
 from inttrajsim.geometry import Polyline
 from inttrajsim.links import LinkRule, carry_links, observed_links
 from inttrajsim.recording import Recording, write_recording
@@ -182,6 +182,49 @@ def test_foes_are_the_nearest_vehicles_on_crossing_links_that_are_not_held_by_a_
     nb_past = (*track((4.8, -11.6), (0.0, 0.0)), "NB", "T")  # 2 m past its line at red
     assert build_features(fmap, scene_of(imap, fmap, [wbl, nb_past], state),
                           actors=np.array([0])).foe_mask[0].tolist() == [True, False]
+
+
+def test_the_approach_is_the_stream_a_yielding_vehicle_faces_out_to_its_range(imap, fmap):
+    """A WB left turner at its permissive green sees, of the EB through cars on their way to
+    the junction, the two nearest their stop line (x = -7.2), as distance along their route and
+    speed: those in the scene and those not yet in the study area alike; not a car beyond
+    APPROACH_RANGE, not one of its own approach, not a NB car held by its red, none in
+    another scene; a vehicle that need not yield (EB through at G) is shown none."""
+    state = "G" * 3 + "g" + "r" * 3 + "G" * 4  # WB left permissive, NB red, EB green
+    wbl = (*track((8.4, 1.6), (-4.0, 0.0)), "WB", "L")
+    near = (*track((-17.2, -4.8), (12.0, 0.0)), "EB", "T")  # in the scene, 10 m out
+    xy = np.array([[-107.2, -4.8], [-157.2, -8.0], [-7.2 - APPROACH_RANGE - 5.0, -8.0],
+                   [107.2, 4.8], [4.8, -113.6]])
+    codes = imap.movement_code(["EB", "EB", "EB", "WB", "NB"], ["T", "T", "T", "T", "T"])
+    speed = np.array([13.0, 12.0, 14.0, 13.0, 11.0])
+    far = Approaching.single(xy, speed, codes, state)
+
+    def approach(vehicles, approaching, actor=0, at=state):
+        scene = dataclasses.replace(scene_of(imap, fmap, vehicles, at), approaching=approaching)
+        feats = build_features(fmap, scene, actors=np.array([actor]))
+        return feats.approach[0], feats.approach_mask[0]
+
+    values, mask = approach([wbl, near], far)
+    assert mask.tolist() == [True, True]
+    np.testing.assert_allclose(values, [[10.0, 12.0], [100.0, 13.0]], atol=0.05)
+    values, mask = approach([wbl], far)
+    np.testing.assert_allclose(values, [[100.0, 13.0], [150.0, 12.0]], atol=0.05)
+    values, mask = approach([wbl], dataclasses.replace(far, xy=xy[2:], speed=speed[2:],
+                                                       movement=codes[2:], signal=far.signal[2:]))
+    assert not mask.any() and (values == 0).all()
+    assert not approach([wbl, near], far, actor=1)[1].any()  # EB through at G yields to none
+    assert not approach([wbl], None)[1].any()
+
+    stacked = Scene(*(np.concatenate([getattr(one, f) for one in (
+        scene_of(imap, fmap, [wbl], state), scene_of(imap, fmap, [wbl], state))])
+        for f in ("positions", "valid", "movement", "link", "reached_exit", "signal")),
+        scene=np.array([4, 9]),
+        approaching=dataclasses.replace(far, xy=xy[:1], speed=speed[:1], movement=codes[:1],
+                                        signal=far.signal[:1], scene=np.array([9])))
+    feats = build_features(fmap, stacked)
+    assert feats.approach_mask.tolist() == [[False, False], [True, False]]
+    with pytest.raises(ValueError, match="scene ids too"):
+        build_features(fmap, dataclasses.replace(stacked, approaching=far))
 
 
 def test_only_a_vehicle_that_must_yield_is_shown_foes(imap, fmap):

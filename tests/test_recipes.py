@@ -31,6 +31,9 @@ def test_the_shipped_recipes_and_the_recommended_one():
     assert base.model.frame == "route" and base.perturb_share == 0.3 and base.drop_forced_stops
     paper = recipes.get_recipe(recipes.AS_SPECIFIED)
     assert paper.replan_steps == 1 and len(paper.stages) == 1 and not paper.stages[0].options
+    approach = recipes.get_recipe("approach")
+    assert approach.extends == "rest" and approach.recordings == rest.recordings
+    assert [(s.name, s.parent) for s in approach.stages] == [("approach", "rest")]
 
 
 @pytest.mark.parametrize("text, message", [
@@ -46,8 +49,18 @@ def test_the_shipped_recipes_and_the_recommended_one():
      '[[stages]]\nname = "a"\ndata = ["train"]\n', "replan_steps 50"),
     ('description = "x"\nmodels = ["inttrajsim"]\nreplan_steps = 5\nstages = []\n'
      '[recordings.train]\n', "no [[stages]]"),
+    ('description = "x"\nextends = "nothing"\nmodels = ["inttrajsim"]\nreplan_steps = 5\n'
+     '[[stages]]\nname = "a"\ndata = ["train"]\n', "extends 'nothing', which is no other"),
+    ('description = "x"\nextends = "rest"\nmodels = ["inttrajsim"]\nreplan_steps = 5\n'
+     '[[stages]]\nname = "a"\nparent = "c"\ndata = ["train"]\n', "nor one of rest"),
+    ('description = "x"\nextends = "rest"\nmodels = ["inttrajsim"]\nreplan_steps = 5\n'
+     '[[stages]]\nname = "base"\nparent = "rest"\ndata = ["train"]\n', "stage base twice"),
+    ('description = "x"\nextends = "approach"\nmodels = ["inttrajsim"]\nreplan_steps = 5\n'
+     '[[stages]]\nname = "a"\nparent = "approach"\ndata = ["train"]\n', "one level only"),
 ])
 def test_a_malformed_recipe_file_is_one_clear_error(tmp_path, monkeypatch, text, message):
+    for shipped in ("rest", "approach"):  # the recipes the cases extend
+        shutil.copy(recipes.RECIPE_DIR / f"{shipped}.toml", tmp_path)
     monkeypatch.setattr(recipes, "RECIPE_DIR", tmp_path)
     (tmp_path / "mine.toml").write_text(text)
     with pytest.raises(InputError, match=re.escape(message)):
@@ -90,8 +103,19 @@ def test_train_recipe_runs_every_stage_records_it_and_resumes(tmp_path, monkeypa
     assert config.model.frame == "route" and config.model.foes and config.perturb_share == 0.3
     assert config.yield_everywhere and config.permissive_foe_repeats == 10
     assert {p.name for p in (tmp_path / "data" / "ci").iterdir()} == {"train", "train_stops"}
-    assert main(argv) == 0  # finished: both stages kept
-    assert capsys.readouterr().out.count("already trained, kept") == 2
+    shutil.rmtree(base.parent)  # a finished recipe needs its last stage only
+    assert main(argv) == 0
+    assert capsys.readouterr().out.count("already trained, kept") == 1
+    # A recipe that extends rest keeps rest's last stage and fine-tunes its checkpoint.
+    assert main([*argv[:2], "approach", *argv[3:]]) == 0
+    assert capsys.readouterr().out.count("stage rest of rest already trained, kept") == 1
+    extended = read_checkpoint(tmp_path / "results" / "ci" / "checkpoints" / "approach" /
+                               "earlier" / "best.pt", "earlier")
+    assert extended["recipe"] == {"name": "approach", "stage": "approach", "replan_steps": 5,
+                                  "rules": [], "parent_sha256": hashlib.sha256(
+                                      (out / "best.pt").read_bytes()).hexdigest()}
+    config = TrainConfig.from_dict(extended["config"])
+    assert config.model.approach and config.model.foes and config.permissive_foe_repeats == 10
     shutil.rmtree(tmp_path / "data")
 
 

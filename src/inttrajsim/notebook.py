@@ -40,6 +40,10 @@ _SAMPLED = _REST[0].replace("inttrajsim-rest=", "inttrajsim-rest-sampled=")
 # The recommended recipe's two other training runs (seeds 1, 2 of its last stage).
 _REPLICATES = [f"inttrajsim-rest-seed{k}=inttrajsim:results/paper/checkpoints/rest_seed{k}/"
                f"inttrajsim/best.pt" for k in (1, 2)]
+# The approach recipe's three training runs (issue 26: rest, then the approaching stream).
+_APPROACH = [f"inttrajsim-approach{f'-seed{k}' if k else ''}=inttrajsim:results/paper/"
+             f"checkpoints/approach{f'_seed{k}' if k else ''}/inttrajsim/best.pt"
+             for k in (0, 1, 2)]
 
 
 def _with_safety(spec: str) -> list[str]:
@@ -69,6 +73,11 @@ SWEEPS: dict[str, dict[str, dict]] = {
         "repeated": {"drivers": ["sumo", _REST[0]],
                      "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
                      "seeds": _SEEDS, "repetitions": 8},
+        # The approach recipe's three runs on the four plans (issue 26), beside rest's rows of
+        # what_if and replicates (the same demands and SUMO rollouts).
+        "approach": {"drivers": ["sumo", *_APPROACH],
+                     "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
+                     "seeds": _SEEDS},
     },
     "ci": {
         "paper": {"drivers": ["sumo", *(d.replace("/paper/", "/ci/") for d in _AS_SPECIFIED),
@@ -222,9 +231,9 @@ def reproduce(scale: str = "paper", seed: int = 42, from_scratch: bool = False,
     run_notebook("05_sweep", {**shown, "run_sweep": sweep or scratch}, root, scale)
     run_notebook("06_what_if", {**shown, "run_sweep": sweep or scratch, "sweep": "what_if"},
                  root, scale)
-    # The sampled rollouts and the most likely mode's under SUMO's seeds (issue 27): paper
-    # scale only.
-    for name in ("sampled", "repeated"):
+    # The sampled rollouts and the most likely mode's under SUMO's seeds (issue 27), the
+    # approach recipe's runs on the four plans (issue 26): paper scale only.
+    for name in ("sampled", "repeated", "approach"):
         if name in SWEEPS[scale]:
             run_notebook("06_what_if", {**shown, "run_sweep": sweep, "sweep": name}, root,
                          scale, label=f"06_what_if_{name}")

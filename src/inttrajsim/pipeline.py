@@ -379,6 +379,29 @@ def evaluate_open_loop(checkpoints: list[str | Path], data_dir: str | Path, out_
     return write_table(rows, Path(out_dir) / "open_loop.csv")
 
 
+def _stages_to_train(recipe, folders: dict[str, Path], model: str) -> list:
+    """The stages of ``recipe`` to run or keep, in order: the last one, and the parent of each
+    of those whose run has not finished (a stage whose children are all trained is not needed:
+    a shipped recipe commits the last stage's checkpoint only)."""
+    from .checkpoint import BEST_NAME, LAST_NAME, read_checkpoint
+
+    def finished(stage) -> bool:
+        last = folders[stage.name] / LAST_NAME
+        if last.exists():
+            ckpt = read_checkpoint(last, model)
+            return ckpt["epoch"] >= ckpt["config"]["epochs"]
+        return (folders[stage.name] / BEST_NAME).exists()
+
+    by_name = {stage.name: stage for stage in recipe.stages}
+    chosen, stage = [], recipe.stages[-1]
+    while True:
+        chosen.append(stage)
+        if finished(stage) or stage.parent not in by_name:
+            break
+        stage = by_name[stage.parent]
+    return chosen[::-1]
+
+
 def train_recipe(name: str, scale: str = "paper", models: tuple[str, ...] | None = None,
                  seed: int = 0, out: str | Path | None = None, data_dir: str | Path = "data",
                  device: str = "auto", threads: int | None = None,
@@ -389,7 +412,8 @@ def train_recipe(name: str, scale: str = "paper", models: tuple[str, ...] | None
 
     Resumable: a stage whose run finished is kept, one that was killed goes on from its
     ``last.pt``, so rerunning the same command after an interruption finishes the recipe.
-    ``seed`` seeds every stage (its replicate runs)."""
+    ``seed`` seeds every stage (its replicate runs). A recipe that extends another trains
+    that one first (or keeps it), in that recipe's own folders."""
     from .checkpoint import BEST_NAME, LAST_NAME, read_checkpoint
     from .recipe import (checkpoint_dir, fine_tune_config, get_recipe, new_config,
                          resume_config, stage_values)
@@ -407,6 +431,13 @@ def train_recipe(name: str, scale: str = "paper", models: tuple[str, ...] | None
         raise InputError("--out is empty: pass the path of a folder (or leave --out out for "
                          "the recipe's own)")
     out = Path(out) if out is not None else checkpoint_dir(name, scale, seed)
+    inherited: dict[str, dict[str, Path]] = {}  # the extended recipe's stage folders, by model
+    if recipe.extends is not None:  # that recipe first, in its own folders
+        train_recipe(recipe.extends, scale, models, seed, None, data_dir, device, threads,
+                     progress)
+        base = get_recipe(recipe.extends)
+        inherited = {model: base.stage_folders(model, checkpoint_dir(base.name, scale, seed))
+                     for model in models}
     data = {}
     for spec in recipe.recordings.values():  # every recording first: no long run fails late
         folder = Path(data_dir) / scale / spec.name
@@ -415,9 +446,8 @@ def train_recipe(name: str, scale: str = "paper", models: tuple[str, ...] | None
         data[spec.name] = folder
     best = {}
     for model in models:
-        folders = {s.name: out / model / "stages" / s.name for s in recipe.stages[:-1]}
-        folders[recipe.stages[-1].name] = out / model
-        for stage in recipe.stages:
+        folders = {**inherited.get(model, {}), **recipe.stage_folders(model, out)}
+        for stage in _stages_to_train(recipe, folders, model):
             folder, values = folders[stage.name], stage_values(recipe, stage, scale, seed)
             parent = folders[stage.parent] / BEST_NAME if stage.parent else None
             done = folder / BEST_NAME

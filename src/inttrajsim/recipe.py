@@ -69,9 +69,19 @@ class Recipe:
     rules: tuple[str, ...]
     recordings: dict[str, RecordingSpec]
     stages: tuple[Stage, ...]
+    #: The recipe this one goes on from (``extends``): its recordings are this one's too, and a
+    #: stage here may name one of its stages as parent (that recipe's checkpoint of it).
+    extends: str | None = None
 
     def stage(self, name: str) -> Stage:
         return next(s for s in self.stages if s.name == name)
+
+    def stage_folders(self, model: str, out: Path) -> dict[str, Path]:
+        """Where each stage's checkpoints live under a run's ``out``: the last stage in
+        ``out/MODEL``, the others in ``out/MODEL/stages/STAGE``."""
+        folders = {s.name: out / model / "stages" / s.name for s in self.stages[:-1]}
+        folders[self.stages[-1].name] = out / model
+        return folders
 
     def record(self, stage: str, parent_sha256: str | None) -> dict:
         """What a checkpoint of ``stage`` records of its recipe (:func:`.checkpoint.
@@ -84,7 +94,20 @@ def _parse(path: Path) -> Recipe:
     """A recipe file, checked as a whole (ValueError naming the file and the problem)."""
     raw = tomllib.loads(path.read_text())
     where = f"recipe {path}"
-    recordings = {name: RecordingSpec(name, **spec) for name, spec in raw["recordings"].items()}
+    extends = raw.get("extends")
+    inherited: dict[str, RecordingSpec] = {}
+    base_stages: set[str] = set()
+    if extends is not None:
+        if extends not in recipe_names() or extends == path.stem:
+            raise ValueError(f"{where}: extends {extends!r}, which is no other recipe (use one "
+                             f"of {', '.join(n for n in recipe_names() if n != path.stem)})")
+        base = _parse(RECIPE_DIR / f"{extends}.toml")
+        if base.extends is not None:
+            raise ValueError(f"{where}: extends {extends}, which extends {base.extends}: one "
+                             f"level only")
+        inherited, base_stages = dict(base.recordings), {st.name for st in base.stages}
+    recordings = {**inherited, **{name: RecordingSpec(name, **spec)
+                                  for name, spec in raw.get("recordings", {}).items()}}
     stages, seen = [], set()
     for entry in raw["stages"]:
         stage = Stage(entry["name"], tuple(entry["data"]), dict(entry.get("options", {})),
@@ -96,17 +119,20 @@ def _parse(path: Path) -> Recipe:
         if unknown or not stage.data:
             raise ValueError(f"{where}, stage {stage.name}: data {unknown or '[]'} not among "
                              f"its recordings {sorted(recordings)}")
-        if stage.parent is not None and stage.parent not in seen:
+        if stage.parent is not None and stage.parent not in seen | base_stages:
             raise ValueError(f"{where}, stage {stage.name}: parent {stage.parent!r} is no "
-                             f"earlier stage")
-        if stage.name in seen:
+                             f"earlier stage{f' nor one of {extends}' if extends else ''}")
+        if stage.name in seen or stage.name in base_stages:
             raise ValueError(f"{where}: stage {stage.name} twice")
         seen.add(stage.name)
         stages.append(stage)
     if not stages:  # the first stage has no earlier one to start from: it trains from scratch
         raise ValueError(f"{where}: no [[stages]]")
     recipe = Recipe(path.stem, raw["description"], tuple(raw["models"]), int(raw["replan_steps"]),
-                    tuple(raw.get("rules", ())), recordings, tuple(stages))
+                    tuple(raw.get("rules", ())), recordings, tuple(stages), extends)
+    if extends is not None and not set(recipe.models) <= set(base.models):
+        raise ValueError(f"{where}: models {list(recipe.models)}, but {extends} trains only "
+                         f"{list(base.models)}")
     if not 1 <= recipe.replan_steps <= 20:  # the rules are checked where a driver is made
         raise ValueError(f"{where}: replan_steps {recipe.replan_steps} outside 1-20")
     return recipe
