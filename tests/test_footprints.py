@@ -10,8 +10,8 @@ import pytest
 from inttrajsim.constants import VEHICLE_LENGTH, VEHICLE_WIDTH
 from inttrajsim.footprints import (EVENT_COLUMNS, KINDS, _candidate_pairs, centres, classify,
                                    contact_events, contact_summary, corners,
-                                   footprint_headings, penetration, step_contacts,
-                                   vehicle_contact)
+                                   footprint_headings, path_headings, penetration,
+                                   step_contacts, vehicle_contact)
 from synthetic import link_of, recording, stop_line_s, vehicle
 
 DIAGONAL = np.hypot(VEHICLE_LENGTH, VEHICLE_WIDTH)
@@ -222,6 +222,46 @@ def test_crossing_and_head_on_on_the_map(imap):
         b = vehicle(imap, "b", second, sb + 1.0 + 0.5 * np.arange(5))
         events = contact_events(recording(imap, [a, b]).frame, imap)
         assert events["kind"].tolist() == [kind]
+
+
+def test_a_footprint_lies_along_its_own_path_as_sumo_puts_it():
+    """On a left turn of radius 12 m driven at 5 m/s, the box runs from the point one length of
+    travel back on the path to the front: its heading is the tangent's less half the turn over
+    that length (SUMO's angle), not the tangent (the recorded heading, the last step's
+    direction); before one length of travel, the path is taken to come straight along the
+    first heading; a vehicle that has not moved keeps its recorded heading exactly, and one
+    that backed up over its last length keeps its own."""
+    radius, speed, steps = 12.0, 5.0, 60
+    arc = speed * 0.1 * np.arange(steps)
+    angle = arc / radius
+    tangent = angle + np.pi / 2  # counter-clockwise round the origin, from (12, 0)
+    frame = frame_of([(k, "turner", radius * np.cos(a), radius * np.sin(a), h, speed, "EB",
+                       "") for k, (a, h) in enumerate(zip(angle, tangent))])
+    heading = path_headings(frame)
+    far = arc >= VEHICLE_LENGTH
+    off = np.angle(np.exp(1j * (heading - tangent)))
+    np.testing.assert_allclose(off[far], -VEHICLE_LENGTH / radius / 2, atol=1e-3)  # 12 deg
+    # before one length: the back on the straight line behind the first row
+    k = 5  # 2.5 m of travel (along the recorded positions' polyline)
+    xy = frame[["x", "y"]].to_numpy()
+    travel = np.hypot(*np.diff(xy[:k + 1], axis=0).T).sum()
+    back = xy[0] - (VEHICLE_LENGTH - travel) * np.array([0.0, 1.0])
+    front = xy[k]
+    np.testing.assert_allclose(heading[k], np.arctan2(*(front - back)[::-1]), atol=1e-9)
+    standing = frame_of([(k, "still", 3.0, 4.0, 0.7, 0.0, "EB", "") for k in range(5)])
+    assert (path_headings(standing) == 0.7).all()
+    backing = frame_of([(k, "back", 10.0 - 0.5 * k, 0.0, 0.0, 5.0, "EB", "") for k in range(30)])
+    assert (path_headings(backing) == 0.0).all()  # its path runs west, it faces east
+
+
+def test_sumo_s_own_angle_is_its_path_s_heading(short_recording):
+    """SUMO computes a vehicle's angle from its back to its front on the lanes it drove: the
+    path's heading gives SUMO's recorded heading on its ground truth."""
+    frame = short_recording.frame
+    moving = frame["speed"].to_numpy() > 1.0
+    off = np.abs(np.angle(np.exp(1j * (path_headings(frame) - frame["heading"].to_numpy()))))
+    assert np.median(off[moving]) < np.radians(0.05)
+    assert np.quantile(off[moving], 0.99) < np.radians(3.0)
 
 
 def test_a_standing_car_is_aligned_with_its_lane_outside_the_junction(imap):

@@ -22,8 +22,9 @@ from .tables import PAPER_TABLES, paper_table, side_by_side, side_by_side_markdo
 EVALUATION_INFO = "evaluation.json"
 #: Version of what :func:`evaluate` computes, bumped when its tables change: a sweep evaluates
 #: its finished rollouts of an older version again (without running them again). 2: the
-#: permissive lefts' gaps among the macro rows (issue 26).
-EVALUATION_VERSION = 2
+#: permissive lefts' gaps among the macro rows (issue 26); 3: footprints along each vehicle's
+#: path, SUMO's angle for every driver (:func:`.footprints.path_headings`).
+EVALUATION_VERSION = 3
 #: Written only for a driver the paper reports (:data:`.tables.PAPER_TABLES`).
 PAPER_COMPARISON = ("table_vs_paper.csv", "table_vs_paper.md")
 

@@ -8,13 +8,23 @@ along its heading, and two vehicles present at the same step are in contact when
 rectangles overlap (separating-axis test on the four edge normals; the overlap along the best
 separating axis is the penetration depth, the distance one box must move to clear the other).
 
-Heading: SUMO's recorded heading of a car that changes lanes while standing (sideways, at its
-stop line) stays tilted off its lane until the car drives on, and such a tilted standing box
-pokes into the neighbouring lane or into the car ahead. A standing vehicle (speed below
-:data:`STANDING_SPEED`) on an approach or exit lane outside the junction polygon is therefore
-aligned with the direction of its map-matched lane at its front point (the lane's direction or
-its reverse, whichever is nearer the recorded heading); inside the junction, off-lane, or
-while moving, the recorded heading stands.
+Heading (:func:`footprint_headings`), the same rule for every driver, from positions only:
+SUMO's own, the direction from the vehicle's back to its front, the back being the point of the
+vehicle's own path one vehicle length of travel behind its front (SUMO puts it on the lanes the
+front has driven: ``MSVehicle::computeAngle``). On SUMO's ground truth this gives SUMO's
+recorded angle (validation demand 1007: median difference 0.00 degrees, 99th percentile
+1.2); a driver's recorded heading, the direction of its last step, is the tangent at the front,
+which on a turn swings the box's rear outwards by up to 25 degrees, into the next lane (on the
+same rollout of the approach recipe, 79 of the 107 vehicles in contact by the recorded heading
+are in none by the path's; docs/recipes.md). Before its first row a vehicle is taken to have
+come straight along its first recorded heading; where the path's direction is against the
+recorded heading (a vehicle that reversed over its last length) the recorded heading stands.
+SUMO's recorded heading of a car that changes lanes while standing (sideways, at its stop line)
+stays tilted off its lane until the car drives on, and so does its path's; such a tilted
+standing box pokes into the neighbouring lane or into the car ahead. A standing vehicle (speed
+below :data:`STANDING_SPEED`) on an approach or exit lane outside the junction polygon is
+therefore aligned with the direction of its map-matched lane at its front point (the lane's
+direction or its reverse, whichever is nearer the path's).
 
 Pairs are found per step on a grid of cells as large as the box diagonal: two rectangles whose
 centres are farther apart than their diagonal cannot touch. (Front points are not a safe
@@ -158,14 +168,55 @@ def conflict_areas(imap: IntersectionMap, margin: float = 0.0) -> np.ndarray:
     return table[np.lexsort((table[:, 2], table[:, 0]))]
 
 
+def path_headings(frame: pd.DataFrame) -> np.ndarray:
+    """Each row's heading (rad) from its vehicle's path (module docstring): from the point one
+    vehicle length of travel behind its front, along the vehicle's rows in step order (before
+    its first row: straight back along its first recorded heading), to its front; the recorded
+    heading where that direction is against it."""
+    recorded = frame["heading"].to_numpy(dtype=np.float64)
+    if not len(frame):
+        return recorded.copy()
+    vehicle = pd.factorize(frame["vehicle_id"])[0]
+    order = np.lexsort((frame["step"].to_numpy(), vehicle))
+    xy = frame[["x", "y"]].to_numpy(dtype=np.float64)[order]
+    v = vehicle[order]
+    first = np.r_[True, v[1:] != v[:-1]]
+    step = np.hypot(*np.diff(xy, axis=0).T)
+    travel = np.cumsum(np.r_[0.0, np.where(first[1:], 0.0, step)])
+    start = np.maximum.accumulate(np.where(first, np.arange(len(v)), 0))
+    travel -= travel[start]  # travel since the vehicle's first row
+    # One increasing key over all vehicles (each vehicle's travel shifted past the previous
+    # ones'), so that one search finds each row's back point within its own vehicle.
+    key = travel + v * (2.0 * travel.max() + 2.0 * VEHICLE_LENGTH + 1.0)
+    target = key - VEHICLE_LENGTH
+    j = np.maximum(np.searchsorted(key, target, side="left"), start)
+    lo = np.maximum(j - 1, start)
+    span = travel[j] - travel[lo]  # the search on keys, the arithmetic on travel (exact)
+    t = np.divide(travel - VEHICLE_LENGTH - travel[lo], span, out=np.ones(len(v)),
+                  where=span > 0)
+    back = xy[lo] + t[:, None] * (xy[j] - xy[lo])
+    own = recorded[order]
+    h0 = own[start]
+    short = travel - VEHICLE_LENGTH  # negative: the back lies before the first row
+    behind = short < 0
+    back[behind] = xy[start[behind]] + short[behind, None] * np.column_stack(
+        [np.cos(h0[behind]), np.sin(h0[behind])])
+    chord = np.arctan2(xy[:, 1] - back[:, 1], xy[:, 0] - back[:, 0])
+    chord = np.where(travel == 0.0, h0, chord)  # not yet moved: its first heading exactly
+    chord = np.where(np.cos(chord - own) < 0.0, own, chord)
+    out = np.empty(len(frame))
+    out[order] = chord
+    return out
+
+
 def footprint_headings(frame: pd.DataFrame, imap: IntersectionMap | None,
                        standing_speed: float = STANDING_SPEED) -> np.ndarray:
-    """Each row's footprint heading (rad): the recorded ``heading``, except for a vehicle
-    standing (``speed`` below ``standing_speed``) outside the junction on an approach or exit
-    lane (``lane_id``), which is aligned with that lane at its front point (the lane's
-    direction or its reverse, whichever is nearer the recorded heading). ``imap`` None: the
-    recorded headings."""
-    heading = frame["heading"].to_numpy(dtype=np.float64).copy()
+    """Each row's footprint heading (rad): its path's (:func:`path_headings`), except for a
+    vehicle standing (``speed`` below ``standing_speed``) outside the junction on an approach
+    or exit lane (``lane_id``), which is aligned with that lane at its front point (the lane's
+    direction or its reverse, whichever is nearer the path's). ``imap`` None: the path's
+    headings."""
+    heading = path_headings(frame)
     if imap is None or not len(frame):
         return heading
     lane = frame["lane_id"].to_numpy()

@@ -49,8 +49,9 @@ QUANTITIES: dict[str, np.ndarray] = {
 }
 EVENTS = ("collision", "off_map", "red_light_violation")
 #: Version of what :func:`step_quantities` computes, stored with its results (sweep): results
-#: of an older version are computed again. 2: TTC, footprint collisions, centre distances.
-QUANTITIES_VERSION = 2
+#: of an older version are computed again. 2: TTC, footprint collisions, centre distances;
+#: 3: footprints along each vehicle's path (:func:`.footprints.path_headings`).
+QUANTITIES_VERSION = 3
 #: The meta-metric weights of the Waymo Open Sim Agents Challenge 2025, as configured in
 #: waymo-research/waymo-open-dataset, src/waymo_open_dataset/wdl_limited/sim_agents_metrics/
 #: challenge_2025_sim_agents_config.textproto (``metametric_weight`` of each feature):
