@@ -291,21 +291,27 @@ def test_a_sumo_crash_is_one_clear_error_with_the_last_placements(tmp_path):
     assert PlacementLog.CAPACITY > 0 and np.isfinite(kept["x"]).all()
 
 
-def _edited_recording(source, out, edit):
-    """A copy of the recording in ``source`` with its table edited by ``edit`` (a DataFrame to
-    DataFrame function) and its sidecar's checksum and row count updated to match, so that
-    only a check of the table itself can tell."""
+def _edited_recording(source, out, edit, table="recording"):
+    """A copy of the recording in ``source`` with its ``table`` (``recording`` or
+    ``approaching``) edited by ``edit`` (a DataFrame to DataFrame function) and its sidecar's
+    checksum and row count updated to match, so that only a check of the table itself can
+    tell."""
     import hashlib
+    import shutil
 
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     out.mkdir()
-    frame = edit(pq.read_table(source / "recording.parquet").to_pandas())
-    pq.write_table(pa.Table.from_pandas(frame, preserve_index=False), out / "recording.parquet")
+    shutil.copy(source / "recording.parquet", out)
+    shutil.copy(source / "approaching.parquet", out)
+    frame = edit(pq.read_table(source / f"{table}.parquet").to_pandas())
+    pq.write_table(pa.Table.from_pandas(frame, preserve_index=False), out / f"{table}.parquet")
     meta = json.loads((source / "recording.json").read_text())
-    meta["parquet_sha256"] = hashlib.sha256((out / "recording.parquet").read_bytes()).hexdigest()
-    meta["rows"] = len(frame)
+    prefix = "" if table == "recording" else "approaching_"
+    meta[f"{prefix or 'parquet_'}sha256"] = hashlib.sha256(
+        (out / f"{table}.parquet").read_bytes()).hexdigest()
+    meta[f"{prefix}rows"] = len(frame)
     (out / "recording.json").write_text(json.dumps(meta))
     return out
 
@@ -349,6 +355,22 @@ def test_an_edited_parquet_with_its_checksum_updated_is_one_line_and_exit_2(
         read_recording(rec)
     with pytest.raises(InputError, match="inttrajsim generate"):
         load_exemplars(rec, progress=False)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (_set("speed", float("inf")), "column speed has NaN or infinite values"),
+    (lambda f: f.drop(columns=["y"]), "has no column y"),
+    (_set("maneuver", "U"), r"has the movement [EWN]BU, which the map does not have"),
+    (_set("vehicle_id", None), "column vehicle_id has missing values"),
+], ids=["inf_speed", "no_y", "movement", "null_vehicle"])
+def test_an_edited_approaching_table_with_its_checksum_updated_is_refused(
+        tmp_path, recording_dir, edit, message):
+    from inttrajsim.recording import read_recording
+
+    rec = _edited_recording(recording_dir, tmp_path / "rec", edit, table="approaching")
+    with pytest.raises(InputError, match=message) as info:
+        read_recording(rec)
+    assert "approaching.parquet" in str(info.value) and "--force" in str(info.value)
 
 
 def test_an_unedited_recording_reads_back_unchanged(tmp_path, recording_dir):

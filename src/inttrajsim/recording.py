@@ -280,12 +280,7 @@ def check_table(table: pa.Table, meta: dict, imap: IntersectionMap | None,
     def bad(problem: str) -> InputError:
         return InputError(f"{where}: {problem}: {_remedy(Path(where).parent, meta)}")
 
-    for field in SCHEMA:
-        if field.name not in table.column_names:
-            raise bad(f"has no column {field.name}")
-        stored = table.schema.field(field.name).type
-        if not _SAME_KIND[field.type](stored):
-            raise bad(f"column {field.name} is {stored}, not {field.type}")
+    _typed_columns(table, SCHEMA, bad)
     table = table.select(list(COLUMNS))
     try:
         table = table.cast(SCHEMA)
@@ -346,22 +341,33 @@ def read_recording(rec_dir: str | Path, verify: bool = True,
         check_data(rec_dir, meta)
     elif not parquet.exists():
         raise InputError(f"{parquet} is missing: {_REGENERATE}")
-    try:
-        table = pq.read_table(parquet)
-    except (pa.ArrowException, OSError) as exc:
-        raise InputError(f"{parquet} cannot be read ({exc}): "
-                         f"{_remedy(rec_dir, meta)}") from None
-    frame = check_table(table, meta, imap, parquet).to_pandas()
+    frame = check_table(_read_table(parquet, meta), meta, imap, parquet).to_pandas()
     approaching = None
     if "approaching_sha256" in meta:
         extra = Path(rec_dir) / APPROACHING_NAME
-        try:
-            far = pq.read_table(extra)
-        except (pa.ArrowException, OSError) as exc:
-            raise InputError(f"{extra} cannot be read ({exc}): "
-                             f"{_remedy(rec_dir, meta)}") from None
-        approaching = _check_approaching(far, meta, imap, extra).to_pandas()
+        approaching = _check_approaching(_read_table(extra, meta), meta, imap,
+                                         extra).to_pandas()
     return Recording(frame, meta, approaching)
+
+
+def _read_table(path: Path, meta: dict) -> pa.Table:
+    """A recording's parquet file; :class:`InputError` with the remedy if it cannot be read."""
+    try:
+        return pq.read_table(path)
+    except (pa.ArrowException, OSError) as exc:
+        raise InputError(f"{path} cannot be read ({exc}): "
+                         f"{_remedy(path.parent, meta)}") from None
+
+
+def _typed_columns(table: pa.Table, schema: pa.Schema, bad) -> None:
+    """``bad(problem)`` raised unless ``table`` has every column of ``schema``, each of a type
+    that reads as the schema's."""
+    for field in schema:
+        if field.name not in table.column_names:
+            raise bad(f"has no column {field.name}")
+        stored = table.schema.field(field.name).type
+        if not _SAME_KIND[field.type](stored):
+            raise bad(f"column {field.name} is {stored}, not {field.type}")
 
 
 def _check_approaching(table: pa.Table, meta: dict, imap: IntersectionMap | None,
@@ -372,13 +378,11 @@ def _check_approaching(table: pa.Table, meta: dict, imap: IntersectionMap | None
     def bad(problem: str) -> InputError:
         return InputError(f"{where}: {problem}: {_remedy(where.parent, meta)}")
 
-    for field in APPROACHING_SCHEMA:
-        if field.name not in table.column_names:
-            raise bad(f"has no column {field.name}")
-        if not _SAME_KIND[field.type](table.schema.field(field.name).type):
-            raise bad(f"column {field.name} is {table.schema.field(field.name).type}, not "
-                      f"{field.type}")
-    table = table.select(list(APPROACHING_COLUMNS)).cast(APPROACHING_SCHEMA)
+    _typed_columns(table, APPROACHING_SCHEMA, bad)
+    try:
+        table = table.select(list(APPROACHING_COLUMNS)).cast(APPROACHING_SCHEMA)
+    except (pa.ArrowException, ValueError) as exc:
+        raise bad(f"its columns do not convert to the schema ({exc})") from None
     for name in APPROACHING_COLUMNS:
         column = table.column(name)
         if column.null_count:
