@@ -73,9 +73,9 @@ SWEEPS: dict[str, dict[str, dict]] = {
         "repeated": {"drivers": ["sumo", _REST[0]],
                      "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
                      "seeds": _SEEDS, "repetitions": 8},
-        # The approach recipe's three runs on the four plans (issue 26), beside rest's rows of
-        # what_if and replicates (the same demands and SUMO rollouts).
-        "approach": {"drivers": ["sumo", *_APPROACH],
+        # The approach recipe's three runs on the four plans (issue 26), beside rest's (the
+        # same demands; rest's rollouts are what_if's).
+        "approach": {"drivers": ["sumo", _REST[0], *_APPROACH],
                      "plans": ["paper", "long_cycle", "permissive_lefts", "actuated"],
                      "seeds": _SEEDS},
     },
