@@ -23,7 +23,8 @@ def test_generate_one_recording_then_keep_or_refuse(tmp_path, capsys):
     code, stdout, _ = run(capsys, "generate", "--scale", "ci", "--seed", "3", "--duration", "60",
                           "--out", str(out), "--quiet")
     assert code == 0 and "recording.parquet" in stdout
-    assert sorted(p.name for p in out.iterdir()) == ["recording.json", "recording.parquet"]
+    assert sorted(p.name for p in out.iterdir()) == ["approaching.parquet", "recording.json",
+                                                     "recording.parquet"]
     meta = json.loads((out / "recording.json").read_text())
     assert meta["scenario"]["seed"] == 3 and meta["scale"] == "ci"
     before = (out / "recording.parquet").stat().st_mtime_ns

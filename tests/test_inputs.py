@@ -31,7 +31,8 @@ def _copy_with_meta(src, dst, **changes):
     """A copy of the recording ``src`` whose sidecar has ``changes`` (the parquet's checksum
     still holds: the sidecar vouches for the parquet, not for itself)."""
     dst.mkdir(parents=True)
-    shutil.copy(src / "recording.parquet", dst / "recording.parquet")
+    for table in ("recording.parquet", "approaching.parquet"):
+        shutil.copy(src / table, dst / table)
     meta = json.loads((src / "recording.json").read_text())
     (dst / "recording.json").write_text(json.dumps({**meta, **changes}))
     return dst

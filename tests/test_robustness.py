@@ -46,7 +46,7 @@ def recording_dir(tmp_path_factory):
 def test_a_damaged_recording_is_regenerated_not_kept(tmp_path, capsys, recording_dir, damage):
     out = tmp_path / "rec"
     out.mkdir()
-    for name in ("recording.parquet", "recording.json"):
+    for name in ("recording.parquet", "approaching.parquet", "recording.json"):
         (out / name).write_bytes((recording_dir / name).read_bytes())
     parquet = out / "recording.parquet"
     good = parquet.read_bytes()
@@ -64,7 +64,7 @@ def test_training_refuses_a_damaged_recording_even_with_cached_features(tmp_path
 
     out = tmp_path / "rec"
     out.mkdir()
-    for name in ("recording.parquet", "recording.json"):
+    for name in ("recording.parquet", "approaching.parquet", "recording.json"):
         (out / name).write_bytes((recording_dir / name).read_bytes())
     load_exemplars(out, progress=False)  # features now cached under the parquet's checksum
     (out / "recording.parquet").write_bytes(b"PAR1 truncated")

@@ -195,8 +195,9 @@ def fine_tune_config(checkpoint: str | Path, model: str, values: dict[str, Any])
     """A run that goes on from the weights of ``checkpoint`` (not its optimizer) for
     ``values["epochs"]`` epochs with every option of its run that ``values`` does not set; the
     learning rate goes on from where its decay left it and beta stays at its maximum (the
-    annealing is over). Options fixed by the architecture must keep their value; the foe
-    branch may be added (initialised to change nothing)."""
+    annealing is over). Options fixed by the architecture must keep their value; the foe and
+    approach branches may be added (initialised to change nothing). The seed is 0 unless
+    ``values`` sets it (a recipe stage sets the run's)."""
     _check_values(values)
     if "epochs" not in values:
         raise InputError("fine-tuning needs --epochs: how many epochs to go on for")
